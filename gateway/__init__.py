@@ -1,0 +1,11 @@
+"""Controller side of the hydraulic HIL rig: DIARC/DARC, online estimator, timing checks.
+
+Data flow: sensor sample -> :mod:`gateway.measurement` -> :mod:`gateway.controller`
+(with :mod:`gateway.estimator`) -> valve command. :mod:`gateway.simulate` closes the loop
+without CAN.
+"""
+
+from .config import ConfigError, GatewayError, THETA_NAMES, load_config
+
+__all__ = ["ConfigError", "GatewayError", "THETA_NAMES", "load_config"]
+__version__ = "0.1.0"

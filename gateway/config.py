@@ -1,0 +1,217 @@
+"""Gateway configuration: the controller's nominal model of the machine, gains, bounds.
+
+Loaded from TOML (``gateway/presets/default.toml`` is the shipped default). Every key of
+every section must be present; unknown keys and out-of-range values raise
+:class:`ConfigError` with a one-line message that names the section and key.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+PRESET_DIR = Path(__file__).with_name("presets")
+
+#: Names of the paper's parameter vector, in the paper's order (eq. 8).
+THETA_NAMES = ("I", "f", "Bf", "d1n", "inv_beta", "d21n", "d22n")
+THETA_UNITS = ("kg m^2", "N m", "N m s/rad", "N m", "1/Pa", "m^3/s", "m^3/s")
+
+
+class GatewayError(Exception):
+    """Base class of every error the gateway raises on purpose."""
+
+
+class ConfigError(GatewayError, ValueError):
+    """A configuration file or value is missing, unknown or out of range."""
+
+
+def _key(check: str = "> 0", length: int = 0) -> Any:
+    return field(metadata={"check": check, "length": length})
+
+
+@dataclass(frozen=True)
+class LoopConfig:
+    period_s: float = _key()
+
+
+@dataclass(frozen=True)
+class ActuatorConfig:
+    """What the controller knows of the actuator (nominal, SI units)."""
+
+    linkage_a_m: float = _key()
+    linkage_b_m: float = _key()
+    linkage_phi0_rad: float = _key("finite")
+    area_a_m2: float = _key()
+    area_b_m2: float = _key()
+    dead_volume_a_m3: float = _key()
+    dead_volume_b_m3: float = _key()
+    supply_pressure_pa: float = _key()
+    tank_pressure_pa: float = _key(">= 0")
+    valve_flow_gain_m3_s_v_sqrtpa: float = _key()
+    valve_transition_pressure_pa: float = _key()
+    command_limit_v: float = _key()
+    gravity_torque_nm: float = _key(">= 0")
+    friction_smoothing_rad_s: float = _key()
+
+
+@dataclass(frozen=True)
+class TrajectoryConfig:
+    low_rad: float = _key("finite")
+    high_rad: float = _key("finite")
+    dwell_s: float = _key(">= 0")
+    move_s: float = _key()
+
+
+@dataclass(frozen=True)
+class DiarcConfig:
+    """Gains of the control law (paper section III-A and eq. 23)."""
+
+    k1: float = _key()
+    kf1: float = _key()
+    kq1: float = _key()
+    gamma_dc1: float = _key(">= 0")
+    gamma_dc2: float = _key(">= 0")
+    dc1_max_nm: float = _key(">= 0")
+    dc2_max_m2_s: float = _key(">= 0")
+    coupling_w1_w2_m: float = _key(">= 0")
+
+
+@dataclass(frozen=True)
+class DarcConfig:
+    """Direct adaptation ``theta' = Proj(-G1 Psi1 z2 - G2 Psi2 z3)`` of the DARC baseline."""
+
+    gamma_z2: tuple[float, ...] = _key(">= 0", 7)
+    gamma_z3: tuple[float, ...] = _key(">= 0", 7)
+
+
+@dataclass(frozen=True)
+class EstimatorConfig:
+    """Filtered-regressor estimator (paper section III-B) and the parameter bounds."""
+
+    filter_time_constant_s: float = _key()
+    forgetting_1_s: float = _key()
+    gamma1: tuple[float, ...] = _key(">= 0", 4)
+    gamma2: tuple[float, ...] = _key(">= 0", 3)
+    theta_min: tuple[float, ...] = _key("finite", 7)
+    theta_max: tuple[float, ...] = _key("finite", 7)
+    theta_initial: tuple[float, ...] = _key("finite", 7)
+
+
+@dataclass(frozen=True)
+class ObserverConfig:
+    """Angle-to-velocity observer used when the encoder reports no velocity."""
+
+    bandwidth_hz: float = _key()
+
+
+@dataclass(frozen=True)
+class GatewayConfig:
+    loop: LoopConfig
+    actuator: ActuatorConfig
+    trajectory: TrajectoryConfig
+    diarc: DiarcConfig
+    darc: DarcConfig
+    estimator: EstimatorConfig
+    observer: ObserverConfig
+
+
+_CHECKS = {
+    "> 0": lambda v: v > 0.0,
+    ">= 0": lambda v: v >= 0.0,
+    "finite": lambda v: True,
+}
+
+
+def _number(value: Any, where: str, check: str) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ConfigError(f"{where} must be a number, got {value!r}")
+    value = float(value)
+    if not math.isfinite(value) or not _CHECKS[check](value):
+        raise ConfigError(f"{where} must be {check}, got {value!r}")
+    return value
+
+
+def _section(cls: type, table: Any, where: str) -> Any:
+    if not isinstance(table, dict):
+        raise ConfigError(f"{where} must be a table")
+    known = {f.name: f for f in fields(cls)}
+    for name in table:
+        if name not in known:
+            raise ConfigError(f"{where}: unknown key {name!r}")
+    values: dict[str, Any] = {}
+    for name, f in known.items():
+        if name not in table:
+            raise ConfigError(f"{where}: missing key {name!r}")
+        check, length = f.metadata["check"], f.metadata["length"]
+        value = table[name]
+        if length:
+            if not isinstance(value, list) or len(value) != length:
+                raise ConfigError(f"{where}: {name} must be a list of {length} numbers")
+            values[name] = tuple(_number(v, f"{where}: {name}[{i}]", check)
+                                 for i, v in enumerate(value))
+        else:
+            values[name] = _number(value, f"{where}: {name}", check)
+    return cls(**values)
+
+
+def config_from_dict(data: dict[str, Any], source: str = "<config>") -> GatewayConfig:
+    """Build and validate a :class:`GatewayConfig` from a parsed TOML document."""
+    sections = {f.name: f.type for f in fields(GatewayConfig)}
+    for name in data:
+        if name not in sections:
+            raise ConfigError(f"{source}: unknown section [{name}]")
+    parts = {}
+    for f in fields(GatewayConfig):
+        if f.name not in data:
+            raise ConfigError(f"{source}: missing section [{f.name}]")
+        cls = globals()[f"{f.name.capitalize()}Config"]
+        parts[f.name] = _section(cls, data[f.name], f"{source}: [{f.name}]")
+    cfg = GatewayConfig(**parts)
+    _check_consistency(cfg, source)
+    return cfg
+
+
+def _check_consistency(cfg: GatewayConfig, source: str) -> None:
+    def fail(msg: str) -> None:
+        raise ConfigError(f"{source}: {msg}")
+
+    act, est = cfg.actuator, cfg.estimator
+    if act.supply_pressure_pa <= act.tank_pressure_pa:
+        fail("[actuator] supply_pressure_pa must exceed tank_pressure_pa")
+    if act.area_b_m2 >= act.area_a_m2:
+        fail("[actuator] area_b_m2 (rod side) must be smaller than area_a_m2")
+    for i, name in enumerate(THETA_NAMES):
+        lo, hi, x0 = est.theta_min[i], est.theta_max[i], est.theta_initial[i]
+        if not lo < hi:
+            fail(f"[estimator] theta_min[{i}] ({name}) must be below theta_max[{i}]")
+        if not lo <= x0 <= hi:
+            fail(f"[estimator] theta_initial[{i}] ({name}) must lie within its bounds")
+    for i in (0, 4):
+        if est.theta_min[i] <= 0.0:
+            fail(f"[estimator] theta_min[{i}] ({THETA_NAMES[i]}) must be > 0")
+    if est.filter_time_constant_s < 2 * cfg.loop.period_s:
+        fail("[estimator] filter_time_constant_s must be at least two loop periods")
+    if cfg.observer.bandwidth_hz * cfg.loop.period_s > 0.25:
+        fail("[observer] bandwidth_hz must be below a quarter of the loop rate")
+    if cfg.trajectory.high_rad <= cfg.trajectory.low_rad:
+        fail("[trajectory] high_rad must exceed low_rad")
+
+
+def load_config(path_or_preset: str | Path = "default") -> GatewayConfig:
+    """Load a gateway configuration file, or a shipped preset by name."""
+    path = Path(path_or_preset)
+    if not path.suffix and not path.exists():
+        path = PRESET_DIR / f"{path_or_preset}.toml"
+        if not path.exists():
+            raise ConfigError(f"unknown configuration preset {str(path_or_preset)!r}")
+    try:
+        with open(path, "rb") as fh:
+            data = tomllib.load(fh)
+    except OSError as exc:
+        raise ConfigError(f"cannot read {path}: {exc.strerror}") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: invalid TOML: {exc}") from exc
+    return config_from_dict(data, str(path.name if path.parent == PRESET_DIR else path))

@@ -1,0 +1,194 @@
+"""DIARC and DARC control laws (paper section III-A), one sample at a time.
+
+Notation (paper eqs. 13-27; units SI, angle in rad)::
+
+    z1 = q - qd,  xr = qd' - k1 z1,  z2 = q' - xr                    (13)
+    Psi1^T theta = I xr' + f s(q') + Bf q' - d1n      (d1n enters as in eq. 1)
+    F_Ld = [Psi1^T theta_hat + G(q) - I_min kF1 z2 - dc1_hat] / Jx    (15), (22)
+    z3 = FL - F_Ld
+    Q_Ld = Jx f1 q' + Psi2^T theta_hat + Y_Q - dc2_hat - (1/beta)_min kQ1 z3   (18), (22)
+    Psi2^T theta = (1/beta) F_Ld'c - f2 d21n - f3 d22n,  Y_Q = -Jx (w1/w2) z2
+    dc_i_hat' = Proj(gamma_i z_{i+1})                                  (23)
+    u = Q_Ld / (kq g(P1, P2)),  saturated                              (valve map inverse)
+
+``F_Ld'c`` is the calculable part of ``dF_Ld/dt``: the partial derivatives of ``F_Ld``
+taken analytically, with ``q''`` replaced by the model's acceleration
+``(Jx FL - G - f s - Bf q' + d1n) / I`` under ``theta_hat``.
+
+DIARC takes ``theta_hat`` from the indirect estimator (:mod:`gateway.estimator`) and
+adds the fast dynamic compensation ``dc1_hat, dc2_hat``. DARC (Yao and Tomizuka's direct
+ARC) adapts ``theta_hat`` from the tracking errors,
+``theta_hat' = Proj(-G_z2 Psi1 z2 - G_z3 Psi2 z3)``, and has no ``dc`` terms.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .actuator import Actuator
+from .config import GatewayConfig
+from .estimator import Estimator
+from .trajectory import Reference
+
+
+@dataclass(frozen=True)
+class StateEstimate:
+    """What the controller uses: angle (rad), velocity (rad/s), pressures (Pa)."""
+
+    angle_rad: float
+    velocity_rad_s: float
+    pressure_a_pa: float
+    pressure_b_pa: float
+
+
+@dataclass(frozen=True)
+class ControlOutput:
+    """One sample's result: valve command (V) and the errors that produced it."""
+
+    command_v: float
+    z1_rad: float
+    z2_rad_s: float
+    z3_n: float
+    model_accel_rad_s2: float  # with the fast compensation: the observer's prediction
+
+
+class BacksteppingLaw:
+    """The shared control structure; ``compute`` is a pure function of its inputs."""
+
+    def __init__(self, cfg: GatewayConfig, actuator: Actuator) -> None:
+        self.act = actuator
+        g = cfg.diarc
+        self.k1 = g.k1
+        self.c1 = cfg.estimator.theta_min[0] * g.kf1  # I_min kF1 (N m s/rad)
+        self.c2 = cfg.estimator.theta_min[4] * g.kq1  # (1/beta)_min kQ1 (m^2/(s N))
+        self.coupling = g.coupling_w1_w2_m
+        self.theta_min = cfg.estimator.theta_min
+        self.theta_max = cfg.estimator.theta_max
+        self.eps = actuator.cfg.friction_smoothing_rad_s
+        # Regressors of the last call, for direct adaptation (DARC).
+        self.psi1 = np.zeros(4)
+        self.psi2 = np.zeros(3)
+
+    def tare_static_load(self, x: StateEstimate, theta: np.ndarray) -> None:
+        """Start ``d1n_hat`` at the load that the measured force holds (boom at rest).
+
+        At rest eq. (1) reads ``0 = Jx FL - G(q) + d1``, so the first sample gives ``d1n``
+        exactly; starting from the configured 0 instead would make the boom drop by the
+        5 N m of the default plant before the estimator has caught up (a start-up bump,
+        like a load cell before its tare). The estimate stays within its bounds.
+        """
+        kin = self.act.kinematics(x.angle_rad)
+        fl = x.pressure_a_pa * self.act.s1 - x.pressure_b_pa * self.act.s2
+        theta[3] = min(max(kin.gravity_nm - kin.jx * fl, self.theta_min[3]), self.theta_max[3])
+
+    def compute(self, ref: Reference, x: StateEstimate, theta: np.ndarray,
+                dc1: float, dc2: float) -> ControlOutput:
+        act, k1, c1 = self.act, self.k1, self.c1
+        q, w = x.angle_rad, x.velocity_rad_s
+        p1, p2 = x.pressure_a_pa, x.pressure_b_pa
+        i_h, f_h, bf_h, d1_h, ib_h, d21_h, d22_h = (float(v) for v in theta)
+        kin = act.kinematics(q)
+        jx = kin.jx
+
+        z1 = q - ref.angle_rad
+        xr = ref.velocity_rad_s - k1 * z1
+        z2 = w - xr
+        xr_dot = ref.accel_rad_s2 - k1 * (w - ref.velocity_rad_s)
+        s = math.tanh(w / self.eps)
+        ds = (1.0 - s * s) / self.eps
+
+        n = i_h * xr_dot + f_h * s + bf_h * w - d1_h + kin.gravity_nm - c1 * z2 - dc1
+        f_ld = n / jx
+        fl = p1 * act.s1 - p2 * act.s2
+        z3 = fl - f_ld
+
+        acc = (jx * fl - kin.gravity_nm - f_h * s - bf_h * w + d1_h) / i_h
+        n_q = kin.dgravity_nm_rad - c1 * k1
+        n_w = -i_h * k1 + f_h * ds + bf_h - c1
+        n_t = i_h * (ref.jerk_rad_s3 + k1 * ref.accel_rad_s2) + \
+            c1 * (ref.accel_rad_s2 + k1 * ref.velocity_rad_s)
+        f_ld_dot = (n_q * w + n_w * acc + n_t) / jx - n * kin.djx * w / (jx * jx)
+
+        f1 = act.s1**2 / kin.v1 + act.s2**2 / kin.v2
+        f2 = act.s1 / kin.v1
+        f3 = act.s2 / kin.v2
+        q_ld = (jx * f1 * w + ib_h * f_ld_dot - f2 * d21_h - f3 * d22_h
+                - jx * self.coupling * z2 - dc2 - self.c2 * z3)
+        u = act.command_for_flow(q_ld, p1, p2, kin.v1, kin.v2)
+
+        self.psi1[:] = (xr_dot, s, w, -1.0)
+        self.psi2[:] = (f_ld_dot, -f2, -f3)
+        return ControlOutput(u, z1, z2, z3, acc + dc1 / i_h)
+
+
+class Diarc:
+    """Direct/indirect ARC: indirect ``theta_hat`` plus fast dynamic compensation."""
+
+    name = "diarc"
+
+    def __init__(self, cfg: GatewayConfig, actuator: Actuator) -> None:
+        self.law = BacksteppingLaw(cfg, actuator)
+        self.estimator = Estimator(cfg.estimator, actuator, cfg.loop.period_s)
+        g = cfg.diarc
+        self.dt = cfg.loop.period_s
+        self.gamma_dc1, self.gamma_dc2 = g.gamma_dc1, g.gamma_dc2
+        self.dc1_max, self.dc2_max = g.dc1_max_nm, g.dc2_max_m2_s
+        self.dc1 = 0.0
+        self.dc2 = 0.0
+        self._u_held = 0.0
+        self._started = False
+
+    @property
+    def theta(self) -> np.ndarray:
+        return self.estimator.theta
+
+    def step(self, ref: Reference, x: StateEstimate) -> ControlOutput:
+        theta = self.estimator.update(x.angle_rad, x.velocity_rad_s, x.pressure_a_pa,
+                                      x.pressure_b_pa, self._u_held)
+        if not self._started:
+            self._started = True
+            self.law.tare_static_load(x, theta)
+        out = self.law.compute(ref, x, theta, self.dc1, self.dc2)
+        self.dc1 = min(max(self.dc1 + self.dt * self.gamma_dc1 * out.z2_rad_s, -self.dc1_max),
+                       self.dc1_max)
+        self.dc2 = min(max(self.dc2 + self.dt * self.gamma_dc2 * out.z3_n, -self.dc2_max),
+                       self.dc2_max)
+        self._u_held = out.command_v
+        return out
+
+
+class Darc:
+    """Direct ARC baseline: ``theta_hat`` adapted from the tracking errors z2, z3."""
+
+    name = "darc"
+
+    def __init__(self, cfg: GatewayConfig, actuator: Actuator) -> None:
+        self.law = BacksteppingLaw(cfg, actuator)
+        dt = cfg.loop.period_s
+        self.g_z2 = np.array(cfg.darc.gamma_z2[:4]) * dt
+        self.g_z3 = np.array(cfg.darc.gamma_z3[4:]) * dt
+        self.theta_min = np.array(cfg.estimator.theta_min)
+        self.theta_max = np.array(cfg.estimator.theta_max)
+        self._theta = np.array(cfg.estimator.theta_initial, dtype=float)
+        self._started = False
+
+    @property
+    def theta(self) -> np.ndarray:
+        return self._theta
+
+    def step(self, ref: Reference, x: StateEstimate) -> ControlOutput:
+        if not self._started:
+            self._started = True
+            self.law.tare_static_load(x, self._theta)
+        out = self.law.compute(ref, x, self._theta, 0.0, 0.0)
+        th = self._theta
+        th[:4] -= self.g_z2 * self.law.psi1 * out.z2_rad_s
+        th[4:] -= self.g_z3 * self.law.psi2 * out.z3_n
+        np.clip(th, self.theta_min, self.theta_max, out=th)
+        return out
+
+
+CONTROLLERS = {"diarc": Diarc, "darc": Darc}

@@ -1,0 +1,149 @@
+"""Closed loop without CAN: the controller at its loop rate against a simulated plant.
+
+The plant is not imported: it is named by ``module:factory`` (default
+``plant_emulator.sensors:make_plant``) and loaded at run time, so the gateway's code never
+depends on the plant model. A factory takes ``(sensing, seed, params)`` and returns an
+object with ``read()`` (a sample with ``angle_rad``, ``velocity_rad_s`` or None,
+``pressure_a_pa``, ``pressure_b_pa``, ``t_s``), ``advance(u_v, dt_s)``,
+``true_angle_rad`` and ``true_parameters()``: the same things the plant emulator will
+say on the bus.
+
+Each period ``T``: read the sensors at ``t_k``, estimate the state, update the estimator
+with the command held over the last period, compute ``u_k``, hold it over ``[t_k, t_k+T)``.
+"""
+
+from __future__ import annotations
+
+import importlib
+import time
+from dataclasses import dataclass
+from typing import Any, Callable, Protocol
+
+import numpy as np
+
+from .actuator import Actuator
+from .config import THETA_NAMES, ConfigError, GatewayConfig
+from .controller import CONTROLLERS
+from .measurement import Measurement, StateObserver
+from .trajectory import PointToPoint
+
+DEFAULT_PLANT = "plant_emulator.sensors:make_plant"
+
+
+class SimulatedPlant(Protocol):
+    true_angle_rad: float
+
+    def read(self) -> Any: ...
+
+    def advance(self, u_v: float, dt_s: float) -> None: ...
+
+    def true_parameters(self) -> dict[str, float]: ...
+
+
+def load_plant_factory(spec: str) -> Callable[..., SimulatedPlant]:
+    """Resolve ``"module:attribute"`` to a plant factory."""
+    module_name, _, attr = spec.partition(":")
+    if not module_name or not attr:
+        raise ConfigError(f"plant must be given as module:factory, got {spec!r}")
+    try:
+        module = importlib.import_module(module_name)
+        return getattr(module, attr)
+    except (ImportError, AttributeError) as exc:
+        raise ConfigError(f"cannot load plant {spec!r}: {exc}") from exc
+
+
+@dataclass(frozen=True)
+class Trace:
+    """Time series of one closed-loop run, one row per control period."""
+
+    t_s: np.ndarray
+    reference_rad: np.ndarray
+    angle_rad: np.ndarray  # true angle of the plant
+    command_v: np.ndarray
+    theta: np.ndarray  # (n, 7) estimates
+
+
+@dataclass(frozen=True)
+class RunResult:
+    controller: str
+    sensing: str
+    duration_s: float
+    wall_time_s: float
+    true_theta: dict[str, float] | None
+    trace: Trace
+
+    @property
+    def error_rad(self) -> np.ndarray:
+        return self.trace.angle_rad - self.trace.reference_rad
+
+    def estimate_at(self, t_s: float) -> list[float]:
+        i = min(int(np.searchsorted(self.trace.t_s, t_s - 1e-9)), len(self.trace.t_s) - 1)
+        return [float(v) for v in self.trace.theta[i]]
+
+    def summary(self) -> dict[str, Any]:
+        """The JSON document of ``gateway simulate``."""
+        e = self.error_rad
+        truth = None if self.true_theta is None else \
+            [self.true_theta.get(n) for n in THETA_NAMES]
+        return {
+            "controller": self.controller,
+            "sensing": self.sensing,
+            "duration_s": self.duration_s,
+            "tracking": {
+                "max_abs_error_rad": float(np.max(np.abs(e))),
+                "rms_error_rad": float(np.sqrt(np.mean(e * e))),
+                "max_abs_command_v": float(np.max(np.abs(self.trace.command_v))),
+            },
+            "parameters": {
+                "names": list(THETA_NAMES),
+                "true": truth,
+                "estimate_at_15s": self.estimate_at(15.0) if self.duration_s >= 15.0 else None,
+                "estimate_final": [float(v) for v in self.trace.theta[-1]],
+            },
+            "wall_time_s": self.wall_time_s,
+        }
+
+
+def simulate(cfg: GatewayConfig, controller: str, plant: SimulatedPlant, duration_s: float,
+             sensing: str = "", progress: Callable[[float], None] | None = None) -> RunResult:
+    """Run the closed loop for ``duration_s`` seconds of simulated time."""
+    if controller not in CONTROLLERS:
+        raise ConfigError(f"unknown controller {controller!r} (choose from "
+                          f"{', '.join(CONTROLLERS)})")
+    if duration_s <= 0.0:
+        raise ConfigError("duration must be > 0")
+    period = cfg.loop.period_s
+    actuator = Actuator(cfg.actuator)
+    ctrl = CONTROLLERS[controller](cfg, actuator)
+    observer = StateObserver(cfg.observer.bandwidth_hz, period)
+    trajectory = PointToPoint(cfg.trajectory)
+    n = int(round(duration_s / period))
+    t = np.arange(n) * period
+    ref = np.empty(n)
+    angle = np.empty(n)
+    command = np.empty(n)
+    theta = np.empty((n, len(THETA_NAMES)))
+    accel = 0.0
+    step_every = max(1, n // 100)
+    start = time.perf_counter()
+    for k in range(n):
+        r = plant.read()
+        m = Measurement(t[k], r.angle_rad, r.velocity_rad_s, r.pressure_a_pa, r.pressure_b_pa)
+        x = observer.update(m, accel)
+        reference = trajectory.at(t[k])
+        out = ctrl.step(reference, x)
+        accel = out.model_accel_rad_s2
+        ref[k] = reference.angle_rad
+        angle[k] = plant.true_angle_rad
+        command[k] = out.command_v
+        theta[k] = ctrl.theta
+        plant.advance(out.command_v, period)
+        if progress is not None and k % step_every == 0:
+            progress(k / n)
+    wall = time.perf_counter() - start
+    try:
+        truth = plant.true_parameters()
+    except (AttributeError, NotImplementedError):
+        truth = None
+    return RunResult(controller, sensing, duration_s, wall, truth,
+                     Trace(t, ref, angle, command, theta))

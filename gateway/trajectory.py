@@ -1,0 +1,64 @@
+"""Reference trajectory: a C3 point-to-point cycle with derivatives up to jerk.
+
+One cycle: dwell at ``low``, move up, dwell at ``high``, move down (engineering notes,
+section 2). Each move follows the septic ``s(tau) = 35 tau^4 - 84 tau^5 + 70 tau^6 -
+20 tau^7``, whose first three derivatives vanish at both ends, so position, velocity,
+acceleration and jerk are continuous, as the backstepping controller needs.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+from .config import TrajectoryConfig
+
+
+@dataclass(frozen=True)
+class Reference:
+    """Desired angle (rad) and its derivatives (rad/s, rad/s^2, rad/s^3)."""
+
+    angle_rad: float
+    velocity_rad_s: float
+    accel_rad_s2: float
+    jerk_rad_s3: float
+
+
+def septic(tau: float) -> tuple[float, float, float, float]:
+    """``s(tau)`` and its first three derivatives with respect to ``tau`` in [0, 1]."""
+    t2 = tau * tau
+    t3 = t2 * tau
+    t4 = t3 * tau
+    s = t4 * (35.0 - 84.0 * tau + 70.0 * t2 - 20.0 * t3)
+    ds = t3 * (140.0 - 420.0 * tau + 420.0 * t2 - 140.0 * t3)
+    d2s = t2 * (420.0 - 1680.0 * tau + 2100.0 * t2 - 840.0 * t3)
+    d3s = tau * (840.0 - 5040.0 * tau + 8400.0 * t2 - 4200.0 * t3)
+    return s, ds, d2s, d3s
+
+
+class PointToPoint:
+    """Periodic dwell / up / dwell / down cycle."""
+
+    def __init__(self, cfg: TrajectoryConfig) -> None:
+        self.low = cfg.low_rad
+        self.span = cfg.high_rad - cfg.low_rad
+        self.dwell = cfg.dwell_s
+        self.move = cfg.move_s
+        self.period = 2.0 * (cfg.dwell_s + cfg.move_s)
+
+    def at(self, t_s: float) -> Reference:
+        """The reference at time ``t_s`` (s); constant at ``low`` for ``t_s < 0``."""
+        if t_s < 0.0:
+            return Reference(self.low, 0.0, 0.0, 0.0)
+        phase = t_s % self.period
+        half = self.dwell + self.move
+        up = phase < half
+        local = phase if up else phase - half
+        if local < self.dwell:
+            return Reference(self.low if up else self.low + self.span, 0.0, 0.0, 0.0)
+        tau = (local - self.dwell) / self.move
+        s, ds, d2s, d3s = septic(tau)
+        sign = 1.0 if up else -1.0
+        start = self.low if up else self.low + self.span
+        k = sign * self.span
+        m = self.move
+        return Reference(start + k * s, k * ds / m, k * d2s / m**2, k * d3s / m**3)

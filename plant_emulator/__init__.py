@@ -1,0 +1,10 @@
+"""Plant side of the hydraulic HIL rig: boom, cylinder and valve dynamics, sensor models.
+
+Data flow: valve command -> :mod:`plant_emulator.dynamics` (integrated at its sub-step)
+-> :mod:`plant_emulator.sensors` -> sensor sample.
+"""
+
+from .params import ConfigError, PlantEmulatorError, PlantParams, load_params
+
+__all__ = ["ConfigError", "PlantEmulatorError", "PlantParams", "load_params"]
+__version__ = "0.1.0"

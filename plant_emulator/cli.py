@@ -1,0 +1,129 @@
+"""``plant-emulator`` command line: ``open-loop`` runs the plant alone on a command file.
+
+Errors the user can fix print one line, ``error: ...``, and exit with code 2; ``--debug``
+shows the traceback instead.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import sys
+from pathlib import Path
+from typing import Sequence
+
+import numpy as np
+
+from .dynamics import Plant
+from .params import PRESET_DIR, PlantEmulatorError, load_params
+
+
+class InputError(PlantEmulatorError, ValueError):
+    """An input file is malformed."""
+
+
+def read_command_csv(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    """Read ``t,u`` rows (s, V): strictly increasing times starting at 0.
+
+    Raises
+    ------
+    InputError
+        Naming the file and line of the first problem.
+    """
+    try:
+        fh = open(path, newline="")
+    except OSError as exc:
+        raise InputError(f"cannot read {path}: {exc.strerror}") from exc
+    times, commands = [], []
+    with fh:
+        reader = csv.reader(fh)
+        header = next(reader, None)
+        if header is None or [h.strip() for h in header] != ["t", "u"]:
+            raise InputError(f"{path}:1: header must be 't,u', got {','.join(header or [])!r}")
+        for row in reader:
+            line = reader.line_num
+            if not row or all(not c.strip() for c in row):
+                continue
+            if len(row) != 2:
+                raise InputError(f"{path}:{line}: expected 2 columns t,u, got {len(row)}")
+            try:
+                t, u = float(row[0]), float(row[1])
+            except ValueError:
+                raise InputError(f"{path}:{line}: not a number: {','.join(row)!r}") from None
+            if not (math.isfinite(t) and math.isfinite(u)):
+                raise InputError(f"{path}:{line}: t and u must be finite")
+            if not times and t != 0.0:
+                raise InputError(f"{path}:{line}: the first row must be at t = 0, got {t}")
+            if times and t <= times[-1]:
+                raise InputError(f"{path}:{line}: t must increase, got {t} after {times[-1]}")
+            times.append(t)
+            commands.append(u)
+    if not times:
+        raise InputError(f"{path}: no data rows")
+    return np.array(times), np.array(commands)
+
+
+def run_open_loop(plant: Plant, t: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """State at each input time; ``u[i]`` is held from ``t[i]`` to ``t[i+1]``.
+
+    Returns an array with columns ``t, angle_rad, velocity_rad_s, p1_pa, p2_pa``.
+    """
+    out = np.empty((len(t), 5))
+    for i in range(len(t)):
+        if i > 0:
+            plant.advance(u[i - 1], t[i] - t[i - 1])
+        out[i] = (t[i], *plant.x[:4])
+    return out
+
+
+def _cmd_open_loop(args: argparse.Namespace) -> int:
+    params = load_params(args.params)
+    t, u = read_command_csv(args.input)
+    states = run_open_loop(Plant.at_rest(params), t, u)
+    with open(args.output, "w", newline="") as fh:
+        w = csv.writer(fh)
+        w.writerow(["t", "angle_rad", "velocity_rad_s", "p1_pa", "p2_pa"])
+        for row in states:
+            w.writerow([f"{row[0]:.9g}"] + [f"{v:.12g}" for v in row[1:]])
+    print(f"{len(states)} states written to {args.output}")
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    presets = ", ".join(sorted(p.stem for p in PRESET_DIR.glob("*.toml")))
+    parser = argparse.ArgumentParser(
+        prog="plant-emulator",
+        description="Valve-controlled hydraulic boom joint: the plant side of the HIL rig.")
+    parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("open-loop", help="run the plant alone on a valve command file",
+                       description="Integrate the plant on a CSV of valve commands (t,u in "
+                                   "s,V; u held until the next row) and write the state at "
+                                   "every row's time.")
+    p.add_argument("--input", required=True, help="CSV with columns t,u")
+    p.add_argument("--output", required=True,
+                   help="CSV with columns t,angle_rad,velocity_rad_s,p1_pa,p2_pa")
+    p.add_argument("--params", default="default",
+                   help=f"plant TOML file or preset name ({presets}; default: default)")
+    p.set_defaults(func=_cmd_open_loop)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except (PlantEmulatorError, OSError) as exc:
+        if args.debug:
+            raise
+        print(f"error: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("error: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,105 @@
+"""Sensor models: what the encoder and pressure transmitters report of the true state.
+
+``ideal``
+    True angle, velocity and pressures at the sampling instants.
+``realistic``
+    20-bit absolute encoder (quantised angle, no velocity output) and 10 kPa rms white
+    noise on each pressure. The controller must estimate velocity itself.
+
+Noise is drawn from a seeded :class:`numpy.random.Generator`, so runs are reproducible.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from .dynamics import Plant
+from .params import ConfigError, PlantParams, load_params
+
+
+@dataclass(frozen=True)
+class SensingModel:
+    """Quantisation and noise of the sensors; zero means none."""
+
+    name: str
+    angle_quantum_rad: float
+    pressure_noise_rms_pa: float
+    pressure_quantum_pa: float
+    reports_velocity: bool
+
+
+SENSING = {
+    "ideal": SensingModel("ideal", 0.0, 0.0, 0.0, True),
+    "realistic": SensingModel("realistic", 2 * math.pi / 2**20, 1.0e4, 0.0, False),
+}
+
+
+@dataclass(frozen=True)
+class SensorReading:
+    """One sample of the plant's sensors; ``velocity_rad_s`` is None when not sensed."""
+
+    t_s: float
+    angle_rad: float
+    velocity_rad_s: float | None
+    pressure_a_pa: float
+    pressure_b_pa: float
+
+
+def _quantise(x: float, quantum: float) -> float:
+    return x if quantum <= 0.0 else round(x / quantum) * quantum
+
+
+class SensedPlant:
+    """The plant seen through its sensors: ``read()`` a sample, ``advance(u, dt)`` it.
+
+    This is what the gateway's ``simulate`` command drives in place of a CAN bus.
+    """
+
+    def __init__(self, params: PlantParams, sensing: SensingModel, seed: int = 0) -> None:
+        self.params = params
+        self.sensing = sensing
+        self.plant = Plant.at_rest(params)
+        self._rng = np.random.default_rng(seed)
+
+    def read(self) -> SensorReading:
+        s, x = self.sensing, self.plant.x
+        p1, p2 = float(x[2]), float(x[3])
+        if s.pressure_noise_rms_pa > 0.0:
+            n1, n2 = self._rng.normal(0.0, s.pressure_noise_rms_pa, 2)
+            p1, p2 = p1 + n1, p2 + n2
+        return SensorReading(
+            t_s=self.plant.t_s,
+            angle_rad=_quantise(float(x[0]), s.angle_quantum_rad),
+            velocity_rad_s=float(x[1]) if s.reports_velocity else None,
+            pressure_a_pa=_quantise(p1, s.pressure_quantum_pa),
+            pressure_b_pa=_quantise(p2, s.pressure_quantum_pa),
+        )
+
+    def advance(self, u_v: float, dt_s: float) -> None:
+        self.plant.advance(u_v, dt_s)
+
+    @property
+    def true_angle_rad(self) -> float:
+        return self.plant.angle_rad
+
+    def true_parameters(self) -> dict[str, float]:
+        return self.params.true_parameters()
+
+
+def make_plant(sensing: str = "ideal", seed: int = 0, params: str | None = None) -> SensedPlant:
+    """Factory used by ``gateway simulate --plant plant_emulator.sensors:make_plant``.
+
+    Parameters
+    ----------
+    sensing : {"ideal", "realistic"}
+    seed : int
+        Seed of the sensor noise.
+    params : str, optional
+        Parameter file or preset name; default preset when omitted.
+    """
+    if sensing not in SENSING:
+        raise ConfigError(f"unknown sensing model {sensing!r} (choose from {', '.join(SENSING)})")
+    return SensedPlant(load_params(params or "default"), SENSING[sensing], seed)

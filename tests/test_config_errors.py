@@ -1,0 +1,110 @@
+"""Bad configuration and input files: one-line errors naming the problem, exit code 2."""
+
+import subprocess
+import sys
+import tomllib
+
+import pytest
+
+from gateway.config import ConfigError as GatewayConfigError, PRESET_DIR as GW_PRESETS, \
+    config_from_dict
+from plant_emulator.params import ConfigError, PRESET_DIR, params_from_dict
+
+
+def _plant_doc():
+    with open(PRESET_DIR / "default.toml", "rb") as fh:
+        return tomllib.load(fh)
+
+
+def _gateway_doc():
+    with open(GW_PRESETS / "default.toml", "rb") as fh:
+        return tomllib.load(fh)
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda d: d["cylinder"].pop("dead_volume_a_m3"), "missing key 'dead_volume_a_m3'"),
+    (lambda d: d["cylinder"].update(colour="red"), "unknown key 'colour'"),
+    (lambda d: d["cylinder"].update(dead_volume_a_m3=-1e-4), "dead_volume_a_m3 must be > 0"),
+    (lambda d: d["supply"].update(supply_pressure_pa=1e5),
+     "supply_pressure_pa must exceed tank_pressure_pa"),
+    (lambda d: d["valve"].update(spool_dynamics=1), "spool_dynamics must be true or false"),
+    (lambda d: d["boom"].update(mass_kg="heavy"), "mass_kg must be a number"),
+    (lambda d: d.pop("friction"), "missing section [friction]"),
+    (lambda d: d["initial"].update(angle_rad=3.0), "angle_rad must lie between the end stops"),
+])
+def test_plant_params_errors_name_the_key(edit, message):
+    doc = _plant_doc()
+    edit(doc)
+    with pytest.raises(ConfigError, match=message.replace("[", r"\[").replace("]", r"\]")):
+        params_from_dict(doc, "p.toml")
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda d: d["diarc"].pop("k1"), "missing key 'k1'"),
+    (lambda d: d["estimator"].update(gamma1=[1.0, 2.0]), "gamma1 must be a list of 4"),
+    (lambda d: d["diarc"].update(kq1=-5.0), "kq1 must be > 0"),
+    (lambda d: d["estimator"].update(theta_initial=[30.0, 5, 1, 0, 6.7e-10, 0, 0]),
+     r"theta_initial\[0\] \(I\) must lie within its bounds"),
+    (lambda d: d.update(extra={}), "unknown section"),
+])
+def test_gateway_config_errors_name_the_key(edit, message):
+    doc = _gateway_doc()
+    edit(doc)
+    with pytest.raises(GatewayConfigError, match=message):
+        config_from_dict(doc, "g.toml")
+
+
+def _run(*args):
+    return subprocess.run([sys.executable, "-m", *args], capture_output=True, text=True,
+                          timeout=120)
+
+
+def test_open_loop_bad_params_file_exits_2_with_one_line(tmp_path):
+    doc = (PRESET_DIR / "default.toml").read_text().replace(
+        "dead_volume_b_m3 = 1.0e-4", "dead_volume_b_m3 = -1.0e-4")
+    bad = tmp_path / "bad.toml"
+    bad.write_text(doc)
+    csv = tmp_path / "u.csv"
+    csv.write_text("t,u\n0,0\n0.1,0\n")
+    r = _run("plant_emulator", "open-loop", "--input", str(csv), "--output",
+             str(tmp_path / "o.csv"), "--params", str(bad))
+    assert r.returncode == 2
+    assert r.stderr.strip().count("\n") == 0
+    assert "dead_volume_b_m3 must be > 0" in r.stderr and "Traceback" not in r.stderr
+
+
+@pytest.mark.parametrize("content, message", [
+    ("t,u\n0,0\n0.1,abc\n", ":3: not a number"),
+    ("time,volts\n0,0\n", ":1: header must be 't,u'"),
+    ("t,u\n0.5,0\n", "first row must be at t = 0"),
+    ("t,u\n0,0\n0.2,1\n0.1,1\n", ":4: t must increase"),
+    ("t,u\n0,0,7\n", ":2: expected 2 columns"),
+])
+def test_open_loop_malformed_csv_exits_2_naming_the_line(tmp_path, content, message):
+    csv = tmp_path / "u.csv"
+    csv.write_text(content)
+    r = _run("plant_emulator", "open-loop", "--input", str(csv), "--output",
+             str(tmp_path / "o.csv"))
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.startswith("error: ") and message in r.stderr
+    assert "Traceback" not in r.stderr
+
+
+def test_debug_flag_shows_the_traceback(tmp_path):
+    csv = tmp_path / "u.csv"
+    csv.write_text("t,u\n0,x\n")
+    r = _run("plant_emulator", "--debug", "open-loop", "--input", str(csv), "--output",
+             str(tmp_path / "o.csv"))
+    assert r.returncode != 0 and "Traceback" in r.stderr
+
+
+def test_gateway_bad_config_exits_2(tmp_path):
+    doc = (GW_PRESETS / "default.toml").read_text().replace("kq1 = 1600.0", "kq1 = -1.0")
+    bad = tmp_path / "g.toml"
+    bad.write_text(doc)
+    r = _run("gateway", "simulate", "--config", str(bad), "--duration", "0.1")
+    assert r.returncode == 2 and "kq1 must be > 0" in r.stderr and "Traceback" not in r.stderr
+    r = _run("gateway", "simulate", "--controller", "pid", "--duration", "0.1")
+    assert r.returncode == 2 and "unknown controller 'pid'" in r.stderr
+    r = _run("gateway", "simulate", "--sensing", "psychic", "--duration", "0.1")
+    assert r.returncode == 2 and "unknown sensing model 'psychic'" in r.stderr

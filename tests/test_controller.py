@@ -1,0 +1,89 @@
+"""Controller pieces: the valve map inverse, the estimator identity, the architecture."""
+
+import ast
+import pathlib
+
+import numpy as np
+import pytest
+
+from gateway.actuator import Actuator
+from gateway.config import load_config
+from gateway.controller import Diarc, StateEstimate
+from gateway.estimator import Estimator
+from gateway.trajectory import Reference
+from plant_emulator.dynamics import Plant
+from plant_emulator.params import load_params
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def test_valve_map_inverse_round_trip():
+    act = Actuator(load_config().actuator)
+    kin = act.kinematics(0.8)
+    for u in (-9.0, -2.5, -0.01, 0.0, 0.01, 3.0, 9.5):
+        q_l = act.load_flow(u, 3.0e6, 2.0e6, kin.v1, kin.v2)
+        assert act.command_for_flow(q_l, 3.0e6, 2.0e6, kin.v1, kin.v2) == pytest.approx(u, abs=1e-12)
+    assert act.command_for_flow(1.0, 3.0e6, 2.0e6, kin.v1, kin.v2) == act.u_max  # saturates
+
+
+def test_jacobian_matches_finite_difference_of_the_linkage():
+    act = Actuator(load_config().actuator)
+    h = 1e-6
+    for q in (0.2, 0.9, 1.5):
+        k = act.kinematics(q)
+        dv1 = (act.kinematics(q + h).v1 - act.kinematics(q - h).v1) / (2 * h)
+        assert dv1 == pytest.approx(act.s1 * k.jx, rel=1e-6)
+        djx = (act.kinematics(q + h).jx - act.kinematics(q - h).jx) / (2 * h)
+        assert djx == pytest.approx(k.djx, rel=1e-5)
+
+
+def test_filtered_regression_holds_for_the_true_parameters():
+    """Noise-free: tau_f - phi_f^T theta_true is tiny against tau_f itself (notes, sec. 3)."""
+    cfg = load_config()
+    params = load_params()
+    theta_true = np.array(list(params.true_parameters().values()))
+    est = Estimator(cfg.estimator, Actuator(cfg.actuator), cfg.loop.period_s)
+    plant = Plant.at_rest(params)
+    res1, res2, sig1, sig2 = [], [], [], []
+    for k in range(3000):
+        t = k * 1e-3
+        u = 2.0 * np.sin(2 * np.pi * 0.5 * t) * min(1.0, t)
+        x = plant.x
+        est.update(x[0], x[1], x[2], x[3], u_prev if k else 0.0)
+        r1, r2 = est.residuals(theta_true)
+        res1.append(r1)
+        res2.append(r2)
+        sig1.append(est.phi1[0] * theta_true[0])  # inertia torque, N m
+        sig2.append(est.phi2[0] * theta_true[4])  # compressibility flow, m^2/s
+        plant.advance(u, 1e-3)
+        u_prev = u
+    res1, res2 = np.abs(res1[200:]), np.abs(res2[200:])
+    assert res1.max() < 0.01 * np.abs(sig1).max()
+    assert res2.max() < 0.01 * np.abs(sig2).max()
+
+
+def test_diarc_first_command_is_bumpless_at_rest():
+    cfg = load_config()
+    params = load_params()
+    plant = Plant.at_rest(params)
+    ctrl = Diarc(cfg, Actuator(cfg.actuator))
+    x = StateEstimate(*plant.x[:2], *plant.x[2:4])
+    out = ctrl.step(Reference(plant.x[0], 0.0, 0.0, 0.0), x)
+    assert abs(out.command_v) < 1e-6
+    assert ctrl.theta[3] == pytest.approx(params.disturbance.torque_nm, rel=1e-5)
+
+
+def _imports(package):
+    names = set()
+    for path in (ROOT / package).rglob("*.py"):
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.Import):
+                names.update(a.name.split(".")[0] for a in node.names)
+            elif isinstance(node, ast.ImportFrom) and node.module and node.level == 0:
+                names.add(node.module.split(".")[0])
+    return names
+
+
+def test_gateway_and_plant_never_import_each_other():
+    assert "plant_emulator" not in _imports("gateway")
+    assert "gateway" not in _imports("plant_emulator")
