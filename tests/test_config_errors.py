@@ -99,7 +99,7 @@ def test_debug_flag_shows_the_traceback(tmp_path):
 
 
 def test_gateway_bad_config_exits_2(tmp_path):
-    doc = (GW_PRESETS / "default.toml").read_text().replace("kq1 = 1600.0", "kq1 = -1.0")
+    doc = (GW_PRESETS / "default.toml").read_text().replace("kq1 = 400.0", "kq1 = -1.0")
     bad = tmp_path / "g.toml"
     bad.write_text(doc)
     r = _run("gateway", "simulate", "--config", str(bad), "--duration", "0.1")
