@@ -13,7 +13,7 @@ from pathlib import Path
 from typing import Callable, Sequence
 
 from .config import GatewayError, load_config
-from .simulate import DEFAULT_PLANT, load_plant_factory, simulate
+from .simulate import DEFAULT_PLANT, load_plant_factory, make_plant, simulate
 
 
 def _progress(label: str) -> Callable[[float], None] | None:
@@ -30,14 +30,14 @@ def _progress(label: str) -> Callable[[float], None] | None:
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
-    if not args.duration > 0.0:
-        raise GatewayError(f"--duration must be > 0, got {args.duration}")
     cfg = load_config(args.config)
     factory = load_plant_factory(args.plant)
     controllers = [c.strip() for c in args.controller.split(",") if c.strip()]
+    if not controllers:
+        raise GatewayError("--controller names no controller")
     runs = []
     for name in controllers:
-        plant = factory(sensing=args.sensing, seed=args.seed, params=args.plant_params)
+        plant = make_plant(factory, args.sensing, args.seed, args.plant_params)
         bar = _progress(f"{name:6s}")
         run = simulate(cfg, name, plant, args.duration, args.sensing, bar)
         if bar is not None:

@@ -83,8 +83,8 @@ class DiarcConfig:
 class DarcConfig:
     """Direct adaptation ``theta' = Proj(-G1 Psi1 z2 - G2 Psi2 z3)`` of the DARC baseline."""
 
-    gamma_z2: tuple[float, ...] = _key(">= 0", 7)
-    gamma_z3: tuple[float, ...] = _key(">= 0", 7)
+    gamma_z2: tuple[float, ...] = _key(">= 0", 4)  # on I, f, Bf, d1n
+    gamma_z3: tuple[float, ...] = _key(">= 0", 3)  # on 1/beta, d21n, d22n
 
 
 @dataclass(frozen=True)
@@ -181,6 +181,8 @@ def _check_consistency(cfg: GatewayConfig, source: str) -> None:
     act, est = cfg.actuator, cfg.estimator
     if act.supply_pressure_pa <= act.tank_pressure_pa:
         fail("[actuator] supply_pressure_pa must exceed tank_pressure_pa")
+    if not 0.0 < act.linkage_phi0_rad < math.pi:
+        fail("[actuator] linkage_phi0_rad must lie in (0, pi)")
     if act.area_b_m2 >= act.area_a_m2:
         fail("[actuator] area_b_m2 (rod side) must be smaller than area_a_m2")
     for i, name in enumerate(THETA_NAMES):

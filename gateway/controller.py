@@ -52,7 +52,7 @@ class ControlOutput:
     z1_rad: float
     z2_rad_s: float
     z3_n: float
-    model_accel_rad_s2: float  # with the fast compensation: the observer's prediction
+    model_accel_rad_s2: float  # under theta_hat: the observer predicts with it
 
 
 class BacksteppingLaw:
@@ -121,7 +121,7 @@ class BacksteppingLaw:
 
         self.psi1[:] = (xr_dot, s, w, -1.0)
         self.psi2[:] = (f_ld_dot, -f2, -f3)
-        return ControlOutput(u, z1, z2, z3, acc + dc1 / i_h)
+        return ControlOutput(u, z1, z2, z3, acc)
 
 
 class Diarc:
@@ -168,8 +168,8 @@ class Darc:
     def __init__(self, cfg: GatewayConfig, actuator: Actuator) -> None:
         self.law = BacksteppingLaw(cfg, actuator)
         dt = cfg.loop.period_s
-        self.g_z2 = np.array(cfg.darc.gamma_z2[:4]) * dt
-        self.g_z3 = np.array(cfg.darc.gamma_z3[4:]) * dt
+        self.g_z2 = np.array(cfg.darc.gamma_z2) * dt
+        self.g_z3 = np.array(cfg.darc.gamma_z3) * dt
         self.theta_min = np.array(cfg.estimator.theta_min)
         self.theta_max = np.array(cfg.estimator.theta_max)
         self._theta = np.array(cfg.estimator.theta_initial, dtype=float)

@@ -32,9 +32,11 @@ The auxiliary matrices and the adaptation law are eqs. (33)-(35)::
 Since ``phi1`` only touches entries 0-3 and ``phi2`` entries 4-6, ``P1`` and ``P2`` are
 kept as their 4x4 and 3x3 non-zero blocks.
 
-Discretisation (period ``T``): the filters are exact for inputs linear between samples
-(first-order hold), which matters because ``tau2`` is the small difference of two large
-flows (about 1e-3 of each on the default plant). The valve command is held, so ``QL``
+Discretisation (period ``T``): the first filter stage is exact for inputs linear
+between samples (first-order hold); the second treats the first stage's output the same
+way, which is off by about ``(T/k)^2 / 12`` relatively. The hold matters because
+``tau2`` is the small difference of two large flows (they agree to about 1e-3 during a
+move on the default plant). The valve command is held, so ``QL``
 jumps at each sample; its start and end values over the interval are both used. ``P``
 and ``Q`` decay exactly by ``exp(-l T)``; ``theta_hat`` takes an Euler step and is
 clipped to its bounds, the discrete form of the projection (21).

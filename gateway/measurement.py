@@ -12,6 +12,8 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
+
 from .controller import StateEstimate
 
 
@@ -29,37 +31,43 @@ class Measurement:
 class StateObserver:
     """Velocity from a quantised angle: predict with the model, correct with the encoder.
 
-    Prediction over one period ``T`` uses the acceleration the controller's model gave
-    for the previous sample, ``a``::
+    State ``[q, v, b]``: angle (rad), velocity (rad/s) and the bias of the model's
+    acceleration (rad/s^2). Prediction over one period ``T`` uses the acceleration ``a``
+    that the controller's model gave for the previous sample::
 
-        q- = q + T v + T^2 a / 2,   v- = v + T a,   e = q_meas - q-
-        q  = q- + alpha e,          v  = v- + (beta / T) e
+        q- = q + T v + T^2 (a + b) / 2,   v- = v + T (a + b),   b- = b
+        e  = q_meas - q-,                 x  = x- + K e
 
-    ``alpha = 1 - p^2``, ``beta = (1 - p)^2`` place both error poles at
-    ``p = exp(-2 pi f_o T)`` for observer bandwidth ``f_o`` (Hz). A constant model error
-    in ``a`` leaves no velocity bias in steady state.
+    ``K`` places all three poles of the prediction error at ``p = exp(-2 pi f_o T)``
+    (Ackermann's formula) for observer bandwidth ``f_o`` (Hz). The bias state makes a
+    constant model error cost no steady velocity error; without it the error would be
+    ``T delta (alpha/beta - 1/2)``, about 7.5e-3 rad/s per rad/s^2 at 40 Hz.
+    When the encoder reports velocity it is passed through and the observer tracks it.
     """
 
     def __init__(self, bandwidth_hz: float, period_s: float) -> None:
-        p = math.exp(-2.0 * math.pi * bandwidth_hz * period_s)
-        self.alpha = 1.0 - p * p
-        self.beta = (1.0 - p) ** 2
-        self.period_s = period_s
-        self._q: float | None = None
-        self._v = 0.0
+        t = period_s
+        p = math.exp(-2.0 * math.pi * bandwidth_hz * t)
+        f = np.array([[1.0, t, 0.5 * t * t], [0.0, 1.0, t], [0.0, 0.0, 1.0]])
+        h = np.array([[1.0, 0.0, 0.0]])
+        # Error of the filtered estimate: e+ = (I - K H) F e. Ackermann on (F, H F).
+        obs = np.vstack([h @ f, h @ f @ f, h @ f @ f @ f])
+        char = np.linalg.matrix_power(f - p * np.eye(3), 3)
+        self.gain = (char @ np.linalg.solve(obs, np.array([0.0, 0.0, 1.0])))
+        self.period_s = t
+        self._x: np.ndarray | None = None
 
     def update(self, m: Measurement, model_accel_rad_s2: float) -> StateEstimate:
         """Estimate the state at the sample ``m``, given the last model acceleration."""
-        if m.velocity_rad_s is not None:
-            v = m.velocity_rad_s
-        elif self._q is None:
-            self._q, v = m.angle_rad, 0.0
+        if self._x is None or m.velocity_rad_s is not None:
+            v = 0.0 if m.velocity_rad_s is None else m.velocity_rad_s
+            self._x = np.array([m.angle_rad, v, 0.0])
         else:
-            t, a = self.period_s, model_accel_rad_s2
-            q_pred = self._q + t * self._v + 0.5 * t * t * a
-            v_pred = self._v + t * a
+            t, x = self.period_s, self._x
+            acc = model_accel_rad_s2 + x[2]
+            q_pred = x[0] + t * x[1] + 0.5 * t * t * acc
+            v_pred = x[1] + t * acc
             e = m.angle_rad - q_pred
-            self._q = q_pred + self.alpha * e
-            v = v_pred + self.beta / t * e
-        self._v = v
-        return StateEstimate(m.angle_rad, v, m.pressure_a_pa, m.pressure_b_pa)
+            k = self.gain
+            self._x = np.array([q_pred + k[0] * e, v_pred + k[1] * e, x[2] + k[2] * e])
+        return StateEstimate(m.angle_rad, float(self._x[1]), m.pressure_a_pa, m.pressure_b_pa)

@@ -15,6 +15,7 @@ with the command held over the last period, compute ``u_k``, hold it over ``[t_k
 from __future__ import annotations
 
 import importlib
+import math
 import time
 from dataclasses import dataclass
 from typing import Any, Callable, Protocol
@@ -46,10 +47,22 @@ def load_plant_factory(spec: str) -> Callable[..., SimulatedPlant]:
     if not module_name or not attr:
         raise ConfigError(f"plant must be given as module:factory, got {spec!r}")
     try:
-        module = importlib.import_module(module_name)
-        return getattr(module, attr)
-    except (ImportError, AttributeError) as exc:
+        factory = getattr(importlib.import_module(module_name), attr)
+    except (ImportError, AttributeError, TypeError) as exc:
         raise ConfigError(f"cannot load plant {spec!r}: {exc}") from exc
+    if not callable(factory):
+        raise ConfigError(f"plant {spec!r} is not a callable factory")
+    return factory
+
+
+def make_plant(factory: Callable[..., SimulatedPlant], sensing: str, seed: int,
+               params: str | None) -> SimulatedPlant:
+    """Call a plant factory; a factory with the wrong signature is a configuration error."""
+    try:
+        return factory(sensing=sensing, seed=seed, params=params)
+    except TypeError as exc:
+        raise ConfigError(f"plant factory cannot be called as "
+                          f"factory(sensing, seed, params): {exc}") from exc
 
 
 @dataclass(frozen=True)
@@ -110,9 +123,10 @@ def simulate(cfg: GatewayConfig, controller: str, plant: SimulatedPlant, duratio
     if controller not in CONTROLLERS:
         raise ConfigError(f"unknown controller {controller!r} (choose from "
                           f"{', '.join(CONTROLLERS)})")
-    if duration_s <= 0.0:
-        raise ConfigError("duration must be > 0")
     period = cfg.loop.period_s
+    if not (math.isfinite(duration_s) and duration_s >= period):
+        raise ConfigError(f"duration must be finite and at least one period ({period} s), "
+                          f"got {duration_s}")
     actuator = Actuator(cfg.actuator)
     ctrl = CONTROLLERS[controller](cfg, actuator)
     observer = StateObserver(cfg.observer.bandwidth_hz, period)

@@ -11,7 +11,7 @@ import csv
 import math
 import sys
 from pathlib import Path
-from typing import Sequence
+from typing import Any, Sequence
 
 import numpy as np
 
@@ -35,30 +35,39 @@ def read_command_csv(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
         fh = open(path, newline="")
     except OSError as exc:
         raise InputError(f"cannot read {path}: {exc.strerror}") from exc
-    times, commands = [], []
-    with fh:
-        reader = csv.reader(fh)
-        header = next(reader, None)
-        if header is None or [h.strip() for h in header] != ["t", "u"]:
-            raise InputError(f"{path}:1: header must be 't,u', got {','.join(header or [])!r}")
-        for row in reader:
-            line = reader.line_num
-            if not row or all(not c.strip() for c in row):
-                continue
-            if len(row) != 2:
-                raise InputError(f"{path}:{line}: expected 2 columns t,u, got {len(row)}")
-            try:
-                t, u = float(row[0]), float(row[1])
-            except ValueError:
-                raise InputError(f"{path}:{line}: not a number: {','.join(row)!r}") from None
-            if not (math.isfinite(t) and math.isfinite(u)):
-                raise InputError(f"{path}:{line}: t and u must be finite")
-            if not times and t != 0.0:
-                raise InputError(f"{path}:{line}: the first row must be at t = 0, got {t}")
-            if times and t <= times[-1]:
-                raise InputError(f"{path}:{line}: t must increase, got {t} after {times[-1]}")
-            times.append(t)
-            commands.append(u)
+    try:
+        with fh:
+            return _parse_command_rows(csv.reader(fh), path)
+    except UnicodeDecodeError as exc:
+        raise InputError(f"{path}: not a text file ({exc.reason})") from None
+    except csv.Error as exc:
+        raise InputError(f"{path}: malformed CSV: {exc}") from None
+
+
+def _parse_command_rows(reader: Any, path: str | Path) -> tuple[np.ndarray, np.ndarray]:
+    times: list[float] = []
+    commands: list[float] = []
+    header = next(reader, None)
+    if header is None or [h.strip() for h in header] != ["t", "u"]:
+        raise InputError(f"{path}:1: header must be 't,u', got {','.join(header or [])!r}")
+    for row in reader:
+        line = reader.line_num
+        if not row or all(not c.strip() for c in row):
+            continue
+        if len(row) != 2:
+            raise InputError(f"{path}:{line}: expected 2 columns t,u, got {len(row)}")
+        try:
+            t, u = float(row[0]), float(row[1])
+        except ValueError:
+            raise InputError(f"{path}:{line}: not a number: {','.join(row)!r}") from None
+        if not (math.isfinite(t) and math.isfinite(u)):
+            raise InputError(f"{path}:{line}: t and u must be finite")
+        if not times and t != 0.0:
+            raise InputError(f"{path}:{line}: the first row must be at t = 0, got {t}")
+        if times and t <= times[-1]:
+            raise InputError(f"{path}:{line}: t must increase, got {t} after {times[-1]}")
+        times.append(t)
+        commands.append(u)
     if not times:
         raise InputError(f"{path}: no data rows")
     return np.array(times), np.array(commands)

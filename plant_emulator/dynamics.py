@@ -34,7 +34,7 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from .params import PlantParams
+from .params import ConfigError, PlantParams
 
 N_STATE = 6
 (_I, _G0, _A, _B, _PHI0, _S1, _S2, _VH1, _VH2, _CT, _PS, _PR, _BETA, _KQ, _UMAX, _PCR,
@@ -178,6 +178,12 @@ def equilibrium(p: PlantParams, angle_rad: float | None = None) -> np.ndarray:
     The load fixes ``F = P1 S1 - P2 S2 = (G(q) - d1) / Jx``. Of all pressure pairs with that
     force, take the one the cylinder settles at while creeping with the valve barely open:
     equal flow per area through both orifices, ``(Ps - P1) = (S1/S2)^2 (P2 - Pr)``.
+    The balance is mechanical: with leakage on, the pressures drift slowly from there.
+
+    Raises
+    ------
+    ConfigError
+        When no pressure pair between tank and supply holds the load.
     """
     q = p.initial.angle_rad if angle_rad is None else angle_rad
     arr = param_array(p)
@@ -191,7 +197,8 @@ def equilibrium(p: PlantParams, angle_rad: float | None = None) -> np.ndarray:
     p2 = (s1 * ps + s1 * r2 * pr - force) / (s1 * r2 + s2)
     p1 = (force + p2 * s2) / s1
     if not (pr <= p1 <= ps and pr <= p2 <= ps):
-        raise ValueError(f"no static equilibrium between tank and supply at q = {q} rad")
+        raise ConfigError(f"no static equilibrium between tank and supply at q = {q} rad: "
+                          f"the load needs {force:.4g} N from the cylinder")
     return np.array([q, 0.0, p1, p2, 0.0, 0.0])
 
 

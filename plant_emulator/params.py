@@ -170,7 +170,7 @@ class PlantParams:
         lc0 = math.sqrt(lk.a_m**2 + lk.b_m**2 - 2 * lk.a_m * lk.b_m * math.cos(lk.phi0_rad))
         lc_max = lc0 + lk.stroke_m
         cos_arg = (lk.a_m**2 + lk.b_m**2 - lc_max**2) / (2 * lk.a_m * lk.b_m)
-        return 0.0, math.acos(max(-1.0, min(1.0, cos_arg))) - lk.phi0_rad
+        return 0.0, math.acos(max(-1.0, min(1.0, cos_arg))) - lk.phi0_rad  # validated on load
 
     def true_parameters(self) -> dict[str, float]:
         """The paper's parameter vector ``[I, f, Bf, d1n, 1/beta, d21n, d22n]`` of this plant."""
@@ -237,9 +237,15 @@ def _check_consistency(p: PlantParams, source: str) -> None:
     if p.cylinder.rod_m >= p.cylinder.bore_m:
         fail("[cylinder] rod_m must be smaller than bore_m")
     lk = p.linkage
-    if lk.stroke_m > 2 * min(lk.a_m, lk.b_m):
-        fail("[linkage] stroke_m exceeds what the linkage triangle allows")
+    if not 0.0 < lk.phi0_rad < math.pi:
+        fail("[linkage] phi0_rad must lie in (0, pi): the rod is fully retracted at q = 0")
+    lc0 = math.sqrt(lk.a_m**2 + lk.b_m**2 - 2 * lk.a_m * lk.b_m * math.cos(lk.phi0_rad))
+    if lc0 + lk.stroke_m >= lk.a_m + lk.b_m:
+        fail("[linkage] stroke_m exceeds what the linkage triangle allows "
+             f"(at most {lk.a_m + lk.b_m - lc0:.4g} m)")
     lo, hi = p.angle_limits_rad
+    if hi + lk.phi0_rad > math.pi - 0.05:
+        fail("[linkage] stroke_m brings the linkage within 0.05 rad of its dead point")
     if not lo <= p.initial.angle_rad <= hi:
         fail(f"[initial] angle_rad must lie between the end stops {lo:.3f} and {hi:.3f} rad")
     stroke_b = p.area_b_m2 * lk.stroke_m

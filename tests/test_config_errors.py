@@ -31,12 +31,19 @@ def _gateway_doc():
     (lambda d: d["boom"].update(mass_kg="heavy"), "mass_kg must be a number"),
     (lambda d: d.pop("friction"), "missing section [friction]"),
     (lambda d: d["initial"].update(angle_rad=3.0), "angle_rad must lie between the end stops"),
+    (lambda d: d["linkage"].update(stroke_m=0.155), "stroke_m exceeds what the linkage"),
+    (lambda d: d["linkage"].update(stroke_m=0.14166), "within 0.05 rad of its dead point"),
+    (lambda d: d["linkage"].update(phi0_rad=0.0), "phi0_rad must lie in"),
+    (lambda d: d["boom"].update(tip_mass_kg=50.0), "no static equilibrium"),
 ])
 def test_plant_params_errors_name_the_key(edit, message):
     doc = _plant_doc()
     edit(doc)
     with pytest.raises(ConfigError, match=message.replace("[", r"\[").replace("]", r"\]")):
         params_from_dict(doc, "p.toml")
+        from plant_emulator.dynamics import equilibrium
+
+        equilibrium(params_from_dict(doc, "p.toml"))
 
 
 @pytest.mark.parametrize("edit, message", [
@@ -79,10 +86,15 @@ def test_open_loop_bad_params_file_exits_2_with_one_line(tmp_path):
     ("t,u\n0.5,0\n", "first row must be at t = 0"),
     ("t,u\n0,0\n0.2,1\n0.1,1\n", ":4: t must increase"),
     ("t,u\n0,0,7\n", ":2: expected 2 columns"),
+    (b"t,u\n0,\xff\xfe\n", "not a text file"),
+    ("t,u\n0,\"" + "1" * 200_000 + "\n", "malformed CSV"),
 ])
 def test_open_loop_malformed_csv_exits_2_naming_the_line(tmp_path, content, message):
     csv = tmp_path / "u.csv"
-    csv.write_text(content)
+    if isinstance(content, bytes):
+        csv.write_bytes(content)
+    else:
+        csv.write_text(content)
     r = _run("plant_emulator", "open-loop", "--input", str(csv), "--output",
              str(tmp_path / "o.csv"))
     assert r.returncode == 2, r.stderr
@@ -108,3 +120,19 @@ def test_gateway_bad_config_exits_2(tmp_path):
     assert r.returncode == 2 and "unknown controller 'pid'" in r.stderr
     r = _run("gateway", "simulate", "--sensing", "psychic", "--duration", "0.1")
     assert r.returncode == 2 and "unknown sensing model 'psychic'" in r.stderr
+
+
+@pytest.mark.parametrize("args, message", [
+    (["--duration", "inf"], "duration must be finite"),
+    (["--duration", "0.0001"], "at least one period"),
+    (["--controller", ","], "names no controller"),
+    (["--plant", "math:pi"], "is not a callable factory"),
+    (["--plant", "math:sqrt"], "cannot be called as factory"),
+    (["--plant", ".foo:bar"], "cannot load plant"),
+    (["--plant", "nosuchmodule:make"], "cannot load plant"),
+    (["--plant", "nocolon"], "module:factory"),
+])
+def test_gateway_simulate_bad_arguments_exit_2(args, message):
+    r = _run("gateway", "simulate", *args)
+    assert r.returncode == 2, r.stderr
+    assert message in r.stderr and "Traceback" not in r.stderr

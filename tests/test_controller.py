@@ -87,3 +87,34 @@ def _imports(package):
 def test_gateway_and_plant_never_import_each_other():
     assert "plant_emulator" not in _imports("gateway")
     assert "gateway" not in _imports("plant_emulator")
+
+
+def test_observer_has_no_velocity_bias_for_a_constant_model_error():
+    from gateway.measurement import Measurement, StateObserver
+
+    obs = StateObserver(40.0, 1e-3)
+    q = v = 0.0
+    true_accel = 1.0  # the model says 0: a 1 rad/s^2 model error
+    for k in range(3000):
+        est = obs.update(Measurement(k * 1e-3, q, None, 0.0, 0.0), 0.0)
+        v_now = v
+        q += v * 1e-3 + 0.5e-6 * true_accel
+        v += 1e-3 * true_accel
+    assert abs(est.velocity_rad_s - v_now) < 1e-9
+
+
+def test_observer_velocity_noise_from_a_20_bit_encoder_is_small():
+    from gateway.measurement import Measurement, StateObserver
+
+    quantum = 2 * np.pi / 2**20
+    obs = StateObserver(40.0, 1e-3)
+    errors = []
+    for k in range(4000):
+        t = k * 1e-3
+        q, v, a = 0.3 * np.sin(t), 0.3 * np.cos(t), -0.3 * np.sin(t)
+        est = obs.update(Measurement(t, round(q / quantum) * quantum, None, 0.0, 0.0), a)
+        errors.append(est.velocity_rad_s - v)
+    # Well below the friction smoothing velocity (5e-3 rad/s).
+    assert np.std(errors[500:]) < 5e-4
+    # A sensed velocity is passed through unchanged.
+    assert obs.update(Measurement(5.0, 0.1, 0.25, 0.0, 0.0), 0.0).velocity_rad_s == 0.25
