@@ -53,21 +53,22 @@ class StateObserver:
         # Error of the filtered estimate: e+ = (I - K H) F e. Ackermann on (F, H F).
         obs = np.vstack([h @ f, h @ f @ f, h @ f @ f @ f])
         char = np.linalg.matrix_power(f - p * np.eye(3), 3)
-        self.gain = (char @ np.linalg.solve(obs, np.array([0.0, 0.0, 1.0])))
+        self.gain = tuple(float(g) for g in char @ np.linalg.solve(obs, np.array([0.0, 0.0, 1.0])))
         self.period_s = t
-        self._x: np.ndarray | None = None
+        self._x: tuple[float, float, float] | None = None
 
     def update(self, m: Measurement, model_accel_rad_s2: float) -> StateEstimate:
         """Estimate the state at the sample ``m``, given the last model acceleration."""
         if self._x is None or m.velocity_rad_s is not None:
             v = 0.0 if m.velocity_rad_s is None else m.velocity_rad_s
-            self._x = np.array([m.angle_rad, v, 0.0])
+            self._x = (m.angle_rad, v, 0.0)
         else:
-            t, x = self.period_s, self._x
-            acc = model_accel_rad_s2 + x[2]
-            q_pred = x[0] + t * x[1] + 0.5 * t * t * acc
-            v_pred = x[1] + t * acc
+            t = self.period_s
+            q, v, b = self._x
+            acc = model_accel_rad_s2 + b
+            q_pred = q + t * v + 0.5 * t * t * acc
+            v_pred = v + t * acc
             e = m.angle_rad - q_pred
-            k = self.gain
-            self._x = np.array([q_pred + k[0] * e, v_pred + k[1] * e, x[2] + k[2] * e])
-        return StateEstimate(m.angle_rad, float(self._x[1]), m.pressure_a_pa, m.pressure_b_pa)
+            k0, k1, k2 = self.gain
+            self._x = (q_pred + k0 * e, v_pred + k1 * e, b + k2 * e)
+        return StateEstimate(m.angle_rad, self._x[1], m.pressure_a_pa, m.pressure_b_pa)
