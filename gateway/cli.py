@@ -1,4 +1,4 @@
-"""``gateway`` command line: ``gateway simulate ...`` (more subcommands follow the CAN loop).
+"""``gateway`` command line: ``simulate`` (no CAN), ``run`` (on a CAN bus), ``demo``.
 
 Errors the user can fix print one line, ``error: ...``, and exit with code 2; ``--debug``
 shows the traceback instead.
@@ -8,9 +8,17 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
+import os
+import signal
+import subprocess
 import sys
+import threading
 from pathlib import Path
 from typing import Callable, Sequence
+
+import can
+import can.cli
 
 from .config import GatewayError, load_config
 from .simulate import DEFAULT_PLANT, load_plant_factory, make_plant, simulate
@@ -67,6 +75,176 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+class BusError(GatewayError):
+    """The CAN bus cannot be opened or used."""
+
+
+def open_bus(args: argparse.Namespace, **kwargs) -> can.BusABC:
+    """The bus named by python-can's standard options, config file or environment."""
+    try:
+        return can.cli.create_bus_from_namespace(args, **kwargs)
+    except (can.CanError, ValueError, OSError, ImportError) as exc:
+        where = getattr(args, "channel", None) or "the configured channel"
+        raise BusError(f"cannot open CAN bus on {where}: {exc}") from exc
+
+
+def open_traffic_log(path: str | None) -> can.Listener | None:
+    """python-can's logger for the file's suffix (.blf, .asc, .log, .csv, .mf4, ...),
+    written from a background thread so that compression never stalls the loop."""
+    if not path:
+        return None
+    from .node import BackgroundLogger
+
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    try:
+        return BackgroundLogger(can.Logger(path))
+    except (ValueError, ImportError, OSError) as exc:
+        raise GatewayError(f"cannot log to {path}: {exc}") from exc
+
+
+def _summary_table(report: dict) -> str:
+    tr, par, loop = report["tracking"], report["parameters"], report["loop"]
+    lines = [f"controller {report['controller']}, plant clock {report['plant_clock']}, "
+             f"{loop['cycles']} cycles in {report['wall_time_s']:.1f} s wall"]
+    if tr["max_abs_error_rad"] is not None:
+        lines.append(f"tracking   max |e| {tr['max_abs_error_rad']:.3e} rad, "
+                     f"rms {tr['rms_error_rad']:.3e} rad")
+    lines.append(f"{'parameter':10s} {'estimate':>12s} {'true':>12s} {'error':>8s}")
+    true = par["true"] or [None] * len(par["names"])
+    for n, e, t in zip(par["names"], par["estimate_final"], true):
+        err = f"{100 * (e - t) / t:+7.2f}%" if t else "       -"
+        ts = f"{t:12.4g}" if t is not None else f"{'?':>12s}"
+        lines.append(f"{n:10s} {e:12.4g} {ts} {err}")
+    lines.append(f"{'timing us':10s} {'p50':>9s} {'p99':>9s} {'max':>9s}")
+    for key in ("period_us", "latency_us", "compute_us"):
+        v = loop[key]
+        if v["p50"] is not None:
+            lines.append(f"{key[:-3]:10s} {v['p50']:9.1f} {v['p99']:9.1f} {v['max']:9.1f}")
+    lines.append("events     " + ", ".join(
+        f"{k} {loop[k]}" for k in ("deadline_misses", "stale_events", "crc_errors",
+                                   "counter_errors", "safe_state_entries", "unknown_frames")))
+    return "\n".join(lines)
+
+
+def _run_gateway(args: argparse.Namespace, bus: can.BusABC, stop: threading.Event) -> dict:
+    from .codec import GatewayCodec, load_dbc
+    from .node import GatewayNode, GatewayOptions
+
+    cfg = load_config(args.config)
+    codec = GatewayCodec(load_dbc(args.dbc))
+    options = GatewayOptions(controller=args.controller, duration_s=args.duration,
+                             timeout_cycles=args.timeout_cycles)
+    traffic = open_traffic_log(args.log)
+    node = GatewayNode(bus, codec, cfg, options, traffic)
+    try:
+        report = node.run(stop)
+    finally:
+        if traffic is not None:
+            traffic.stop()  # flushes and closes: the file is complete after any clean stop
+    if args.report:
+        Path(args.report).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.report).write_text(json.dumps(report, indent=2) + "\n")
+    if args.plot:
+        from .plots import plot_runs
+
+        Path(args.plot).parent.mkdir(parents=True, exist_ok=True)
+        plot_runs([node.result(report["wall_time_s"])], args.plot)
+    print(_summary_table(report))
+    return report
+
+
+def _check_run_args(args: argparse.Namespace) -> None:
+    if args.controller not in ("diarc", "darc"):
+        raise GatewayError(f"unknown controller {args.controller!r} (choose from diarc, darc)")
+    if not (math.isfinite(args.duration) and args.duration > 0):
+        raise GatewayError(f"--duration must be a positive number of seconds, got {args.duration}")
+    if not args.timeout_cycles >= 1:
+        raise GatewayError(f"--timeout-cycles must be >= 1, got {args.timeout_cycles}")
+
+
+def _stop_on_signals() -> threading.Event:
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    return stop
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    _check_run_args(args)
+    stop = _stop_on_signals()
+    bus = open_bus(args)
+    try:
+        _run_gateway(args, bus, stop)
+    finally:
+        bus.shutdown()
+    return 0
+
+
+def vcan_up(channel: str = "vcan0") -> bool:
+    """Whether the SocketCAN interface exists and is administratively up."""
+    try:
+        flags = int(Path(f"/sys/class/net/{channel}/flags").read_text(), 16)
+    except (OSError, ValueError):
+        return False
+    return bool(flags & 0x1)
+
+
+def _cmd_demo(args: argparse.Namespace) -> int:
+    _check_run_args(args)
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    args.log = str(out / f"traffic{args.log_format}")
+    args.report = str(out / "report.json")
+    args.plot = str(out / "demo.png")
+    args.dbc = None
+    stop = _stop_on_signals()
+    emulator_args = ["--mode", args.mode, "--duration", str(args.duration + 1.0),
+                     "--sensing", args.sensing]
+    if vcan_up(args.channel):
+        print(f"{args.channel} is up: plant emulator as a separate process on SocketCAN")
+        proc = subprocess.Popen([sys.executable, "-m", "plant_emulator", "run",
+                                 "-i", "socketcan", "-c", args.channel, *emulator_args],
+                                stdout=subprocess.DEVNULL)
+        ns = argparse.Namespace(interface="socketcan", channel=args.channel)
+        bus = open_bus(ns)
+        try:
+            _run_gateway(args, bus, stop)
+        finally:
+            bus.shutdown()
+            proc.send_signal(signal.SIGINT)
+            try:
+                proc.wait(timeout=10)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+    else:
+        print(f"{args.channel} is not up: running both on python-can's in-process virtual bus")
+        start = load_plant_factory("plant_emulator.node:start_in_thread")
+        channel = f"hil-demo-{os.getpid()}"
+        plant_bus = can.Bus(interface="virtual", channel=channel)
+        bus = can.Bus(interface="virtual", channel=channel)
+        thread, plant_stop, _ = start(plant_bus, mode=args.mode, duration_s=args.duration + 1.0,
+                                      sensing=args.sensing)
+        try:
+            _run_gateway(args, bus, stop)
+        finally:
+            plant_stop.set()
+            thread.join(timeout=5)
+            bus.shutdown()
+            plant_bus.shutdown()
+    print(f"wrote {args.log}, {args.report}, {args.plot}")
+    return 0
+
+
+def _add_run_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--controller", default="diarc", help="diarc or darc (default: diarc)")
+    p.add_argument("--duration", type=float, default=20.0,
+                   help="seconds of sample time to run (default 20)")
+    p.add_argument("--config", default="default",
+                   help="gateway TOML file or preset name (default: default)")
+    p.add_argument("--timeout-cycles", type=float, default=5.0,
+                   help="a sensor message is stale after this many DBC cycle times (default 5)")
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(
         prog="gateway", description="DIARC/DARC gateway for a valve-controlled hydraulic joint.")
@@ -90,6 +268,32 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", help="write the result as JSON to this file")
     p.add_argument("--plot", help="write a figure (PNG, SVG, PDF) to this file")
     p.set_defaults(func=_cmd_simulate)
+
+    r = sub.add_parser("run", help="run the controller on a CAN bus",
+                       description="Event-driven DIARC/DARC on a CAN bus: decode the sensor "
+                                   "frames, check them, compute, encode and send the valve "
+                                   "command; log traffic and report loop timing.")
+    can.cli.add_bus_arguments(r)
+    _add_run_arguments(r)
+    r.add_argument("--dbc", default=None, help="DBC file (default: the project's)")
+    r.add_argument("--log", help="traffic log; format by suffix (.blf .asc .log .csv .mf4 ...)")
+    r.add_argument("--report", help="write the run report (JSON) to this file")
+    r.add_argument("--plot", help="write a figure of tracking and estimates")
+    r.set_defaults(func=_cmd_run)
+
+    d = sub.add_parser("demo", help="gateway and plant emulator together, in one command",
+                       description="Start the plant emulator on vcan0 as a separate process "
+                                   "if vcan0 is up, else both on python-can's in-process "
+                                   "virtual bus; run the gateway; print a summary and write "
+                                   "the traffic log, report and plot.")
+    _add_run_arguments(d)
+    d.add_argument("--mode", choices=("realtime", "lockstep"), default="realtime",
+                   help="the plant emulator's clock (default: realtime)")
+    d.add_argument("--sensing", default="dbc", help="the emulator's sensors (default: dbc)")
+    d.add_argument("--channel", default="vcan0", help="SocketCAN channel to use if up")
+    d.add_argument("--out", default="out/demo", help="output folder (default: out/demo)")
+    d.add_argument("--log-format", default=".blf", help="traffic log suffix (default .blf)")
+    d.set_defaults(func=_cmd_demo)
     return parser
 
 

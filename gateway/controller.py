@@ -159,6 +159,10 @@ class Diarc:
         self._u_held = out.command_v
         return out
 
+    def applied(self, command_v: float) -> None:
+        """The command actually held on the valve (the safe state may override ours)."""
+        self._u_held = command_v
+
 
 class Darc:
     """Direct ARC baseline: ``theta_hat`` adapted from the tracking errors z2, z3."""
@@ -189,6 +193,9 @@ class Darc:
         th[4:] -= self.g_z3 * self.law.psi2 * out.z3_n
         np.clip(th, self.theta_min, self.theta_max, out=th)
         return out
+
+    def applied(self, command_v: float) -> None:
+        """DARC adapts from tracking errors only; the applied command does not enter."""
 
 
 CONTROLLERS = {"diarc": Diarc, "darc": Darc}

@@ -13,6 +13,8 @@ import sys
 from pathlib import Path
 from typing import Any, Sequence
 
+import can
+import can.cli
 import numpy as np
 
 from .dynamics import Plant
@@ -99,6 +101,53 @@ def _cmd_open_loop(args: argparse.Namespace) -> int:
     return 0
 
 
+def open_bus(args: argparse.Namespace) -> can.BusABC:
+    """The bus named by python-can's standard options, config file or environment."""
+    try:
+        return can.cli.create_bus_from_namespace(args)
+    except (can.CanError, ValueError, OSError, ImportError) as exc:
+        where = getattr(args, "channel", None) or "the configured channel"
+        raise BusError(f"cannot open CAN bus on {where}: {exc}") from exc
+
+
+class BusError(PlantEmulatorError):
+    """The CAN bus cannot be opened or used."""
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    import json
+    import signal
+    import threading
+
+    from .codec import PlantCodec, load_dbc
+    from .node import Emulator, EmulatorOptions
+    from .sensors import make_plant
+
+    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
+        raise InputError(f"--duration must be a positive number of seconds, got {args.duration}")
+    if args.null_after < 1:
+        raise InputError(f"--null-after must be >= 1 period, got {args.null_after}")
+    codec = PlantCodec(load_dbc(args.dbc))
+    plant = make_plant(args.sensing, args.seed, args.params)
+    options = EmulatorOptions(mode=args.mode, null_after_periods=args.null_after,
+                              lockstep_timeout_s=args.lockstep_timeout, duration_s=args.duration)
+    stop = threading.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(sig, lambda *_: stop.set())
+    bus = open_bus(args)
+    try:
+        print(f"plant emulator: {args.mode}, sensing {args.sensing}, "
+              f"period {codec.cycle_s('Encoder') * 1e3:g} ms", file=sys.stderr)
+        stats = Emulator(bus, codec, plant, options).run(stop)
+    finally:
+        bus.shutdown()
+    doc = stats.as_dict()
+    print(json.dumps(doc))
+    if args.stats_json:
+        Path(args.stats_json).write_text(json.dumps(doc, indent=2) + "\n")
+    return 0
+
+
 def build_parser() -> argparse.ArgumentParser:
     presets = ", ".join(sorted(p.stem for p in PRESET_DIR.glob("*.toml")))
     parser = argparse.ArgumentParser(
@@ -116,6 +165,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--params", default="default",
                    help=f"plant TOML file or preset name ({presets}; default: default)")
     p.set_defaults(func=_cmd_open_loop)
+
+    r = sub.add_parser("run", help="impersonate the valve and cylinder on a CAN bus",
+                       description="Answer valve commands and send sensor frames at their "
+                                   "DBC cycle times until SIGINT/SIGTERM or --duration.")
+    can.cli.add_bus_arguments(r)
+    r.add_argument("--mode", choices=("realtime", "lockstep"), default="realtime",
+                   help="realtime: own absolute-deadline clock; lockstep: one period per "
+                        "valve command (default: realtime)")
+    r.add_argument("--sensing", default="dbc",
+                   help="ideal, realistic or dbc (noise-free; default: dbc)")
+    r.add_argument("--seed", type=int, default=0, help="sensor noise seed")
+    r.add_argument("--params", default="default", help=f"plant TOML file or preset ({presets})")
+    r.add_argument("--duration", type=float, default=None,
+                   help="simulated seconds to run (default: until stopped)")
+    r.add_argument("--null-after", type=int, default=10,
+                   help="periods without a valid command before the spool returns to null")
+    r.add_argument("--lockstep-timeout", type=float, default=1.0,
+                   help="wall seconds to wait for a command in lockstep (default 1)")
+    r.add_argument("--dbc", default=None, help="DBC file (default: the project's)")
+    r.add_argument("--stats-json", help="write the final statistics to this file")
+    r.set_defaults(func=_cmd_run)
     return parser
 
 
@@ -124,7 +194,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     args = parser.parse_args(argv)
     try:
         return args.func(args)
-    except (PlantEmulatorError, OSError) as exc:
+    except (PlantEmulatorError, OSError, ValueError) as exc:
         if args.debug:
             raise
         print(f"error: {exc}", file=sys.stderr)

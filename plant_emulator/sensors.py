@@ -5,6 +5,10 @@
 ``realistic``
     20-bit absolute encoder (quantised angle, no velocity output) and 10 kPa rms white
     noise on each pressure. The controller must estimate velocity itself.
+``dbc``
+    noise-free, quantised exactly as the DBC's signals are (1e-6 rad, 1e-6 rad/s, 1 kPa,
+    and 1 mV on the valve command): what crossing the CAN bus does to an ideal emulator,
+    for comparing the two.
 
 Noise is drawn from a seeded :class:`numpy.random.Generator`, so runs are reproducible.
 """
@@ -29,11 +33,14 @@ class SensingModel:
     pressure_noise_rms_pa: float
     pressure_quantum_pa: float
     reports_velocity: bool
+    velocity_quantum_rad_s: float = 0.0
+    command_quantum_v: float = 0.0  # resolution of the valve command on its way in
 
 
 SENSING = {
     "ideal": SensingModel("ideal", 0.0, 0.0, 0.0, True),
     "realistic": SensingModel("realistic", 2 * math.pi / 2**20, 1.0e4, 0.0, False),
+    "dbc": SensingModel("dbc", 1e-6, 0.0, 1000.0, True, 1e-6, 1e-3),
 }
 
 
@@ -73,13 +80,14 @@ class SensedPlant:
         return SensorReading(
             t_s=self.plant.t_s,
             angle_rad=_quantise(float(x[0]), s.angle_quantum_rad),
-            velocity_rad_s=float(x[1]) if s.reports_velocity else None,
+            velocity_rad_s=_quantise(float(x[1]), s.velocity_quantum_rad_s)
+            if s.reports_velocity else None,
             pressure_a_pa=_quantise(p1, s.pressure_quantum_pa),
             pressure_b_pa=_quantise(p2, s.pressure_quantum_pa),
         )
 
     def advance(self, u_v: float, dt_s: float) -> None:
-        self.plant.advance(u_v, dt_s)
+        self.plant.advance(_quantise(u_v, self.sensing.command_quantum_v), dt_s)
 
     @property
     def true_angle_rad(self) -> float:
@@ -94,7 +102,7 @@ def make_plant(sensing: str = "ideal", seed: int = 0, params: str | None = None)
 
     Parameters
     ----------
-    sensing : {"ideal", "realistic"}
+    sensing : {"ideal", "realistic", "dbc"}
     seed : int
         Seed of the sensor noise.
     params : str, optional

@@ -9,4 +9,6 @@ if [ ! -x .venv/bin/python ]; then
 fi
 .venv/bin/python -m pip install --quiet --upgrade pip
 .venv/bin/python -m pip install --quiet -e '.[test]'
-.venv/bin/python -m pytest "$@"
+# Unit, closed-loop and in-process CAN tests here; the SocketCAN (vcan) tests inside a VM.
+.venv/bin/python -m pytest -m "not vcan" "$@"
+bash tests/vm/run_vcan.sh "$@"

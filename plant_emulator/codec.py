@@ -1,0 +1,135 @@
+"""The plant emulator's only place where CAN frames are built and parsed, from the DBC.
+
+The mirror of the gateway's codec: it encodes what a valve and its sensors send
+(Encoder, Pressures, ValveStatus, PlantTruth) and decodes the ValveCommand. E2E
+protection is AUTOSAR profile 2 style as the DBC's comment states: CRC8 (0x2F) in byte 0
+over bytes 1..7 and the data ID ``(frame_id + 16 counter) mod 256``, alive counter in the
+low nibble of byte 1.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass
+from pathlib import Path
+
+import cantools
+from cantools.autosar.end_to_end import compute_profile2_crc
+
+from .params import ConfigError, PlantEmulatorError
+
+DEFAULT_DBC = Path(__file__).resolve().parents[1] / "dbc" / "hydraulic_hil.dbc"
+TRUTH_NAMES = ("I", "f", "Bf", "d1n", "inv_beta", "d21n", "d22n")
+STATE_NULL, STATE_FOLLOWING, STATE_FAULT = 0, 1, 2
+MODE_NULL, MODE_CONTROL, MODE_STOP = 0, 1, 2
+
+
+class CommandError(PlantEmulatorError):
+    """A received valve command cannot be used; ``kind`` names its counter."""
+
+    kind = "malformed"
+
+
+class CommandLengthError(CommandError):
+    kind = "wrong_dlc"
+
+
+class CommandCrcError(CommandError):
+    kind = "crc"
+
+
+def data_id(frame_id: int, counter: int) -> int:
+    return (frame_id + 16 * counter) & 0xFF
+
+
+def load_dbc(path: str | Path | None = None) -> cantools.database.can.Database:
+    """Load the DBC strictly; a missing message raises :class:`ConfigError` naming it."""
+    path = Path(path or os.environ.get("HIL_DBC") or DEFAULT_DBC)
+    try:
+        db = cantools.database.load_file(str(path), strict=True)
+    except OSError as exc:
+        raise ConfigError(f"cannot read DBC {path}: {exc.strerror}") from exc
+    except Exception as exc:  # cantools raises several parser errors
+        raise ConfigError(f"{path}: invalid DBC: {exc}") from exc
+    for name in ("ValveCommand", "Encoder", "Pressures", "ValveStatus", "PlantTruth"):
+        try:
+            db.get_message_by_name(name)
+        except KeyError:
+            raise ConfigError(f"{path}: DBC has no message {name!r}") from None
+    return db
+
+
+@dataclass(frozen=True)
+class ValveCommandFrame:
+    counter: int
+    mode: int
+    command_v: float
+    source_counter: int
+
+
+class PlantCodec:
+    """Encode the plant's frames, decode valve commands."""
+
+    def __init__(self, db: cantools.database.can.Database) -> None:
+        m = db.get_message_by_name
+        self.db = db
+        self.command = m("ValveCommand")
+        self.encoder = m("Encoder")
+        self.pressures = m("Pressures")
+        self.valve_status = m("ValveStatus")
+        self.truth = m("PlantTruth")
+        self._p_max = self.pressures.get_signal_by_name("PressureA").maximum
+        self._angle_lim = self.encoder.get_signal_by_name("Angle").maximum
+
+    def cycle_s(self, name: str) -> float:
+        return self.db.get_message_by_name(name).cycle_time / 1000.0
+
+    def _build(self, msg, counter: int, values: dict) -> bytes:
+        values["E2E_CRC"] = 0
+        values["E2E_Counter"] = counter & 0x0F
+        payload = bytearray(msg.encode(values, scaling=True, strict=False))
+        payload[0] = compute_profile2_crc(bytes(payload), data_id(msg.frame_id, counter & 0x0F))
+        return bytes(payload)
+
+    def encode_encoder(self, counter: int, angle_rad: float, velocity_rad_s: float | None) -> bytes:
+        lim = self._angle_lim
+        return self._build(self.encoder, counter, {
+            "Angle": min(max(angle_rad, -lim), lim),
+            "VelocityValid": 0 if velocity_rad_s is None else 1,
+            "Velocity": 0.0 if velocity_rad_s is None else min(max(velocity_rad_s, -lim), lim)})
+
+    def encode_pressures(self, counter: int, p1_pa: float, p2_pa: float, ps_pa: float) -> bytes:
+        hi = self._p_max
+        return self._build(self.pressures, counter, {
+            "PressureA": min(max(p1_pa, 0.0), hi), "PressureB": min(max(p2_pa, 0.0), hi),
+            "PressureSupply": min(max(ps_pa, 0.0), hi)})
+
+    def encode_valve_status(self, counter: int, state: int, lockstep: bool, spool_v: float,
+                            missed: int, invalid: int) -> bytes:
+        return self._build(self.valve_status, counter, {
+            "State": state, "Lockstep": int(lockstep),
+            "SpoolPosition": min(max(spool_v, -10.0), 10.0),
+            "CommandsMissed": min(missed, 65535), "CommandsInvalid": min(invalid, 65535)})
+
+    def encode_truth(self, counter: int, index: int, value: float) -> bytes:
+        return self._build(self.truth, counter, {"Index": index,
+                                                 f"True_{TRUTH_NAMES[index]}": float(value)})
+
+    def decode_command(self, data: bytes) -> ValveCommandFrame:
+        """Check and decode a ValveCommand.
+
+        Raises
+        ------
+        CommandLengthError, CommandCrcError, CommandError
+        """
+        fid = self.command.frame_id
+        if len(data) != 8:
+            raise CommandLengthError(f"valve command has {len(data)} bytes, expected 8")
+        if compute_profile2_crc(bytes(data), data_id(fid, data[1] & 0x0F)) != data[0]:
+            raise CommandCrcError("valve command fails its E2E CRC")
+        s = self.command.decode(data, decode_choices=False)
+        u = s["Command"]
+        if not math.isfinite(u) or abs(u) > 10.0 + 1e-9:
+            raise CommandError(f"valve command {u} V out of range")
+        return ValveCommandFrame(s["E2E_Counter"], s["Mode"], u, s["SourceCounter"])

@@ -1,0 +1,165 @@
+"""The HIL loop over python-can's in-process virtual bus, and the nodes' reactions,
+driven frame by frame in simulated time."""
+
+import threading
+
+import can
+import cantools
+import numpy as np
+import pytest
+
+from gateway.codec import DEFAULT_DBC, GatewayCodec, load_dbc
+from gateway.config import load_config
+from gateway.node import BackgroundLogger, GatewayNode, GatewayOptions
+from gateway.simulate import simulate
+from gateway.timing import MODE_RUN, MODE_SAFE
+from plant_emulator.codec import STATE_FOLLOWING, STATE_NULL, PlantCodec
+from plant_emulator.codec import load_dbc as load_plant_dbc
+from plant_emulator.node import Emulator, EmulatorOptions, start_in_thread
+from plant_emulator.sensors import make_plant
+
+
+def run_lockstep(duration_s, channel, traffic_log=None, sensing="dbc", controller="diarc"):
+    cfg = load_config()
+    plant_bus = can.Bus(interface="virtual", channel=channel)
+    bus = can.Bus(interface="virtual", channel=channel)
+    thread, plant_stop, emulator = start_in_thread(plant_bus, mode="lockstep",
+                                                   duration_s=duration_s + 1.0, sensing=sensing)
+    node = GatewayNode(bus, GatewayCodec(load_dbc()), cfg,
+                       GatewayOptions(controller=controller, duration_s=duration_s), traffic_log)
+    try:
+        report = node.run(threading.Event())
+    finally:
+        plant_stop.set()
+        thread.join(timeout=10)
+        bus.shutdown()
+        plant_bus.shutdown()
+    return node, report, emulator
+
+
+def test_lockstep_can_loop_adds_nothing_but_dbc_quantisation():
+    duration = 5.0
+    node, report, emulator = run_lockstep(duration, "loop-eq")
+    sim = simulate(load_config(), "diarc", make_plant("dbc", 0), duration, "dbc")
+    can_run = node.result(0.0)
+    assert len(can_run.trace.t_s) == len(sim.trace.t_s) == 5000
+    # The CAN trace is the encoder's reading (1e-6 rad/bit) of the same true angle.
+    assert np.max(np.abs(can_run.trace.angle_rad - sim.trace.angle_rad)) <= 1e-6
+    np.testing.assert_array_equal(can_run.trace.command_v, sim.trace.command_v)
+    loop = report["loop"]
+    assert report["plant_clock"] == "lockstep"
+    assert loop["cycles"] == 5000 and loop["safe_state_entries"] == 0
+    assert loop["crc_errors"] == loop["counter_errors"] == loop["stale_events"] == 0
+    assert report["parameters"]["true"][0] == pytest.approx(1.3867, abs=1e-4)
+    assert emulator.stats.missed_periods == 0 and emulator.stats.late_commands == 0
+
+
+@pytest.mark.parametrize("suffix", [".blf", ".asc", ".log", ".csv"])
+def test_traffic_log_reads_back_and_every_frame_decodes(tmp_path, suffix):
+    path = tmp_path / f"traffic{suffix}"
+    log = BackgroundLogger(can.Logger(str(path)))
+    node, report, _ = run_lockstep(0.5, f"loop-log{suffix}", traffic_log=log)
+    log.stop()
+    db = cantools.database.load_file(str(DEFAULT_DBC), strict=True)
+    frames = list(can.LogReader(str(path)))
+    ids = [m.arbitration_id for m in frames]
+    assert ids.count(0x101) == ids.count(0x102) == ids.count(0x080) - 1 == 500
+    for m in frames:
+        db.decode_message(m.arbitration_id, bytes(m.data))
+
+
+# -- reactions, frame by frame in simulated time -----------------------------------------
+
+class Clock:
+    def __init__(self):
+        self.t = 1000.0
+
+    def __call__(self):
+        return self.t
+
+
+@pytest.fixture
+def rig():
+    """A gateway node on a virtual bus, a sniffer on the same bus, a plant-side codec."""
+    bus = can.Bus(interface="virtual", channel="rig", receive_own_messages=False)
+    sniffer = can.Bus(interface="virtual", channel="rig")
+    clock = Clock()
+    node = GatewayNode(bus, GatewayCodec(load_dbc()), load_config(),
+                       GatewayOptions(timeout_cycles=5, recover_cycles=20), clock=clock)
+    yield node, sniffer, PlantCodec(load_plant_dbc()), clock
+    bus.shutdown()
+    sniffer.shutdown()
+
+
+def feed_sample(node, plant_codec, clock, k, angle=0.17, corrupt=False):
+    p1, p2 = 2283437.0, 2522184.0
+    enc = bytearray(plant_codec.encode_encoder(k, angle, 0.0))
+    if corrupt:
+        enc[4] ^= 0x01
+    for fid, data in ((0x101, bytes(enc)),
+                      (0x102, plant_codec.encode_pressures(k, p1, p2, 7e6))):
+        node.on_message(can.Message(arbitration_id=fid, data=data, is_extended_id=False,
+                                    timestamp=clock.t))
+    node._check_health(clock.t)
+
+
+def commands(sniffer):
+    out = []
+    while (m := sniffer.recv(timeout=0)) is not None:
+        if m.arbitration_id == 0x080:
+            out.append(GatewayCodec(load_dbc()).command.decode(bytes(m.data), decode_choices=False))
+    return out
+
+
+def test_stale_sensors_send_null_and_recover_with_hysteresis(rig):
+    node, sniffer, pc, clock = rig
+    for k in range(30):
+        feed_sample(node, pc, clock, k & 15)
+        clock.t += 1e-3
+    assert node.supervisor.mode == MODE_RUN
+    assert all(c["Mode"] == 1 for c in commands(sniffer))
+    clock.t += 5.5e-3  # sensors silent for more than 5 cycle times
+    node._check_health(clock.t)
+    assert node.supervisor.mode == MODE_SAFE
+    sent = commands(sniffer)
+    assert sent and sent[-1]["Mode"] == 0 and sent[-1]["Command"] == 0.0
+    for k in range(30, 49):  # 19 healthy samples: still safe (counter jump books once)
+        feed_sample(node, pc, clock, k & 15)
+        clock.t += 1e-3
+    assert node.supervisor.mode == MODE_SAFE
+    assert {c["Mode"] for c in commands(sniffer)} == {0}
+    for k in range(49, 52):
+        feed_sample(node, pc, clock, k & 15)
+        clock.t += 1e-3
+    assert node.supervisor.mode == MODE_RUN
+    report = node.report(0.0)
+    assert report["loop"]["stale_events"] == 2  # encoder and pressures went stale once
+    assert report["loop"]["safe_state_entries"] == 1
+
+
+def test_crc_error_is_counted_and_never_controls(rig):
+    node, sniffer, pc, clock = rig
+    for k in range(25):
+        feed_sample(node, pc, clock, k & 15)
+        clock.t += 1e-3
+    commands(sniffer)
+    feed_sample(node, pc, clock, 25 & 15, corrupt=True)
+    assert node.report(0.0)["loop"]["crc_errors"] == 1
+    assert node.counts["incomplete_samples"] == 1
+    assert commands(sniffer) == []  # no command from a sample that failed its check
+
+
+def test_emulator_returns_spool_to_null_without_commands():
+    bus = can.Bus(interface="virtual", channel="emu-null")
+    emulator = Emulator(bus, PlantCodec(load_plant_dbc()), make_plant("dbc", 0),
+                        EmulatorOptions(mode="lockstep", null_after_periods=10))
+    emulator._u, emulator._state = 1.5, STATE_FOLLOWING
+    for _ in range(9):
+        emulator._send_samples()
+        emulator._advance()
+    assert emulator._state == STATE_FOLLOWING and emulator._u == 1.5
+    emulator._send_samples()
+    emulator._advance()
+    assert emulator._state == STATE_NULL and emulator._u == 0.0
+    assert emulator.stats.missed_periods == 10 and emulator.stats.null_entries == 1
+    bus.shutdown()

@@ -1,0 +1,144 @@
+"""The DBC contract and both codecs: byte-exact frames, E2E checks, fuzzing."""
+
+import math
+
+import cantools
+import pytest
+from crccheck.crc import Crc8Autosar
+from hypothesis import given, settings, strategies as st
+
+from gateway.codec import (DEFAULT_DBC, CrcError, EncoderFrame, FrameError, GatewayCodec,
+                           LengthError, PressureFrame, TruthFrame, UnknownFrameError, load_dbc)
+from gateway.config import ConfigError
+from plant_emulator.codec import (CommandCrcError, CommandError, PlantCodec,
+                                  load_dbc as load_plant_dbc)
+
+GW = GatewayCodec(load_dbc())
+PL = PlantCodec(load_plant_dbc())
+
+
+def test_dbc_loads_strict_with_cycle_times_and_resolutions():
+    db = cantools.database.load_file(str(DEFAULT_DBC), strict=True)
+    cycles = {m.name: m.cycle_time for m in db.messages}
+    assert cycles == {"ValveCommand": 1, "Encoder": 1, "Pressures": 1, "ValveStatus": 10,
+                      "GatewayStatus": 10, "ParameterEstimate": 10, "PlantTruth": 100}
+    sig = {(m.name, s.name): s for m in db.messages for s in m.signals}
+    assert sig["Encoder", "Angle"].scale <= 1e-6
+    assert sig["Pressures", "PressureA"].scale <= 1000
+    assert sig["ValveCommand", "Command"].scale <= 1e-3
+    for m in db.messages:  # every cyclic frame carries an alive counter and a CRC
+        names = {s.name for s in m.signals}
+        assert {"E2E_CRC", "E2E_Counter"} <= names
+        assert sig[m.name, "E2E_CRC"].start == 0 and sig[m.name, "E2E_Counter"].start == 8
+
+
+def _crc(frame_id, data):
+    """Independent CRC: CRC8 AUTOSAR (0x2F) over bytes 1..7 and the data ID."""
+    counter = data[1] & 0x0F
+    return Crc8Autosar.calc(bytes(data[1:]) + bytes([(frame_id + 16 * counter) & 0xFF]))
+
+
+@pytest.mark.parametrize("frame_id, data", [
+    (0x080, GW.encode_command(3, 1, -1.23456, 5)),
+    (0x101, PL.encode_encoder(7, 1.57, -0.77)),
+    (0x102, PL.encode_pressures(15, 2283437.0, 2522184.0, 7e6)),
+    (0x301, GW.encode_estimate(2, 4, 1e-9)),
+])
+def test_frames_are_byte_exact(frame_id, data):
+    expected = {
+        0x080: "ea132dfb05000000",  # counter 3, mode 1, -1.235 V (0xFB2D), source 5
+        0x101: "be17d0f4173040f4",  # counter 7, velocity valid, 1.570000, -0.770000
+        0x102: "c60feb08da09581b",  # counter 15, 2283, 2522, 7000 kPa
+        0x301: "a00204005f708930",  # counter 2, index 4, float32(1e-9)
+    }[frame_id]
+    assert data.hex() == expected
+    assert data[0] == _crc(frame_id, data)
+
+
+def test_command_round_trip_and_saturation():
+    cmd = PL.decode_command(GW.encode_command(9, 1, 4.2, 12))
+    assert (cmd.counter, cmd.mode, cmd.command_v, cmd.source_counter) == (9, 1, 4.2, 12)
+    assert PL.decode_command(GW.encode_command(0, 1, 55.0, 0)).command_v == 10.0
+    assert PL.decode_command(GW.encode_command(0, 1, float("nan"), 0)).command_v == 0.0
+
+
+def test_sensor_round_trip_quantises_to_the_dbc():
+    enc = GW.decode(0x101, PL.encode_encoder(4, 0.1700004, None))
+    assert enc == EncoderFrame(4, pytest.approx(0.17, abs=1e-12), None)
+    prs = GW.decode(0x102, PL.encode_pressures(4, 2283437.0, -5.0, 7e6))
+    assert prs == PressureFrame(4, 2283000, 0, 7000000)  # negative clipped to 0
+    truth = GW.decode(0x302, PL.encode_truth(1, 4, 1e-9))
+    assert isinstance(truth, TruthFrame) and truth.value == pytest.approx(1e-9, rel=1e-7)
+
+
+def test_every_single_bit_flip_fails_the_crc():
+    good = PL.encode_encoder(5, 0.5, 0.1)
+    for byte in range(8):
+        for bit in range(8):
+            bad = bytearray(good)
+            bad[byte] ^= 1 << bit
+            with pytest.raises(CrcError):
+                GW.decode(0x101, bytes(bad))
+    with pytest.raises(CommandCrcError):
+        bad = bytearray(GW.encode_command(1, 1, 1.0, 1))
+        bad[2] ^= 0x10
+        PL.decode_command(bytes(bad))
+
+
+def test_frame_under_another_id_or_counter_fails():
+    data = PL.encode_encoder(5, 0.5, 0.1)
+    with pytest.raises(CrcError):
+        GW.decode(0x102, data)  # an Encoder replayed as Pressures
+    with pytest.raises(UnknownFrameError):
+        GW.decode(0x555, data)
+    with pytest.raises(LengthError):
+        GW.decode(0x101, data[:7])
+
+
+def test_dbc_without_a_needed_message_is_a_clear_error(tmp_path):
+    text = DEFAULT_DBC.read_text()
+    bad = tmp_path / "bad.dbc"
+    bad.write_text(text.replace(" SG_ PressureSupply : 48|16@1+ (1000,0) [0|65535000] \"Pa\" GATEWAY\n", ""))
+    with pytest.raises(ConfigError, match="message Pressures has no signal 'PressureSupply'"):
+        load_dbc(bad)
+    with pytest.raises(ConfigError, match="cannot read DBC"):
+        load_dbc(tmp_path / "missing.dbc")
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.integers(0, 0x7FF), st.binary(min_size=0, max_size=8))
+def test_gateway_decode_never_crashes_on_random_bytes(frame_id, data):
+    try:
+        GW.decode(frame_id, data)
+    except FrameError:
+        pass
+
+
+@settings(max_examples=400, deadline=None)
+@given(st.binary(min_size=0, max_size=8))
+def test_plant_decode_never_crashes_on_random_bytes(data):
+    try:
+        PL.decode_command(data)
+    except CommandError:
+        pass
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.integers(0, 15), st.floats(-8.3, 8.3), st.one_of(st.none(), st.floats(-8.3, 8.3)),
+       st.floats(0, 6.5e7), st.floats(0, 6.5e7))
+def test_random_sensor_values_round_trip_within_one_bit(counter, angle, vel, p1, p2):
+    enc = GW.decode(0x101, PL.encode_encoder(counter, angle, vel))
+    assert enc.counter == counter and abs(enc.angle_rad - angle) <= 0.5e-6 + 1e-12
+    assert (enc.velocity_rad_s is None) == (vel is None)
+    if vel is not None:
+        assert abs(enc.velocity_rad_s - vel) <= 0.5e-6 + 1e-12
+    prs = GW.decode(0x102, PL.encode_pressures(counter, p1, p2, 7e6))
+    assert abs(prs.pressure_a_pa - p1) <= 500 and abs(prs.pressure_b_pa - p2) <= 500
+
+
+@settings(max_examples=300, deadline=None)
+@given(st.integers(0, 15), st.floats(-10, 10), st.integers(0, 15))
+def test_random_commands_round_trip_within_one_millivolt(counter, u, source):
+    cmd = PL.decode_command(GW.encode_command(counter, 1, u, source))
+    assert abs(cmd.command_v - u) <= 0.5e-3 + 1e-12 and cmd.source_counter == source
+    assert math.isfinite(cmd.command_v)

@@ -1,0 +1,159 @@
+"""Two processes on real SocketCAN (vcan0), with can-utils beside them.
+
+Run by ``tests/vm/run_vcan.sh``: directly where vcan0 exists, else inside a virtual
+machine with Debian's kernel. Under QEMU's TCG the loop runs in lockstep: deterministic
+whatever the speed of the emulated CPU.
+"""
+
+import json
+import signal
+import subprocess
+import sys
+import time
+
+import can
+import cantools
+import numpy as np
+import pytest
+
+from gateway.codec import DEFAULT_DBC
+from gateway.config import load_config
+from gateway.simulate import simulate
+from plant_emulator.sensors import make_plant
+
+pytestmark = pytest.mark.vcan
+DB = cantools.database.load_file(str(DEFAULT_DBC), strict=True)
+
+
+def emulator(*args):
+    return subprocess.Popen([sys.executable, "-m", "plant_emulator", "run", "-i", "socketcan",
+                             "-c", "vcan0", "--mode", "lockstep", *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def gateway(*args):
+    return subprocess.Popen([sys.executable, "-m", "gateway", "run", "-i", "socketcan",
+                             "-c", "vcan0", *args],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def stop(proc, sig=signal.SIGINT, timeout=60):
+    proc.send_signal(sig)
+    out, err = proc.communicate(timeout=timeout)
+    return proc.returncode, out, err
+
+
+def wait_for_frames(path, n, timeout=300):
+    """Wait until a text traffic log holds ``n`` lines (the loop is running)."""
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        try:
+            if sum(1 for _ in open(path)) >= n:
+                return
+        except OSError:
+            pass
+        time.sleep(0.2)
+    raise AssertionError(f"{path} did not reach {n} frames")
+
+
+def test_two_processes_lockstep_match_simulate_and_candump(tmp_path):
+    duration = 20.0
+    capture = tmp_path / "candump.log"
+    dump = subprocess.Popen(["candump", "-L", "vcan0"], stdout=open(capture, "w"))
+    plant = emulator("--sensing", "dbc", "--duration", str(duration + 1))
+    log, report = tmp_path / "traffic.blf", tmp_path / "report.json"
+    gw = subprocess.run([sys.executable, "-m", "gateway", "run", "-i", "socketcan", "-c", "vcan0",
+                         "--duration", str(duration), "--log", str(log), "--report", str(report)],
+                        capture_output=True, text=True, timeout=1800)
+    assert gw.returncode == 0, gw.stderr
+    stop(plant)
+    time.sleep(0.5)
+    dump.send_signal(signal.SIGINT)
+    dump.wait(timeout=30)
+
+    rep = json.loads(report.read_text())
+    assert rep["plant_clock"] == "lockstep" and rep["loop"]["cycles"] == 20000
+    assert rep["loop"]["safe_state_entries"] == 0 and rep["loop"]["crc_errors"] == 0
+
+    frames = list(can.LogReader(str(log)))
+    angles = [DB.decode_message(0x101, bytes(m.data))["Angle"]
+              for m in frames if m.arbitration_id == 0x101][:20000]
+    sim = simulate(load_config(), "diarc", make_plant("dbc", 0), duration, "dbc")
+    assert len(angles) == 20000
+    assert np.max(np.abs(np.array(angles) - sim.trace.angle_rad)) <= 1e-6
+
+    dumped = list(can.LogReader(str(capture)))
+    for m in frames + dumped:
+        DB.decode_message(m.arbitration_id, bytes(m.data))
+    cmds_log = [bytes(m.data) for m in frames if m.arbitration_id == 0x080]
+    cmds_dump = [bytes(m.data) for m in dumped if m.arbitration_id == 0x080]
+    assert cmds_dump == cmds_log  # candump saw exactly the commands the gateway logged
+    enc_dump = [bytes(m.data) for m in dumped if m.arbitration_id == 0x101]
+    enc_log = [bytes(m.data) for m in frames if m.arbitration_id == 0x101]
+    assert enc_dump[:len(enc_log)] == enc_log
+
+
+@pytest.mark.parametrize("suffix", [".asc", ".log"])
+def test_traffic_log_formats_from_a_vcan_run(tmp_path, suffix):
+    plant = emulator("--sensing", "dbc", "--duration", "3")
+    log = tmp_path / f"traffic{suffix}"
+    gw = subprocess.run([sys.executable, "-m", "gateway", "run", "-i", "socketcan", "-c", "vcan0",
+                         "--duration", "2", "--log", str(log)],
+                        capture_output=True, text=True, timeout=900)
+    assert gw.returncode == 0, gw.stderr
+    stop(plant)
+    frames = list(can.LogReader(str(log)))
+    ids = [m.arbitration_id for m in frames]
+    assert ids.count(0x101) == 2000 and ids.count(0x080) >= 2000
+    for m in frames:
+        DB.decode_message(m.arbitration_id, bytes(m.data))
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_stopping_the_emulator_puts_the_gateway_in_its_safe_state(tmp_path, sig):
+    plant = emulator("--lockstep-timeout", "0.05")
+    log, report = tmp_path / "traffic.log", tmp_path / "report.json"
+    gw = gateway("--duration", "1000", "--log", str(log), "--report", str(report))
+    wait_for_frames(log, 3000)
+    rc, out, err = stop(plant, sig)
+    assert rc == 0, err
+    assert json.loads(out.strip().splitlines()[-1])["periods"] > 500
+    n_at_stop = sum(1 for _ in open(log))
+    wait_for_frames(log, n_at_stop + 20, timeout=120)  # null commands keep coming
+    rc, out, err = stop(gw, signal.SIGTERM)
+    assert rc == 0, err
+    rep = json.loads(report.read_text())
+    assert rep["loop"]["safe_state_entries"] >= 1 and rep["loop"]["stale_events"] >= 1
+    assert rep["loop"]["final_mode"] == "stopped"
+    frames = list(can.LogReader(str(log)))
+    cmds = [DB.decode_message(0x080, bytes(m.data), decode_choices=False)
+            for m in frames if m.arbitration_id == 0x080]
+    assert cmds[-2]["Mode"] == 0 and cmds[-2]["Command"] == 0  # null before the final stop
+    assert cmds[-1]["Mode"] == 2
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_stopping_the_gateway_returns_the_valve_to_null(tmp_path, sig):
+    plant = emulator("--lockstep-timeout", "0.05")
+    log, report = tmp_path / "traffic.log", tmp_path / "report.json"
+    gw = gateway("--duration", "1000", "--log", str(log), "--report", str(report))
+    wait_for_frames(log, 3000)
+    rc, out, err = stop(gw, sig)
+    assert rc == 0, err
+    assert "tracking" in out and json.loads(report.read_text())["loop"]["cycles"] > 500
+    list(can.LogReader(str(log)))  # readable after the stop
+    time.sleep(2.0)  # at 0.05 s per silent lockstep period: 40 periods without commands
+    rc, out, err = stop(plant, signal.SIGTERM)
+    assert rc == 0, err
+    stats = json.loads(out.strip().splitlines()[-1])
+    assert stats["final_state"] == "null" and stats["missed_periods"] >= 10
+
+
+def test_demo_uses_vcan0_when_it_is_up(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "gateway", "demo", "--duration", "1",
+                        "--mode", "lockstep", "--out", str(tmp_path)],
+                       capture_output=True, text=True, timeout=900)
+    assert r.returncode == 0, r.stderr
+    assert "vcan0 is up" in r.stdout
+    assert (tmp_path / "report.json").exists() and (tmp_path / "demo.png").exists()
+    assert len(list(can.LogReader(str(tmp_path / "traffic.blf")))) > 2000

@@ -1,0 +1,9 @@
+#!/usr/bin/env bash
+# Inside the virtual machine: module autoload does not work there, so load by hand.
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+for m in can can_raw can_bcm vcan; do modprobe "$m"; done
+ip link add dev vcan0 type vcan
+ip link set up vcan0
+export HIL_IN_VM=1
+exec .venv/bin/python -m pytest -m vcan -p no:cacheprovider "$@"

@@ -1,0 +1,32 @@
+#!/usr/bin/env bash
+# Run the tests marked `vcan` on real SocketCAN.
+#
+# Where vcan0 exists they run directly. Where the kernel has no CAN (these build
+# machines), they run inside a virtual machine: virtme-ng boots Debian's kernel under
+# QEMU (TCG; KVM hangs the guest here) with this machine's filesystem shared, loads
+# can_raw, can_bcm and vcan, brings up vcan0 and runs pytest there. The exit status is
+# pytest's. Extra arguments go to pytest.
+set -euo pipefail
+cd "$(dirname "$0")/../.."
+repo=$PWD
+py=$repo/.venv/bin/python
+
+if [ -e /sys/class/net/vcan0 ]; then
+  exec "$py" -m pytest -m vcan "$@"
+fi
+
+need=()
+command -v qemu-system-x86_64 >/dev/null || need+=(qemu-system-x86)
+ls /boot/vmlinuz-* >/dev/null 2>&1 || need+=(linux-image-amd64)
+command -v candump >/dev/null || need+=(can-utils)
+[ -x /bin/busybox ] || need+=(busybox-static)
+if [ ${#need[@]} -gt 0 ]; then
+  echo "installing ${need[*]} (Debian packages) for the vcan virtual machine"
+  apt-get update -qq
+  DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${need[@]}" >/dev/null
+fi
+"$py" -m pip install --quiet virtme-ng
+kernel=$(ls -1 /boot/vmlinuz-* | sort -V | tail -n 1)
+echo "booting $kernel under QEMU (TCG) for the vcan tests"
+PATH="$repo/.venv/bin:$PATH" vng -r "$kernel" --disable-kvm --force-9p --user root \
+  --cpus 2 --memory 2G --rwdir "$repo" -- bash "$repo/tests/vm/guest.sh" "$@"
