@@ -39,12 +39,12 @@ def main() -> None:
     channel = f"bench-{os.getpid()}"
     plant_bus = can.Bus(interface="virtual", channel=channel)
     bus = can.Bus(interface="virtual", channel=channel)
-    thread, plant_stop, emulator = start(plant_bus, mode="realtime",
-                                         duration_s=args.duration + 1.0, sensing=args.sensing)
     traffic = open_traffic_log(args.log)
     node = GatewayNode(bus, GatewayCodec(load_dbc()), cfg,
                        GatewayOptions(controller=args.controller, duration_s=args.duration),
                        traffic)
+    thread, plant_stop, emulator = start(plant_bus, mode="realtime",
+                                         duration_s=args.duration + 1.0, sensing=args.sensing)
     try:
         report = node.run(threading.Event())
     finally:

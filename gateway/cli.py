@@ -126,7 +126,8 @@ def _summary_table(report: dict) -> str:
     return "\n".join(lines)
 
 
-def _run_gateway(args: argparse.Namespace, bus: can.BusABC, stop: threading.Event) -> dict:
+def _run_gateway(args: argparse.Namespace, bus: can.BusABC, stop: threading.Event,
+                 start_peer: Callable[[], None] | None = None) -> dict:
     from .codec import GatewayCodec, load_dbc
     from .node import GatewayNode, GatewayOptions
 
@@ -136,6 +137,8 @@ def _run_gateway(args: argparse.Namespace, bus: can.BusABC, stop: threading.Even
                              timeout_cycles=args.timeout_cycles)
     traffic = open_traffic_log(args.log)
     node = GatewayNode(bus, codec, cfg, options, traffic)
+    if start_peer is not None:  # start the plant only now that the gateway is ready
+        start_peer()
     try:
         report = node.run(stop)
     finally:
@@ -222,13 +225,18 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         channel = f"hil-demo-{os.getpid()}"
         plant_bus = can.Bus(interface="virtual", channel=channel)
         bus = can.Bus(interface="virtual", channel=channel)
-        thread, plant_stop, _ = start(plant_bus, mode=args.mode, duration_s=args.duration + 1.0,
-                                      sensing=args.sensing)
+        peer: dict = {}
+
+        def start_peer() -> None:
+            peer["thread"], peer["stop"], _ = start(
+                plant_bus, mode=args.mode, duration_s=args.duration + 1.0, sensing=args.sensing)
+
         try:
-            _run_gateway(args, bus, stop)
+            _run_gateway(args, bus, stop, start_peer)
         finally:
-            plant_stop.set()
-            thread.join(timeout=5)
+            if peer:
+                peer["stop"].set()
+                peer["thread"].join(timeout=5)
             bus.shutdown()
             plant_bus.shutdown()
     print(f"wrote {args.log}, {args.report}, {args.plot}")
@@ -241,8 +249,8 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
                    help="seconds of sample time to run (default 20)")
     p.add_argument("--config", default="default",
                    help="gateway TOML file or preset name (default: default)")
-    p.add_argument("--timeout-cycles", type=float, default=5.0,
-                   help="a sensor message is stale after this many DBC cycle times (default 5)")
+    p.add_argument("--timeout-cycles", type=float, default=10.0,
+                   help="a sensor message is stale after this many DBC cycle times (default 10)")
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -159,6 +159,11 @@ class Diarc:
         self._u_held = out.command_v
         return out
 
+    def observe(self, x: StateEstimate) -> None:
+        """A sample while not in control (safe state): keep the estimator's filters fed."""
+        self.estimator.update(x.angle_rad, x.velocity_rad_s, x.pressure_a_pa,
+                              x.pressure_b_pa, self._u_held)
+
     def applied(self, command_v: float) -> None:
         """The command actually held on the valve (the safe state may override ours)."""
         self._u_held = command_v
@@ -193,6 +198,9 @@ class Darc:
         th[4:] -= self.g_z3 * self.law.psi2 * out.z3_n
         np.clip(th, self.theta_min, self.theta_max, out=th)
         return out
+
+    def observe(self, x: StateEstimate) -> None:
+        """DARC learns only from tracking errors while in control: nothing to do."""
 
     def applied(self, command_v: float) -> None:
         """DARC adapts from tracking errors only; the applied command does not enter."""

@@ -47,6 +47,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numba import njit
 
 from .actuator import Actuator
 from .config import EstimatorConfig
@@ -55,10 +56,82 @@ from .config import EstimatorConfig
 _Q, _FL, _SGN, _LAM, _F2, _F3, _TAU1, _QL = range(8)
 
 
+def regression_step_numpy(x0, x1, c, y1, y2, p1, q1, p2, q2, theta, g1, g2, tmin, tmax,
+                          phi1, phi2, tau) -> None:
+    """One period of the filters, auxiliary matrices and adaptation law, in place.
+
+    The plain numpy statement of the algorithm; :func:`regression_step` is the same
+    compiled, and a test holds the two equal. ``c = [a, b0, b1, k, exp(-l T), gain]``;
+    ``g1``, ``g2`` are ``Gamma1 T``, ``Gamma2 T``.
+    """
+    a, b0, b1, k, decay, gain = c
+    y1_old = y1.copy()
+    y1[:] = a * y1_old + b0 * x0 + b1 * x1
+    y2[:] = a * y2 + b0 * y1_old + b1 * y1
+    phi1[0] = (x1[_Q] - 2.0 * y1[_Q] + y2[_Q]) / (k * k)  # H[q'']
+    phi1[1] = y2[_SGN]                                      # H[s(q')]
+    phi1[2] = (y1[_Q] - y2[_Q]) / k                         # H[q']
+    phi1[3] = -1.0                                          # H[-1]
+    tau[0] = y2[_TAU1]
+    phi2[0] = (y1[_FL] - y2[_FL]) / k                       # H[FL']
+    phi2[1] = -y2[_F2]
+    phi2[2] = -y2[_F3]
+    tau[1] = y2[_QL] - (y1[_LAM] - y2[_LAM]) / k            # H[QL - Jx f1 q']
+    p1[:] = decay * p1 + gain * np.outer(phi1, phi1)
+    q1[:] = decay * q1 + gain * phi1 * tau[0]
+    p2[:] = decay * p2 + gain * np.outer(phi2, phi2)
+    q2[:] = decay * q2 + gain * phi2 * tau[1]
+    theta[:4] -= g1 * (p1 @ theta[:4] - q1)
+    theta[4:] -= g2 * (p2 @ theta[4:] - q2)
+    np.clip(theta, tmin, tmax, out=theta)
+
+
+@njit(cache=True)
+def regression_step(x0, x1, c, y1, y2, p1, q1, p2, q2, theta, g1, g2, tmin, tmax,
+                    phi1, phi2, tau) -> None:  # pragma: no cover - compiled
+    """:func:`regression_step_numpy`, compiled (about 2 us instead of 30 us)."""
+    a, b0, b1, k, decay, gain = c[0], c[1], c[2], c[3], c[4], c[5]
+    for i in range(x1.shape[0]):
+        y1_new = a * y1[i] + b0 * x0[i] + b1 * x1[i]
+        y2[i] = a * y2[i] + b0 * y1[i] + b1 * y1_new
+        y1[i] = y1_new
+    phi1[0] = (x1[_Q] - 2.0 * y1[_Q] + y2[_Q]) / (k * k)
+    phi1[1] = y2[_SGN]
+    phi1[2] = (y1[_Q] - y2[_Q]) / k
+    phi1[3] = -1.0
+    tau[0] = y2[_TAU1]
+    phi2[0] = (y1[_FL] - y2[_FL]) / k
+    phi2[1] = -y2[_F2]
+    phi2[2] = -y2[_F3]
+    tau[1] = y2[_QL] - (y1[_LAM] - y2[_LAM]) / k
+    _block_update(p1, q1, phi1, tau[0], decay, gain, theta, 0, g1)
+    _block_update(p2, q2, phi2, tau[1], decay, gain, theta, 4, g2)
+    for i in range(theta.shape[0]):
+        theta[i] = min(max(theta[i], tmin[i]), tmax[i])
+
+
+@njit(cache=True)
+def _block_update(p, q, phi, tau, decay, gain, theta, offset, g):  # pragma: no cover
+    n = phi.shape[0]
+    for i in range(n):
+        for j in range(n):
+            p[i, j] = decay * p[i, j] + gain * phi[i] * phi[j]
+        q[i] = decay * q[i] + gain * phi[i] * tau
+    w = np.empty(n)
+    for i in range(n):
+        acc = -q[i]
+        for j in range(n):
+            acc += p[i, j] * theta[offset + j]
+        w[i] = acc
+    for i in range(n):
+        theta[offset + i] -= g[i] * w[i]
+
+
 class Estimator:
     """Indirect parameter estimator; ``update`` once per control period."""
 
-    def __init__(self, cfg: EstimatorConfig, actuator: Actuator, period_s: float) -> None:
+    def __init__(self, cfg: EstimatorConfig, actuator: Actuator, period_s: float,
+                 compiled: bool = True) -> None:
         self.cfg = cfg
         self.act = actuator
         self.period_s = period_s
@@ -66,7 +139,6 @@ class Estimator:
         self.k = k
         a = math.exp(-period_s / k)
         c = k * (1.0 - a) / period_s
-        self._a, self._b0, self._b1 = a, c - a, 1.0 - c
         self._decay = math.exp(-cfg.forgetting_1_s * period_s)
         self._gain = (1.0 - self._decay) / cfg.forgetting_1_s
         self.gamma1 = np.array(cfg.gamma1) * period_s
@@ -74,6 +146,9 @@ class Estimator:
         self.theta_min = np.array(cfg.theta_min)
         self.theta_max = np.array(cfg.theta_max)
         self.theta = np.array(cfg.theta_initial, dtype=float)
+        self._coef = np.array([a, c - a, 1.0 - c, k, self._decay, self._gain])
+        self._tau = np.zeros(2)
+        self._step = regression_step if compiled else regression_step_numpy
         self.p1 = np.zeros((4, 4))
         self.q1 = np.zeros(4)
         self.p2 = np.zeros((3, 3))
@@ -85,6 +160,12 @@ class Estimator:
         self.phi2 = np.zeros(3)
         self.tau1 = 0.0
         self.tau2 = 0.0
+        if compiled:  # compile (or load from numba's cache) now, not in the first period
+            z = np.zeros(8)
+            regression_step(z, z, self._coef, z.copy(), z.copy(), self.p1.copy(),
+                            self.q1.copy(), self.p2.copy(), self.q2.copy(), self.theta.copy(),
+                            self.gamma1, self.gamma2, self.theta_min, self.theta_max,
+                            self.phi1.copy(), self.phi2.copy(), self._tau.copy())
 
     def _signals(self, q: float, w: float, p1: float, p2: float, u: float) -> np.ndarray:
         act = self.act
@@ -119,36 +200,12 @@ class Estimator:
         x0 = self._x.copy()
         _, p1p, p2p = self._prev
         x0[_QL] = self.act.load_flow(u_held, p1p, p2p, kin_prev.v1, kin_prev.v2)
-        a, b0, b1 = self._a, self._b0, self._b1
-        y1_old = self._y1
-        y1 = a * y1_old + b0 * x0 + b1 * x1
-        y2 = a * self._y2 + b0 * y1_old + b1 * y1
-        self._y1, self._y2, self._x, self._prev = y1, y2, x1, (q, p1, p2)
-
-        k = self.k
-        phi1 = self.phi1
-        phi1[0] = (x1[_Q] - 2.0 * y1[_Q] + y2[_Q]) / (k * k)
-        phi1[1] = y2[_SGN]
-        phi1[2] = (y1[_Q] - y2[_Q]) / k
-        phi1[3] = -1.0
-        tau1 = y2[_TAU1]
-        phi2 = self.phi2
-        phi2[0] = (y1[_FL] - y2[_FL]) / k
-        phi2[1] = -y2[_F2]
-        phi2[2] = -y2[_F3]
-        tau2 = y2[_QL] - (y1[_LAM] - y2[_LAM]) / k
-        self.tau1, self.tau2 = tau1, tau2
-
-        d, g = self._decay, self._gain
-        self.p1 = d * self.p1 + g * np.outer(phi1, phi1)
-        self.q1 = d * self.q1 + g * phi1 * tau1
-        self.p2 = d * self.p2 + g * np.outer(phi2, phi2)
-        self.q2 = d * self.q2 + g * phi2 * tau2
-        th = self.theta
-        th[:4] -= self.gamma1 * (self.p1 @ th[:4] - self.q1)
-        th[4:] -= self.gamma2 * (self.p2 @ th[4:] - self.q2)
-        np.clip(th, self.theta_min, self.theta_max, out=th)
-        return th
+        self._x, self._prev = x1, (q, p1, p2)
+        self._step(x0, x1, self._coef, self._y1, self._y2, self.p1, self.q1, self.p2, self.q2,
+                   self.theta, self.gamma1, self.gamma2, self.theta_min, self.theta_max,
+                   self.phi1, self.phi2, self._tau)
+        self.tau1, self.tau2 = float(self._tau[0]), float(self._tau[1])
+        return self.theta
 
     def residuals(self, theta: np.ndarray) -> tuple[float, float]:
         """``tau_if - phi_if^T theta`` of the last update: zero for the true ``theta``."""

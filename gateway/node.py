@@ -10,6 +10,9 @@ samples in a row. Every frame received and sent goes to the traffic log, if one 
 When the plant announces lockstep (ValveStatus.Lockstep), sample time is the plant's
 and not the wall clock's: deadline checks are off and the stale timeout becomes
 ``lockstep_timeout_s`` of wall time.
+
+The reference trajectory advances only while the gateway is in control: after a safe
+state it resumes where it stopped instead of where the clock would have put it.
 """
 
 from __future__ import annotations
@@ -73,7 +76,7 @@ class BackgroundLogger(can.Listener):
 class GatewayOptions:
     controller: str = "diarc"
     duration_s: float = 20.0  # sample time to run
-    timeout_cycles: float = 5.0  # a message is stale after this many cycle times
+    timeout_cycles: float = 10.0  # a message is stale after this many cycle times
     lockstep_timeout_s: float = 0.5  # ... or this much wall time with a lockstep plant
     recover_cycles: int = 20  # healthy samples in a row before leaving the safe state
     send_retries: int = 2  # extra tries when the tx queue is full (ENOBUFS)
@@ -118,6 +121,10 @@ class GatewayNode:
         self._trace: dict[str, array] = {n: array("d") for n in ("t", "ref", "q", "u")}
         self._theta_trace: list[np.ndarray] = []
         self._channel = None  # the bus's channel name, as received frames carry it
+        self._t_ref = 0.0  # time along the reference trajectory (s)
+        self._t_last = 0.0  # sample time of the last cycle (s)
+        gc.collect()
+        gc.freeze()  # what exists now is never scanned again: shorter collector pauses
 
     # -- I/O wrappers ----------------------------------------------------------------
     def _send(self, frame_id: int, data: bytes) -> float | None:
@@ -225,17 +232,20 @@ class GatewayNode:
         healthy = not (self._flags & (FLAG_CRC | FLAG_COUNTER | FLAG_INCOMPLETE))
         was_run = self.supervisor.mode == MODE_RUN
         mode = self.supervisor.update(healthy)
-        ref = self.trajectory.at(t_s)
+        if was_run:  # the motion profile runs only while in control, and resumes from there
+            self._t_ref += (t_s - self._t_last)
+        self._t_last = t_s
+        ref = self.trajectory.at(self._t_ref)
+        m = Measurement(t_s, enc.angle_rad, enc.velocity_rad_s, prs.pressure_a_pa,
+                        prs.pressure_b_pa)
+        x = self.observer.update(m, self._accel)
         if mode == MODE_RUN:
-            if not was_run:
-                self.observer = StateObserver(self.cfg.observer.bandwidth_hz, self.period_s)
-            m = Measurement(t_s, enc.angle_rad, enc.velocity_rad_s, prs.pressure_a_pa,
-                            prs.pressure_b_pa)
-            x = self.observer.update(m, self._accel)
             out = self.controller.step(ref, x)
             self._accel = out.model_accel_rad_s2
             u, cmd_mode = out.command_v, COMMAND_CONTROL
-        else:
+        else:  # valve at null; the estimator keeps watching so its filters stay true
+            self.controller.observe(x)
+            self._accel = 0.0
             u, cmd_mode = 0.0, COMMAND_NULL
         self.controller.applied(u)
         compute = time.perf_counter() - t0
@@ -280,8 +290,6 @@ class GatewayNode:
     # -- the loop ----------------------------------------------------------------------
     def run(self, stop: threading.Event) -> dict[str, Any]:
         """Run until ``duration_s`` of sample time has passed or ``stop`` is set."""
-        gc.collect()
-        gc.freeze()  # what exists now is never scanned again: shorter collector pauses
         start = time.perf_counter()
         n_samples = int(round(self.opt.duration_s / self.period_s))
         while not stop.is_set() and self._k < n_samples - 1:

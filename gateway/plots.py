@@ -6,6 +6,7 @@ from pathlib import Path
 from typing import Sequence
 
 import matplotlib
+import numpy as np
 
 matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
@@ -30,10 +31,12 @@ def plot_runs(runs: Sequence[RunResult], path: str | Path) -> None:
         ax_ref.plot(run.trace.t_s, run.trace.angle_rad, lw=0.8, ls="--",
                     label=f"{run.controller.upper()}")
         ax_err.plot(run.trace.t_s, run.error_rad, lw=0.8,
-                    label=f"{run.controller.upper()} (max {abs(run.error_rad).max():.2e} rad)")
+                    label=f"{run.controller.upper()} (max {np.nanmax(abs(run.error_rad)):.2e} rad)")
     ax_ref.set(title="Point-to-point trajectory", xlabel="t (s)", ylabel="q (rad)")
     ax_ref.legend(loc="upper right", fontsize=8)
-    ax_err.set(title=f"Tracking error, {runs[0].sensing} sensing", xlabel="t (s)",
+    title = "Tracking error over CAN" if runs[0].sensing == "can" else \
+        f"Tracking error, {runs[0].sensing} sensing"
+    ax_err.set(title=title, xlabel="t (s)",
                ylabel="q - q_d (rad)")
     ax_err.ticklabel_format(axis="y", style="sci", scilimits=(0, 0))
     ax_err.legend(loc="upper right", fontsize=8)

@@ -15,7 +15,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import cantools
-from cantools.autosar.end_to_end import compute_profile2_crc
+from fastcrc import crc8
 
 from .params import ConfigError, PlantEmulatorError
 
@@ -37,6 +37,11 @@ class CommandLengthError(CommandError):
 
 class CommandCrcError(CommandError):
     kind = "crc"
+
+
+def e2e_crc(frame_id: int, data: bytes | bytearray) -> int:
+    """CRC-8/AUTOSAR (0x2F, the CRC of E2E profile 2) over bytes 1..7 and the data ID."""
+    return crc8.autosar(bytes(data[1:8]) + bytes((data_id(frame_id, data[1] & 0x0F),)))
 
 
 def data_id(frame_id: int, counter: int) -> int:
@@ -89,7 +94,7 @@ class PlantCodec:
         values["E2E_CRC"] = 0
         values["E2E_Counter"] = counter & 0x0F
         payload = bytearray(msg.encode(values, scaling=True, strict=False))
-        payload[0] = compute_profile2_crc(bytes(payload), data_id(msg.frame_id, counter & 0x0F))
+        payload[0] = e2e_crc(msg.frame_id, payload)
         return bytes(payload)
 
     def encode_encoder(self, counter: int, angle_rad: float, velocity_rad_s: float | None) -> bytes:
@@ -126,7 +131,7 @@ class PlantCodec:
         fid = self.command.frame_id
         if len(data) != 8:
             raise CommandLengthError(f"valve command has {len(data)} bytes, expected 8")
-        if compute_profile2_crc(bytes(data), data_id(fid, data[1] & 0x0F)) != data[0]:
+        if e2e_crc(fid, data) != data[0]:
             raise CommandCrcError("valve command fails its E2E CRC")
         s = self.command.decode(data, decode_choices=False)
         u = s["Command"]

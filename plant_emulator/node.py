@@ -134,11 +134,11 @@ class Emulator:
             self._status_counter += 1
         r = self.plant.read()
         k = self._k & 0x0F
-        self._send(self.codec.encoder.frame_id,
-                   self.codec.encode_encoder(k, r.angle_rad, r.velocity_rad_s))
         ps = self.plant.params.supply.supply_pressure_pa
-        self._send(self.codec.pressures.frame_id,
-                   self.codec.encode_pressures(k, r.pressure_a_pa, r.pressure_b_pa, ps))
+        encoder = self.codec.encode_encoder(k, r.angle_rad, r.velocity_rad_s)
+        pressures = self.codec.encode_pressures(k, r.pressure_a_pa, r.pressure_b_pa, ps)
+        self._send(self.codec.encoder.frame_id, encoder)  # both built first: sent together
+        self._send(self.codec.pressures.frame_id, pressures)
         if self._k % self.truth_every == 0:
             i = self._truth_counter % len(TRUTH_NAMES)
             self._send(self.codec.truth.frame_id,

@@ -118,3 +118,21 @@ def test_observer_velocity_noise_from_a_20_bit_encoder_is_small():
     assert np.std(errors[500:]) < 5e-4
     # A sensed velocity is passed through unchanged.
     assert obs.update(Measurement(5.0, 0.1, 0.25, 0.0, 0.0), 0.0).velocity_rad_s == 0.25
+
+
+def test_compiled_estimator_step_equals_the_numpy_statement():
+    cfg = load_config()
+    act = Actuator(cfg.actuator)
+    fast = Estimator(cfg.estimator, act, cfg.loop.period_s, compiled=True)
+    plain = Estimator(cfg.estimator, act, cfg.loop.period_s, compiled=False)
+    plant = Plant.at_rest(load_params())
+    for k in range(2000):
+        u = 3.0 * np.sin(2 * np.pi * 0.7 * k * 1e-3)
+        x = plant.x
+        a = fast.update(x[0], x[1], x[2], x[3], u).copy()
+        b = plain.update(x[0], x[1], x[2], x[3], u)
+        plant.advance(u, 1e-3)
+    np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-20)
+    np.testing.assert_allclose(fast.p1, plain.p1, rtol=1e-12)
+    np.testing.assert_allclose(fast.p2, plain.p2, rtol=1e-12)
+    assert not np.allclose(a, np.array(cfg.estimator.theta_initial))  # it did adapt
