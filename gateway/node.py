@@ -122,6 +122,7 @@ class GatewayNode:
         self._theta_trace: list[np.ndarray] = []
         self._channel = None  # the bus's channel name, as received frames carry it
         self._t_ref = 0.0  # time along the reference trajectory (s)
+        self._last_null_t = -1.0  # null commands while stale go out once per period
         self._t_last = 0.0  # sample time of the last cycle (s)
         gc.collect()
         gc.freeze()  # what exists now is never scanned again: shorter collector pauses
@@ -281,9 +282,10 @@ class GatewayNode:
                                        FLAG_VALVE_STATUS_STALE)) | flags
         if flags & (FLAG_ENCODER_STALE | FLAG_PRESSURE_STALE) and self._k >= 0:
             self.supervisor.update(False)
-            if self.supervisor.mode == MODE_SAFE:
+            if self.supervisor.mode == MODE_SAFE and now - self._last_null_t >= self.period_s:
                 self.controller.applied(0.0)
                 self._send_command(COMMAND_NULL, 0.0, self._last_sample_counter or 0)
+                self._last_null_t = now
                 if now - self._last_status_t >= self.codec.cycle_s(self.codec.status.frame_id):
                     self._send_status()
 

@@ -101,13 +101,16 @@ def _cmd_open_loop(args: argparse.Namespace) -> int:
     return 0
 
 
-def open_bus(args: argparse.Namespace) -> can.BusABC:
+def open_bus(args: argparse.Namespace, **kwargs) -> can.BusABC:
     """The bus named by python-can's standard options, config file or environment."""
     try:
-        return can.cli.create_bus_from_namespace(args)
-    except (can.CanError, ValueError, OSError, ImportError) as exc:
-        where = getattr(args, "channel", None) or "the configured channel"
-        raise BusError(f"cannot open CAN bus on {where}: {exc}") from exc
+        return can.cli.create_bus_from_namespace(args, **kwargs)
+    except (argparse.ArgumentError, can.CanError, ValueError, OSError, ImportError) as exc:
+        cause = exc.__cause__ if isinstance(exc, argparse.ArgumentError) and exc.__cause__ \
+            else exc
+        where = " ".join(str(v) for v in (getattr(args, "interface", None),
+                                          getattr(args, "channel", None)) if v)
+        raise BusError(f"cannot open CAN bus {where or '(none configured)'}: {cause}") from exc
 
 
 class BusError(PlantEmulatorError):

@@ -11,7 +11,8 @@ latest valid valve command. Two clocks:
 ``lockstep``
     the plant advances one period per valve command computed from the latest sample (or
     after ``lockstep_timeout_s`` of wall time), so a run is deterministic whatever the
-    speed of the machine.
+    speed of the machine. Until the first command arrives it holds at its first sample
+    and sends it again every ``lockstep_timeout_s``, so a gateway may start later.
 
 Like a real valve, the spool returns to null after ``null_after_periods`` periods without
 a valid command. Bad frames are counted by kind, never raised.
@@ -186,6 +187,8 @@ class Emulator:
                                   until_command=True)
                 if stop.is_set():
                     break
+                if self.stats.commands == 0:
+                    continue  # no controller on the bus yet: hold at this sample, send it again
                 self._advance()
         else:
             next_t = start

@@ -163,3 +163,26 @@ def test_emulator_returns_spool_to_null_without_commands():
     assert emulator._state == STATE_NULL and emulator._u == 0.0
     assert emulator.stats.missed_periods == 10 and emulator.stats.null_entries == 1
     bus.shutdown()
+
+
+def test_lockstep_emulator_waits_for_a_late_gateway():
+    """The plant holds at its first sample until a controller answers, so the loop is
+    the same whichever process starts first."""
+    channel = "late-gateway"
+    plant_bus = can.Bus(interface="virtual", channel=channel)
+    sniffer = can.Bus(interface="virtual", channel=channel)
+    emulator = Emulator(plant_bus, PlantCodec(load_plant_dbc()), make_plant("dbc", 0),
+                        EmulatorOptions(mode="lockstep", lockstep_timeout_s=0.01, duration_s=1))
+    stop = threading.Event()
+    thread = threading.Thread(target=emulator.run, args=(stop,), daemon=True)
+    thread.start()
+    counters = set()
+    for _ in range(12):  # several resends of sample 0, nothing else
+        m = sniffer.recv(timeout=5)
+        if m.arbitration_id == 0x101:
+            counters.add(m.data[1] & 0x0F)
+    stop.set()
+    thread.join(timeout=5)
+    assert counters == {0} and emulator.stats.periods == 0
+    plant_bus.shutdown()
+    sniffer.shutdown()

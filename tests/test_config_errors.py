@@ -136,3 +136,26 @@ def test_gateway_simulate_bad_arguments_exit_2(args, message):
     r = _run("gateway", "simulate", *args)
     assert r.returncode == 2, r.stderr
     assert message in r.stderr and "Traceback" not in r.stderr
+
+
+@pytest.mark.parametrize("cmd", [
+    ["gateway", "run", "-i", "socketcan", "-c", "nosuch0", "--duration", "1"],
+    ["plant_emulator", "run", "-i", "socketcan", "-c", "nosuch0", "--duration", "1"],
+    ["gateway", "run", "--duration", "1"],
+])
+def test_missing_bus_is_one_line_and_exit_2(cmd, monkeypatch):
+    monkeypatch.delenv("CAN_INTERFACE", raising=False)
+    r = _run(*cmd)
+    assert r.returncode == 2, r.stderr
+    assert r.stderr.startswith("error: cannot open CAN bus") and "Traceback" not in r.stderr
+    assert r.stderr.strip().count("\n") == 0
+
+
+def test_gateway_run_rejects_bad_options_before_touching_the_bus(tmp_path):
+    r = _run("gateway", "run", "-i", "virtual", "-c", "x", "--duration", "1",
+             "--log", str(tmp_path / "t.unknownsuffix"))
+    assert r.returncode == 2 and "cannot log to" in r.stderr
+    r = _run("gateway", "run", "-i", "virtual", "-c", "x", "--duration", "-3")
+    assert r.returncode == 2 and "--duration must be a positive" in r.stderr
+    r = _run("gateway", "run", "-i", "virtual", "-c", "x", "--controller", "pid")
+    assert r.returncode == 2 and "unknown controller 'pid'" in r.stderr
