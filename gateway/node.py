@@ -227,7 +227,11 @@ class GatewayNode:
         if self._last_sample_counter is None:
             self._k = 0
         else:
-            self._k += (enc.counter - self._last_sample_counter) % 16 or 16
+            step = (enc.counter - self._last_sample_counter) % 16
+            if step == 0:  # the same sample again (a repeated frame): nothing new to act on
+                self.counts["duplicate_samples"] += 1
+                return
+            self._k += step
         self._last_sample_counter = enc.counter
         t_s = self._k * self.period_s
         healthy = not (self._flags & (FLAG_CRC | FLAG_COUNTER | FLAG_INCOMPLETE))
@@ -268,6 +272,9 @@ class GatewayNode:
             self._send_estimate()
 
     def _check_health(self, now: float) -> None:
+        status_cycle = self.codec.cycle_s(self.codec.status.frame_id)
+        if self._k < 0 and now - self._last_status_t >= status_cycle:
+            self._send_status()  # announce the gateway (mode init) before the first sample
         stale = self.monitor.check(now)
         enc, prs, vs = (self.codec.encoder.frame_id, self.codec.pressures.frame_id,
                         self.codec.valve_status.frame_id)
@@ -286,7 +293,7 @@ class GatewayNode:
                 self.controller.applied(0.0)
                 self._send_command(COMMAND_NULL, 0.0, self._last_sample_counter or 0)
                 self._last_null_t = now
-                if now - self._last_status_t >= self.codec.cycle_s(self.codec.status.frame_id):
+                if now - self._last_status_t >= status_cycle:
                     self._send_status()
 
     # -- the loop ----------------------------------------------------------------------
@@ -353,6 +360,7 @@ class GatewayNode:
                 "malformed_frames": self.counts["malformed_frames"],
                 "error_frames": self.counts["error_frames"],
                 "incomplete_samples": self.counts["incomplete_samples"],
+                "duplicate_samples": self.counts["duplicate_samples"],
                 "tx_errors": self.counts["tx_errors"],
             },
             "frames": monitor,

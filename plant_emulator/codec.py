@@ -57,7 +57,8 @@ def load_dbc(path: str | Path | None = None) -> cantools.database.can.Database:
         raise ConfigError(f"cannot read DBC {path}: {exc.strerror}") from exc
     except Exception as exc:  # cantools raises several parser errors
         raise ConfigError(f"{path}: invalid DBC: {exc}") from exc
-    for name in ("ValveCommand", "Encoder", "Pressures", "ValveStatus", "PlantTruth"):
+    for name in ("ValveCommand", "Encoder", "Pressures", "ValveStatus", "PlantTruth",
+                 "GatewayStatus"):
         try:
             db.get_message_by_name(name)
         except KeyError:
@@ -84,6 +85,7 @@ class PlantCodec:
         self.pressures = m("Pressures")
         self.valve_status = m("ValveStatus")
         self.truth = m("PlantTruth")
+        self.gateway_status_id = m("GatewayStatus").frame_id
         self._p_max = self.pressures.get_signal_by_name("PressureA").maximum
         self._angle_lim = self.encoder.get_signal_by_name("Angle").maximum
 

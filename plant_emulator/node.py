@@ -11,8 +11,8 @@ latest valid valve command. Two clocks:
 ``lockstep``
     the plant advances one period per valve command computed from the latest sample (or
     after ``lockstep_timeout_s`` of wall time), so a run is deterministic whatever the
-    speed of the machine. Until the first command arrives it holds at its first sample
-    and sends it again every ``lockstep_timeout_s``, so a gateway may start later.
+    speed of the machine. It sends its first sample only once a gateway is on the bus
+    (its GatewayStatus, sent from start-up, or a command), so either may start first.
 
 Like a real valve, the spool returns to null after ``null_after_periods`` periods without
 a valid command. Bad frames are counted by kind, never raised.
@@ -177,18 +177,27 @@ class Emulator:
                 if until_command and self._got_command_for_k:
                     return
 
+    def _wait_for_gateway(self, stop: threading.Event) -> None:
+        """Lockstep: hold at t = 0 until a gateway is on the bus (its status or command)."""
+        ids = {self.codec.command.frame_id, self.codec.gateway_status_id}
+        while not stop.is_set():
+            msg = self.bus.recv(timeout=0.1)
+            if msg is not None and msg.arbitration_id in ids:
+                if msg.arbitration_id == self.codec.command.frame_id:
+                    self._handle(msg)
+                return
+
     def run(self, stop: threading.Event) -> EmulatorStats:
         """Run until ``stop`` is set or the duration is reached; return the statistics."""
         start = self.clock()
         if self.opt.mode == "lockstep":
+            self._wait_for_gateway(stop)
             while not self._done(stop):
                 self._send_samples()
                 self._drain_until(self.clock() + self.opt.lockstep_timeout_s, stop,
                                   until_command=True)
                 if stop.is_set():
                     break
-                if self.stats.commands == 0:
-                    continue  # no controller on the bus yet: hold at this sample, send it again
                 self._advance()
         else:
             next_t = start

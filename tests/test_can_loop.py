@@ -166,23 +166,34 @@ def test_emulator_returns_spool_to_null_without_commands():
 
 
 def test_lockstep_emulator_waits_for_a_late_gateway():
-    """The plant holds at its first sample until a controller answers, so the loop is
-    the same whichever process starts first."""
+    """The plant sends nothing until a gateway is on the bus, so the loop is the same
+    whichever process starts first."""
     channel = "late-gateway"
     plant_bus = can.Bus(interface="virtual", channel=channel)
-    sniffer = can.Bus(interface="virtual", channel=channel)
+    gateway_bus = can.Bus(interface="virtual", channel=channel)
     emulator = Emulator(plant_bus, PlantCodec(load_plant_dbc()), make_plant("dbc", 0),
-                        EmulatorOptions(mode="lockstep", lockstep_timeout_s=0.01, duration_s=1))
+                        EmulatorOptions(mode="lockstep", lockstep_timeout_s=0.05, duration_s=1))
     stop = threading.Event()
     thread = threading.Thread(target=emulator.run, args=(stop,), daemon=True)
     thread.start()
-    counters = set()
-    for _ in range(12):  # several resends of sample 0, nothing else
-        m = sniffer.recv(timeout=5)
-        if m.arbitration_id == 0x101:
-            counters.add(m.data[1] & 0x0F)
+    assert gateway_bus.recv(timeout=0.3) is None  # no gateway yet: silence
+    status = GatewayCodec(load_dbc()).encode_status(0, 0, 0, 0, 0, 0.0)
+    gateway_bus.send(can.Message(arbitration_id=0x202, data=status, is_extended_id=False))
+    first = [gateway_bus.recv(timeout=5) for _ in range(3)]
     stop.set()
     thread.join(timeout=5)
-    assert counters == {0} and emulator.stats.periods == 0
+    encoder = [m for m in first if m.arbitration_id == 0x101]
+    assert encoder and encoder[0].data[1] & 0x0F == 0  # it starts at sample 0
     plant_bus.shutdown()
-    sniffer.shutdown()
+    gateway_bus.shutdown()
+
+
+def test_repeated_sample_is_not_acted_on(rig):
+    node, sniffer, pc, clock = rig
+    for k in range(25):
+        feed_sample(node, pc, clock, k & 15)
+        clock.t += 1e-3
+    commands(sniffer)
+    feed_sample(node, pc, clock, 24 & 15)  # the same sample again
+    assert node.counts["duplicate_samples"] == 1 and node._k == 24
+    assert commands(sniffer) == []
