@@ -65,6 +65,9 @@ class BackgroundLogger(can.Listener):
     def _drain(self) -> None:
         while (msg := self._queue.get()) is not None:
             self.writer.on_message_received(msg)
+            # Hand the interpreter back after each frame: a backlog drained in one go would
+            # hold it for up to the 5 ms switch interval while the loop thread waits.
+            time.sleep(0)
 
     def stop(self) -> None:
         self._queue.put(None)

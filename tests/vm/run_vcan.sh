@@ -28,5 +28,7 @@ fi
 "$py" -m pip install --quiet virtme-ng
 kernel=$(ls -1 /boot/vmlinuz-* | sort -V | tail -n 1)
 echo "booting $kernel under QEMU (TCG) for the vcan tests"
+# Through a pipe: something in the VM start-up reopens stdout/stderr by path, which
+# truncates a log file they point at and loses what was printed before.
 PATH="$repo/.venv/bin:$PATH" vng -r "$kernel" --disable-kvm --force-9p --user root \
-  --cpus 2 --memory 2G --rwdir "$repo" -- bash "$repo/tests/vm/guest.sh" "$@"
+  --cpus 2 --memory 2G --rwdir "$repo" -- bash "$repo/tests/vm/guest.sh" "$@" 2>&1 | cat
