@@ -287,7 +287,7 @@ def build_parser() -> argparse.ArgumentParser:
     can.cli.add_bus_arguments(r)
     _add_run_arguments(r)
     r.add_argument("--dbc", default=None, help="DBC file (default: the project's)")
-    r.add_argument("--log", help="traffic log; format by suffix (.blf .asc .log .csv .mf4 ...)")
+    r.add_argument("--log", help="traffic log; format by suffix (.blf .asc .log .csv ...)")
     r.add_argument("--report", help="write the run report (JSON) to this file")
     r.add_argument("--plot", help="write a figure of tracking and estimates")
     r.set_defaults(func=_cmd_run)

@@ -197,3 +197,56 @@ def test_repeated_sample_is_not_acted_on(rig):
     feed_sample(node, pc, clock, 24 & 15)  # the same sample again
     assert node.counts["duplicate_samples"] == 1 and node._k == 24
     assert commands(sniffer) == []
+
+
+def test_foreign_and_broken_frames_are_counted_not_fatal(rig):
+    node, sniffer, pc, clock = rig
+    feed_sample(node, pc, clock, 0)
+    bad = [
+        can.Message(arbitration_id=0x555, data=b"\x01\x02", is_extended_id=False),  # unknown
+        can.Message(arbitration_id=0x101, data=b"\x00" * 5, is_extended_id=False),  # DLC 5
+        can.Message(arbitration_id=0x18FF0001, data=b"\x00" * 8, is_extended_id=True),
+        can.Message(is_error_frame=True, arbitration_id=0x0, data=b""),
+    ]
+    for m in bad:
+        m.timestamp = clock.t
+        node.on_message(m)
+    loop = node.report(0.0)["loop"]
+    assert (loop["unknown_frames"], loop["wrong_dlc"], loop["error_frames"]) == (2, 1, 1)
+    clock.t += 1e-3
+    feed_sample(node, pc, clock, 1)
+    assert node.stats.cycles == 2  # the loop went on
+
+
+class FullQueueBus(can.BusABC):
+    """A bus whose transmit queue is full for the first ``n`` sends (ENOBUFS)."""
+
+    def __init__(self, n):
+        super().__init__(channel="full", bitrate=None)
+        self.fail = n
+        self.sent = []
+
+    def send(self, msg, timeout=None):
+        if self.fail > 0:
+            self.fail -= 1
+            raise can.CanOperationError("Failed to transmit: [Errno 105] No buffer space "
+                                        "available", error_code=105)
+        self.sent.append(msg)
+
+    def _recv_internal(self, timeout):
+        return None, False
+
+
+def test_full_tx_queue_is_retried_with_a_bound_and_counted():
+    clock = Clock()
+    pc = PlantCodec(load_plant_dbc())
+    bus = FullQueueBus(2)
+    node = GatewayNode(bus, GatewayCodec(load_dbc()), load_config(),
+                       GatewayOptions(send_retries=2), clock=clock)
+    feed_sample(node, pc, clock, 0)
+    assert node.counts["tx_errors"] == 2 and 0x080 in [m.arbitration_id for m in bus.sent]
+    bus.fail = 10  # full for longer than the retries: the command is dropped, counted
+    clock.t += 1e-3
+    feed_sample(node, pc, clock, 1)
+    assert node.counts["tx_errors"] == 5 and node.stats.cycles == 1
+    bus.shutdown()

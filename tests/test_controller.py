@@ -45,11 +45,12 @@ def test_filtered_regression_holds_for_the_true_parameters():
     est = Estimator(cfg.estimator, Actuator(cfg.actuator), cfg.loop.period_s)
     plant = Plant.at_rest(params)
     res1, res2, sig1, sig2 = [], [], [], []
+    u_prev = 0.0  # the command held over the period that ends at each sample
     for k in range(3000):
         t = k * 1e-3
         u = 2.0 * np.sin(2 * np.pi * 0.5 * t) * min(1.0, t)
         x = plant.x
-        est.update(x[0], x[1], x[2], x[3], u_prev if k else 0.0)
+        est.update(x[0], x[1], x[2], x[3], u_prev)
         r1, r2 = est.residuals(theta_true)
         res1.append(r1)
         res2.append(r2)
