@@ -40,7 +40,8 @@ class Kinematics:
 
 
 class Actuator:
-    """Nominal actuator model; all methods are pure functions of their arguments."""
+    """Nominal actuator model; all methods are pure functions of their arguments and of
+    :attr:`supply_pressure_pa`."""
 
     def __init__(self, cfg: ActuatorConfig) -> None:
         self.cfg = cfg
@@ -52,6 +53,9 @@ class Actuator:
         self._a2b2 = cfg.linkage_a_m**2 + cfg.linkage_b_m**2
         self._lc0 = math.sqrt(self._a2b2 - 2 * self._ab * math.cos(cfg.linkage_phi0_rad))
         self._pcr2 = cfg.valve_transition_pressure_pa**2
+        #: Supply pressure (Pa) of the valve map: the configured one, or the measured one
+        #: while the gateway runs degraded on a low supply.
+        self.supply_pressure_pa = cfg.supply_pressure_pa
 
     def kinematics(self, q: float) -> Kinematics:
         """Jacobian, its derivative, chamber volumes and gravity torque at angle ``q``."""
@@ -86,10 +90,10 @@ class Actuator:
         """
         c = self.cfg
         if positive:
-            return self.s1 * self._fp(c.supply_pressure_pa - p1) / v1 + \
+            return self.s1 * self._fp(self.supply_pressure_pa - p1) / v1 + \
                 self.s2 * self._fp(p2 - c.tank_pressure_pa) / v2
         return self.s1 * self._fp(p1 - c.tank_pressure_pa) / v1 + \
-            self.s2 * self._fp(c.supply_pressure_pa - p2) / v2
+            self.s2 * self._fp(self.supply_pressure_pa - p2) / v2
 
     def load_flow(self, u: float, p1: float, p2: float, v1: float, v2: float) -> float:
         """``QL`` (m^2/s) for command ``u`` (V, saturated) at pressures ``p1``, ``p2`` (Pa)."""

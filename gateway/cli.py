@@ -14,6 +14,7 @@ import signal
 import subprocess
 import sys
 import threading
+from dataclasses import replace
 from pathlib import Path
 from typing import Callable, Sequence
 
@@ -75,12 +76,29 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
+TEXT_LOG_BUFFER_BYTES = 1 << 22  # 4 MiB: some 20 s of the loop's traffic as text
+
+
 class BusError(GatewayError):
     """The CAN bus cannot be opened or used."""
 
 
+def interface_down(interface: str | None, channel: str | None) -> str | None:
+    """Why a SocketCAN channel cannot carry frames (missing or down), or None if it can."""
+    if interface != "socketcan" or not channel:
+        return None
+    try:
+        flags = int(Path(f"/sys/class/net/{channel}/flags").read_text(), 16)
+    except (OSError, ValueError):
+        return f"no such CAN interface {channel!r}"
+    return None if flags & 0x1 else f"CAN interface {channel} is down (ip link set up {channel})"
+
+
 def open_bus(args: argparse.Namespace, **kwargs) -> can.BusABC:
     """The bus named by python-can's standard options, config file or environment."""
+    why = interface_down(getattr(args, "interface", None), getattr(args, "channel", None))
+    if why:
+        raise BusError(f"cannot open CAN bus: {why}")
     try:
         return can.cli.create_bus_from_namespace(args, **kwargs)
     except (argparse.ArgumentError, can.CanError, ValueError, OSError, ImportError) as exc:
@@ -100,6 +118,12 @@ def open_traffic_log(path: str | None) -> can.Listener | None:
 
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     try:
+        writer_class = can.io.MESSAGE_WRITERS.get(Path(path).suffix.lower())
+        if writer_class is not None and issubclass(writer_class, can.io.generic.TextIOMessageWriter):
+            # A buffer far larger than what arrives between two flushes: the OS gets
+            # whole lines only, so a log cut off by SIGKILL still parses to its end.
+            fh = open(path, "w", buffering=TEXT_LOG_BUFFER_BYTES, encoding="utf-8")
+            return BackgroundLogger(writer_class(fh))
         return BackgroundLogger(can.Logger(path))
     except (ValueError, ImportError, OSError) as exc:
         raise GatewayError(f"cannot log to {path}: {exc}") from exc
@@ -125,7 +149,7 @@ def _summary_table(report: dict) -> str:
             lines.append(f"{key[:-3]:10s} {v['p50']:9.1f} {v['p99']:9.1f} {v['max']:9.1f}")
     lines.append("events     " + ", ".join(
         f"{k} {loop[k]}" for k in ("deadline_misses", "stale_events", "crc_errors",
-                                   "counter_errors", "safe_state_entries", "unknown_frames")))
+                                   "counter_jumps", "safe_state_entries", "unknown_frames")))
     return "\n".join(lines)
 
 
@@ -135,6 +159,8 @@ def _run_gateway(args: argparse.Namespace, bus: can.BusABC, stop: threading.Even
     from .node import GatewayNode, GatewayOptions
 
     cfg = load_config(args.config)
+    if args.give_up is not None:
+        cfg = replace(cfg, supervision=replace(cfg.supervision, give_up_s=args.give_up))
     codec = GatewayCodec(load_dbc(args.dbc))
     options = GatewayOptions(controller=args.controller, duration_s=args.duration,
                              timeout_cycles=args.timeout_cycles)
@@ -156,6 +182,8 @@ def _run_gateway(args: argparse.Namespace, bus: can.BusABC, stop: threading.Even
         Path(args.plot).parent.mkdir(parents=True, exist_ok=True)
         plot_runs([node.result(report["wall_time_s"])], args.plot)
     print(_summary_table(report))
+    if report["error"]:
+        print(f"error: {report['error']}", file=sys.stderr)
     return report
 
 
@@ -166,6 +194,8 @@ def _check_run_args(args: argparse.Namespace) -> None:
         raise GatewayError(f"--duration must be a positive number of seconds, got {args.duration}")
     if not args.timeout_cycles >= 1:
         raise GatewayError(f"--timeout-cycles must be >= 1, got {args.timeout_cycles}")
+    if args.give_up is not None and not (math.isfinite(args.give_up) and args.give_up >= 0):
+        raise GatewayError(f"--give-up must be >= 0 seconds, got {args.give_up}")
 
 
 def _stop_on_signals() -> threading.Event:
@@ -180,19 +210,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
     stop = _stop_on_signals()
     bus = open_bus(args)
     try:
-        _run_gateway(args, bus, stop)
+        report = _run_gateway(args, bus, stop)
     finally:
         bus.shutdown()
-    return 0
-
-
-def vcan_up(channel: str = "vcan0") -> bool:
-    """Whether the SocketCAN interface exists and is administratively up."""
-    try:
-        flags = int(Path(f"/sys/class/net/{channel}/flags").read_text(), 16)
-    except (OSError, ValueError):
-        return False
-    return bool(flags & 0x1)
+    return 1 if report["error"] else 0
 
 
 def _cmd_demo(args: argparse.Namespace) -> int:
@@ -206,7 +227,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     stop = _stop_on_signals()
     emulator_args = ["--mode", args.mode, "--duration", str(args.duration + 1.0),
                      "--sensing", args.sensing]
-    if vcan_up(args.channel):
+    if interface_down("socketcan", args.channel) is None:
         print(f"{args.channel} is up: plant emulator as a separate process on SocketCAN")
         proc = subprocess.Popen([sys.executable, "-m", "plant_emulator", "run",
                                  "-i", "socketcan", "-c", args.channel, *emulator_args],
@@ -214,7 +235,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         ns = argparse.Namespace(interface="socketcan", channel=args.channel)
         bus = open_bus(ns)
         try:
-            _run_gateway(args, bus, stop)
+            report = _run_gateway(args, bus, stop)
         finally:
             bus.shutdown()
             proc.send_signal(signal.SIGINT)
@@ -235,7 +256,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
                 plant_bus, mode=args.mode, duration_s=args.duration + 1.0, sensing=args.sensing)
 
         try:
-            _run_gateway(args, bus, stop, start_peer)
+            report = _run_gateway(args, bus, stop, start_peer)
         finally:
             if peer:
                 peer["stop"].set()
@@ -243,7 +264,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
             bus.shutdown()
             plant_bus.shutdown()
     print(f"wrote {args.log}, {args.report}, {args.plot}")
-    return 0
+    return 1 if report["error"] else 0
 
 
 def _add_run_arguments(p: argparse.ArgumentParser) -> None:
@@ -254,6 +275,9 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
                    help="gateway TOML file or preset name (default: default)")
     p.add_argument("--timeout-cycles", type=float, default=10.0,
                    help="a sensor message is stale after this many DBC cycle times (default 10)")
+    p.add_argument("--give-up", type=float, default=None, metavar="S",
+                   help="stop with an error after S s without a sensor sample "
+                        "(default: the config's give_up_s; 0: wait for ever)")
 
 
 def build_parser() -> argparse.ArgumentParser:

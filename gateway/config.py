@@ -108,6 +108,28 @@ class ObserverConfig:
 
 
 @dataclass(frozen=True)
+class SupervisionConfig:
+    """Plausibility limits and fault reactions (see the README's fault table)."""
+
+    angle_min_rad: float = _key("finite")  # the joint's range: outside is a sensor fault
+    angle_max_rad: float = _key("finite")
+    angle_rate_max_rad_s: float = _key()  # |dq/dt| between samples above this: a jump
+    pressure_max_pa: float = _key()  # chamber and supply readings in [0, this]
+    stuck_samples: float = _key()  # the angle unchanged this many samples ...
+    stuck_command_v: float = _key()  # ... while |u| is at least this: stuck encoder
+    stuck_travel_rad: float = _key()  # a pressure unchanged while the boom moved this
+    supply_low_fraction: float = _key()  # below this x nominal: degraded (flag, model uses it)
+    supply_min_fraction: float = _key()  # below this x nominal: safe state
+    valve_response_s: float = _key()  # the spool lies among the commands of this long ...
+    valve_tolerance_v: float = _key()  # ... give or take this much; else not following ...
+    valve_fault_frames: float = _key()  # ... for this many ValveStatus frames in a row
+    valve_fault_limit: float = _key()  # this many valve-fault safe states: stop, error
+    pressure_hold_samples: float = _key(">= 0")  # a lost Pressures frame: use the last
+    #                                               if at most this many samples old
+    give_up_s: float = _key(">= 0")  # sensors silent this long (wall s): stop; 0: never
+
+
+@dataclass(frozen=True)
 class GatewayConfig:
     loop: LoopConfig
     actuator: ActuatorConfig
@@ -116,6 +138,7 @@ class GatewayConfig:
     darc: DarcConfig
     estimator: EstimatorConfig
     observer: ObserverConfig
+    supervision: SupervisionConfig
 
 
 _CHECKS = {
@@ -200,6 +223,14 @@ def _check_consistency(cfg: GatewayConfig, source: str) -> None:
         fail("[observer] bandwidth_hz must be below a quarter of the loop rate")
     if cfg.trajectory.high_rad <= cfg.trajectory.low_rad:
         fail("[trajectory] high_rad must exceed low_rad")
+    sup = cfg.supervision
+    if not sup.angle_min_rad < cfg.trajectory.low_rad < cfg.trajectory.high_rad < \
+            sup.angle_max_rad:
+        fail("[supervision] the trajectory must lie inside angle_min_rad .. angle_max_rad")
+    if not 0.0 < sup.supply_min_fraction < sup.supply_low_fraction <= 1.0:
+        fail("[supervision] need 0 < supply_min_fraction < supply_low_fraction <= 1")
+    if sup.pressure_max_pa < act.supply_pressure_pa:
+        fail("[supervision] pressure_max_pa must be at least the supply pressure")
 
 
 def load_config(path_or_preset: str | Path = "default") -> GatewayConfig:

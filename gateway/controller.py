@@ -145,16 +145,19 @@ class Diarc:
     def theta(self) -> np.ndarray:
         return self.estimator.theta
 
-    def step(self, ref: Reference, x: StateEstimate) -> ControlOutput:
+    def step(self, ref: Reference, x: StateEstimate, periods: int = 1) -> ControlOutput:
+        """One control period; ``periods`` > 1 after samples lost on the bus (the fast
+        compensation integrates over the time that passed)."""
         theta = self.estimator.update(x.angle_rad, x.velocity_rad_s, x.pressure_a_pa,
                                       x.pressure_b_pa, self._u_held)
         if not self._started:
             self._started = True
             self.law.tare_static_load(x, theta)
         out = self.law.compute(ref, x, theta, self.dc1, self.dc2)
-        self.dc1 = min(max(self.dc1 + self.dt * self.gamma_dc1 * out.z2_rad_s, -self.dc1_max),
+        dt = self.dt * periods
+        self.dc1 = min(max(self.dc1 + dt * self.gamma_dc1 * out.z2_rad_s, -self.dc1_max),
                        self.dc1_max)
-        self.dc2 = min(max(self.dc2 + self.dt * self.gamma_dc2 * out.z3_n, -self.dc2_max),
+        self.dc2 = min(max(self.dc2 + dt * self.gamma_dc2 * out.z3_n, -self.dc2_max),
                        self.dc2_max)
         self._u_held = out.command_v
         return out
@@ -188,14 +191,15 @@ class Darc:
     def theta(self) -> np.ndarray:
         return self._theta
 
-    def step(self, ref: Reference, x: StateEstimate) -> ControlOutput:
+    def step(self, ref: Reference, x: StateEstimate, periods: int = 1) -> ControlOutput:
+        """One control period; ``periods`` > 1 after samples lost on the bus."""
         if not self._started:
             self._started = True
             self.law.tare_static_load(x, self._theta)
         out = self.law.compute(ref, x, self._theta, 0.0, 0.0)
         th = self._theta
-        th[:4] -= self.g_z2 * self.law.psi1 * out.z2_rad_s
-        th[4:] -= self.g_z3 * self.law.psi2 * out.z3_n
+        th[:4] -= periods * self.g_z2 * self.law.psi1 * out.z2_rad_s
+        th[4:] -= periods * self.g_z3 * self.law.psi2 * out.z3_n
         np.clip(th, self.theta_min, self.theta_max, out=th)
         return out
 

@@ -57,6 +57,14 @@ class StateObserver:
         self.period_s = t
         self._x: tuple[float, float, float] | None = None
 
+    def predict(self, model_accel_rad_s2: float) -> None:
+        """Advance one period without a measurement (a sample lost on the bus)."""
+        if self._x is not None:
+            t = self.period_s
+            q, v, b = self._x
+            acc = model_accel_rad_s2 + b
+            self._x = (q + t * v + 0.5 * t * t * acc, v + t * acc, b)
+
     def update(self, m: Measurement, model_accel_rad_s2: float) -> StateEstimate:
         """Estimate the state at the sample ``m``, given the last model acceleration."""
         if self._x is None or m.velocity_rad_s is not None:

@@ -17,6 +17,7 @@ state it resumes where it stopped instead of where the clock would have put it.
 
 from __future__ import annotations
 
+import errno
 import gc
 import logging
 import queue
@@ -31,26 +32,44 @@ import can
 import numpy as np
 
 from .actuator import Actuator
-from .codec import (COMMAND_CONTROL, COMMAND_NULL, COMMAND_STOP, CrcError, EncoderFrame,
-                    FrameError, GatewayCodec, PressureFrame, TruthFrame, ValveStatusFrame)
+from .codec import (COMMAND_CONTROL, COMMAND_NULL, COMMAND_STOP, VALVE_FOLLOWING, CrcError,
+                    EncoderFrame, FrameError, GatewayCodec, PressureFrame, TruthFrame,
+                    ValveStatusFrame)
 from .config import THETA_NAMES, GatewayConfig
-from .controller import CONTROLLERS
+from .controller import CONTROLLERS, StateEstimate
 from .measurement import Measurement, StateObserver
 from .simulate import RunResult, Trace
-from .timing import (FLAG_COUNTER, FLAG_CRC, FLAG_DEADLINE, FLAG_ENCODER_STALE,
-                     FLAG_INCOMPLETE, FLAG_PRESSURE_STALE, FLAG_VALVE_STATUS_STALE, MODE_NAMES,
-                     MODE_RUN, MODE_SAFE, FrameMonitor, LoopStats, Supervisor, percentiles_us)
+from .timing import (FLAG_BUS, FLAG_COUNTER, FLAG_CRC, FLAG_DEADLINE, FLAG_ENCODER_STALE,
+                     FLAG_INCOMPLETE, FLAG_PRESSURE_STALE, FLAG_SENSOR, FLAG_SUPPLY_LOW,
+                     FLAG_VALVE, FLAG_VALVE_STATUS_STALE, FRAME_OK, FRAME_OLD, FRAME_REPEAT,
+                     MAX_DELTA_COUNTER, MODE_NAMES, MODE_RUN, MODE_SAFE, FrameMonitor, LoopStats,
+                     SampleChecks, Supervisor, percentiles_us)
 from .trajectory import PointToPoint
 
 log = logging.getLogger(__name__)
+#: errno values of a send or receive on an interface that is down or gone.
+BUS_DOWN_ERRNOS = (errno.ENETDOWN, errno.ENODEV, errno.ENXIO)
+FLUSH_EVERY_S = 0.2  # the traffic log reaches the OS at least this often
+PAIR_WAIT_PERIODS = 0.45  # an Encoder frame waits this long for its Pressures frame: they
+# are sent back to back; in-process threads (the virtual bus) can part them by 0.3 T
+MAX_FILL_IN = 100  # samples interpolated at most over a gap, for the estimator
 FRAME_LOG_LEVEL = 5  # below DEBUG, as python-can does for per-frame messages
+
+
+def _interpolate(a: StateEstimate, b: StateEstimate, f: float) -> StateEstimate:
+    """The state a fraction ``f`` of the way from ``a`` to ``b``."""
+    return StateEstimate(a.angle_rad + f * (b.angle_rad - a.angle_rad),
+                         a.velocity_rad_s + f * (b.velocity_rad_s - a.velocity_rad_s),
+                         a.pressure_a_pa + f * (b.pressure_a_pa - a.pressure_a_pa),
+                         a.pressure_b_pa + f * (b.pressure_b_pa - a.pressure_b_pa))
 
 
 class BackgroundLogger(can.Listener):
     """Hand frames to a python-can writer on its own thread; ``stop`` drains and closes.
 
     The loop only pays for a queue put; a writer's compression or disk write (a BLF
-    container is zlib-compressed when it fills) happens off the control path.
+    container is zlib-compressed when it fills) happens off the control path. The file
+    is flushed every ``FLUSH_EVERY_S`` when the queue runs empty.
     """
 
     def __init__(self, writer: can.Listener) -> None:
@@ -63,11 +82,26 @@ class BackgroundLogger(can.Listener):
         self._queue.put(msg)
 
     def _drain(self) -> None:
+        last_flush = time.monotonic()
         while (msg := self._queue.get()) is not None:
             self.writer.on_message_received(msg)
             # Hand the interpreter back after each frame: a backlog drained in one go would
             # hold it for up to the 5 ms switch interval while the loop thread waits.
             time.sleep(0)
+            now = time.monotonic()
+            if self._queue.empty() and now - last_flush >= FLUSH_EVERY_S:
+                self._flush()
+                last_flush = now
+
+    def _flush(self) -> None:
+        """Push what the writer has buffered to the OS, so that a process killed with
+        SIGKILL leaves a text log complete up to the last flush."""
+        fh = getattr(self.writer, "file", None)
+        if fh is not None and not fh.closed:
+            try:
+                fh.flush()
+            except (OSError, ValueError) as exc:
+                log.warning("cannot flush the traffic log: %s", exc)
 
     def stop(self) -> None:
         self._queue.put(None)
@@ -113,10 +147,23 @@ class GatewayNode:
         self.status_every = max(1, round(codec.cycle_s(codec.status.frame_id) / self.period_s))
         self.estimate_every = max(
             1, round(codec.cycle_s(codec.estimate.frame_id) / self.period_s))
-        self._pending: tuple[EncoderFrame, float] | None = None
+        self.checks = SampleChecks(cfg.supervision, cfg.actuator.supply_pressure_pa,
+                                   cfg.actuator.tank_pressure_pa, self.period_s)
+        self.error: str | None = None  # set when the loop stops on an error
+        self._pending_enc: tuple[EncoderFrame, float] | None = None
+        self._pending_prs: tuple[PressureFrame, float] | None = None
+        self._last_prs: PressureFrame | None = None  # the last good pressures
+        self._pair_wait_s = PAIR_WAIT_PERIODS * self.period_s
         self._k = -1  # sample index
         self._last_sample_counter: int | None = None
-        self._flags = 0
+        self._last_sample_t = 0.0  # receive time of the last complete sample
+        self._waiting_since: float | None = None
+        self._warned_waiting = False
+        self._sample_timeout_s = options.timeout_cycles * self.period_s
+        self._x: StateEstimate | None = None
+        self._last_u = 0.0  # the last command sent (V)
+        self._events = 0  # fault flags since the last status frame
+        self._conditions = 0  # fault flags that hold now
         self._tx_counter = Counter()
         self._accel = 0.0
         self._last_status_t = 0.0
@@ -140,7 +187,11 @@ class GatewayNode:
                 break
             except can.CanError as exc:  # ENOBUFS and friends: retry with a bound, count
                 self.counts["tx_errors"] += 1
+                self._events |= FLAG_BUS
                 log.debug("send of 0x%03X failed (try %d): %s", frame_id, attempt + 1, exc)
+                if getattr(exc, "error_code", None) in BUS_DOWN_ERRNOS:
+                    self._fail(f"CAN bus went down: {exc}")
+                    return None
         else:
             return None
         t = self.clock()
@@ -155,6 +206,8 @@ class GatewayNode:
         return c
 
     def _send_command(self, mode: int, u: float, source_counter: int) -> float | None:
+        self._last_u = u
+        self.checks.command(u)
         fid = self.codec.command.frame_id
         return self._send(fid, self.codec.encode_command(self._next_counter(fid), mode, u,
                                                          source_counter))
@@ -162,9 +215,10 @@ class GatewayNode:
     def _send_status(self) -> None:
         fid = self.codec.status.frame_id
         self._send(fid, self.codec.encode_status(
-            self._next_counter(fid), self.supervisor.mode, self._flags,
+            self._next_counter(fid), self.supervisor.mode, self._events | self._conditions,
             self.supervisor.safe_entries, self.stats.deadline_misses, self._compute_max_s))
         self._last_status_t = self.clock()
+        self._events = 0  # events are reported once, conditions while they last
 
     def _send_estimate(self) -> None:
         fid = self.codec.estimate.frame_id
@@ -187,72 +241,171 @@ class GatewayNode:
         if self.codec.is_own(msg.arbitration_id):
             return
         log.log(FRAME_LOG_LEVEL, "rx %s", msg)
+        fid = msg.arbitration_id
         try:
-            frame = self.codec.decode(msg.arbitration_id, bytes(msg.data))
+            frame = self.codec.decode(fid, bytes(msg.data))
         except FrameError as exc:
             key = {"unknown_id": "unknown_frames", "wrong_dlc": "wrong_dlc",
                    "crc": "crc_errors"}.get(exc.kind, "malformed_frames")
             self.counts[key] += 1
             if isinstance(exc, CrcError):
-                self._flags |= FLAG_CRC
+                self._events |= FLAG_CRC
+            if fid in self.monitor.tracks:
+                self.monitor.on_discard(fid)
             return
         t = msg.timestamp
-        if isinstance(frame, EncoderFrame):
-            if not self.monitor.on_frame(msg.arbitration_id, t, frame.counter):
-                self._flags |= FLAG_COUNTER
-            if self._pending is not None:
-                self.counts["incomplete_samples"] += 1
-                self._flags |= FLAG_INCOMPLETE
-            self._pending = (frame, t)
-        elif isinstance(frame, PressureFrame):
-            if not self.monitor.on_frame(msg.arbitration_id, t, frame.counter):
-                self._flags |= FLAG_COUNTER
-            if self._pending is not None and self._pending[0].counter == frame.counter:
-                enc, t_enc = self._pending
-                self._pending = None
-                self._cycle(enc, frame, t_enc)
-            else:
-                self.counts["incomplete_samples"] += 1
-                self._flags |= FLAG_INCOMPLETE
-                self._pending = None
+        if isinstance(frame, (EncoderFrame, PressureFrame, ValveStatusFrame)):
+            verdict = self.monitor.on_frame(fid, t, frame.counter)
+            if verdict != FRAME_OK:
+                self._events |= FLAG_COUNTER
+            if verdict in (FRAME_REPEAT, FRAME_OLD):
+                return  # not fresh: never acted on
+        if isinstance(frame, (EncoderFrame, PressureFrame)):
+            self._on_sensor_frame(frame, t)
         elif isinstance(frame, ValveStatusFrame):
-            self.monitor.on_frame(msg.arbitration_id, t, frame.counter)
-            if frame.lockstep and not self.lockstep:
-                self.lockstep = True
-                for fid in self.monitor.tracks:
-                    self.monitor.set_timeout(fid, self.opt.lockstep_timeout_s)
+            self._on_valve_status(frame)
         elif isinstance(frame, TruthFrame):
             self.truth[frame.index] = frame.value
+
+    def _on_sensor_frame(self, frame: EncoderFrame | PressureFrame, t: float) -> None:
+        """Pair the Encoder and Pressures frames of one sample by counter, in either order.
+
+        An Encoder frame whose Pressures frame has not come ``pair_wait`` after it is used
+        with the last good pressures if those are at most ``pressure_hold_samples`` old
+        (hold last value); see :meth:`_resolve_pending`.
+        """
+        if isinstance(frame, PressureFrame):
+            self._last_prs = frame
+            pending = self._pending_enc
+            if pending is not None and pending[0].counter == frame.counter:
+                self._pending_enc = None
+                self._complete(pending[0], frame, pending[1], t)
+                return
+            if self._pending_prs is not None:
+                self.counts["incomplete_samples"] += 1  # its encoder never came
+            self._pending_prs = (frame, t)
+            return
+        if self._pending_enc is not None:  # its pressures did not come in time
+            self._resolve_pending(t)
+        pending = self._pending_prs
+        self._pending_prs = None
+        if pending is not None and pending[0].counter == frame.counter:
+            self._complete(frame, pending[0], pending[1], t)
+            return
+        if pending is not None:
+            self.counts["incomplete_samples"] += 1
+        self._pending_enc = (frame, t)
+
+    def _complete(self, enc: EncoderFrame, prs: PressureFrame, t_first: float,
+                  t_last: float) -> None:
+        if not self.lockstep and t_last - t_first > 0.5 * self.period_s:
+            self.counts["late_samples"] += 1  # sent together, one waited: stale
+            return
+        self._cycle(enc, prs, t_first)
+
+    def _resolve_pending(self, now: float) -> None:
+        """An Encoder frame without its Pressures: hold the last pressures, or drop it."""
+        enc, t_enc = self._pending_enc
+        self._pending_enc = None
+        held = self._last_prs
+        age = None if held is None else (enc.counter - held.counter) % 16
+        if age is not None and 1 <= age <= self.cfg.supervision.pressure_hold_samples and \
+                (self.lockstep or now - t_enc <= 0.5 * self.period_s):
+            self.counts["held_pressures"] += 1
+            self._cycle(enc, held, t_enc)
+        else:
+            self.counts["incomplete_samples"] += 1
+
+    def _on_valve_status(self, frame: ValveStatusFrame) -> None:
+        if frame.lockstep and not self.lockstep:
+            self.lockstep = True
+            for fid in self.monitor.tracks:
+                self.monitor.set_timeout(fid, self.opt.lockstep_timeout_s)
+            self._sample_timeout_s = self.opt.lockstep_timeout_s
+            self._pair_wait_s = 0.5 * self.opt.lockstep_timeout_s  # the plant waits for us
+        if self._k < 0:
+            return
+        fault = self.checks.valve(frame.state == VALVE_FOLLOWING, frame.spool_position_v,
+                                  self.supervisor.mode == MODE_RUN)
+        if fault and not self._conditions & FLAG_VALVE:
+            self.counts["valve_faults"] += 1
+            log.warning("valve does not follow: state %d, spool %.3f V, command %.3f V",
+                        frame.state, frame.spool_position_v, self._last_u)
+            if self.counts["valve_faults"] >= self.cfg.supervision.valve_fault_limit:
+                self._fail(f"the valve did not follow its commands "
+                           f"{self.counts['valve_faults']} times: stopped")
+        self._set(FLAG_VALVE, fault)
+
+    def _set(self, flag: int, on: bool) -> None:
+        self._conditions = self._conditions | flag if on else self._conditions & ~flag
+
+    def _fail(self, message: str) -> None:
+        """Stop with an error: the loop ends, the valve gets the stop command."""
+        if self.error is None:
+            self.error = message
+            log.error("%s", message)
 
     # -- one control cycle -----------------------------------------------------------
     def _cycle(self, enc: EncoderFrame, prs: PressureFrame, rx_t: float) -> None:
         t0 = time.perf_counter()
         if self._last_sample_counter is None:
+            step = 1
             self._k = 0
         else:
             step = (enc.counter - self._last_sample_counter) % 16
-            if step == 0:  # the same sample again (a repeated frame): nothing new to act on
-                self.counts["duplicate_samples"] += 1
+            gap, T = rx_t - self._last_sample_t, self.period_s
+            if not self.lockstep and gap > (MAX_DELTA_COUNTER + 0.5) * T:
+                step = max(1, round(gap / T))  # after a long gap the clock says how long
+            elif step == 0 or (step > MAX_DELTA_COUNTER and gap < 2 * T):
+                self.counts["duplicate_samples"] += 1  # not newer than the last one
                 return
+            elif not self.lockstep and gap - step * T > 0.5 * T:
+                self.counts["late_samples"] += 1  # a whole period behind its schedule
+                return
+            elif not self.lockstep and step > 1:  # a counter that skips is not time passing
+                step = min(step, max(1, round(gap / T)))
             self._k += step
         self._last_sample_counter = enc.counter
+        self._last_sample_t = rx_t
+        self._set(FLAG_INCOMPLETE, False)
+        if step > 1:
+            self.counts["samples_lost"] += step - 1
         t_s = self._k * self.period_s
-        healthy = not (self._flags & (FLAG_CRC | FLAG_COUNTER | FLAG_INCOMPLETE))
+        why = self.checks.sample(enc.angle_rad, prs.pressure_a_pa, prs.pressure_b_pa,
+                                 prs.pressure_supply_pa, step, self._last_u)
+        if why is not None:
+            self.counts[f"implausible_{why}"] += 1
+        self._set(FLAG_SENSOR, why is not None)
+        low, too_low = self.checks.supply(prs.pressure_supply_pa)
+        if low and not self._conditions & FLAG_SUPPLY_LOW:
+            self.counts["supply_low_events"] += 1
+        self._set(FLAG_SUPPLY_LOW, low)
+        self.actuator.supply_pressure_pa = (
+            prs.pressure_supply_pa if low else self.cfg.actuator.supply_pressure_pa)
+        healthy = not (self._conditions & (FLAG_SENSOR | FLAG_VALVE)) and not too_low
         was_run = self.supervisor.mode == MODE_RUN
         mode = self.supervisor.update(healthy)
         if was_run:  # the motion profile runs only while in control, and resumes from there
             self._t_ref += (t_s - self._t_last)
         self._t_last = t_s
         ref = self.trajectory.at(self._t_ref)
-        m = Measurement(t_s, enc.angle_rad, enc.velocity_rad_s, prs.pressure_a_pa,
-                        prs.pressure_b_pa)
-        x = self.observer.update(m, self._accel)
+        if why is None:
+            m = Measurement(t_s, enc.angle_rad, enc.velocity_rad_s, prs.pressure_a_pa,
+                            prs.pressure_b_pa)
+            for _ in range(step - 1):  # samples lost on the bus
+                self.observer.predict(self._accel)
+            x = self.observer.update(m, self._accel)
+            if self._x is not None:  # ... interpolated for the estimator's filters (the
+                for j in range(max(1, step - MAX_FILL_IN), step):  # last 100 of a long gap)
+                    self.controller.observe(_interpolate(self._x, x, j / step))
+            self._x = x
         if mode == MODE_RUN:
-            out = self.controller.step(ref, x)
+            out = self.controller.step(ref, x, step if step <= MAX_DELTA_COUNTER else 1)
             self._accel = out.model_accel_rad_s2
             u, cmd_mode = out.command_v, COMMAND_CONTROL
-        else:  # valve at null; the estimator keeps watching so its filters stay true
-            self.controller.observe(x)
+        else:  # valve at null; the estimator keeps watching (plausible samples only)
+            if why is None:
+                self.controller.observe(x)
             self._accel = 0.0
             u, cmd_mode = 0.0, COMMAND_NULL
         self.controller.applied(u)
@@ -261,37 +414,49 @@ class GatewayNode:
         tx_t = self._send_command(cmd_mode, u, enc.counter)
         if tx_t is not None:
             if self.stats.on_cycle(rx_t, tx_t, compute, check_deadline=not self.lockstep):
-                self._flags |= FLAG_DEADLINE
+                self._events |= FLAG_DEADLINE
         tr = self._trace
         tr["t"].append(t_s)
         tr["ref"].append(ref.angle_rad)
         tr["q"].append(enc.angle_rad if mode == MODE_RUN else float("nan"))
         tr["u"].append(u)
         self._theta_trace.append(np.array(self.controller.theta))
-        if self._k % self.status_every == 0:
+        if self._k // self.status_every != (self._k - step) // self.status_every:
             self._send_status()
-            self._flags &= ~(FLAG_CRC | FLAG_COUNTER | FLAG_DEADLINE | FLAG_INCOMPLETE)
-        if self._k % self.estimate_every == 0:
+        if self._k // self.estimate_every != (self._k - step) // self.estimate_every:
             self._send_estimate()
 
-    def _check_health(self, now: float) -> None:
+    def check_health(self, now: float) -> None:
+        """Between frames: a sample still waiting for its pressures, staleness, the safe
+        command while stale, giving up."""
+        if self._pending_enc is not None and now - self._pending_enc[1] >= self._pair_wait_s:
+            self._resolve_pending(now)
         status_cycle = self.codec.cycle_s(self.codec.status.frame_id)
         if self._k < 0 and now - self._last_status_t >= status_cycle:
             self._send_status()  # announce the gateway (mode init) before the first sample
         stale = self.monitor.check(now)
         enc, prs, vs = (self.codec.encoder.frame_id, self.codec.pressures.frame_id,
                         self.codec.valve_status.frame_id)
-        flags = 0
-        if enc in stale:
-            flags |= FLAG_ENCODER_STALE
-        if prs in stale:
-            flags |= FLAG_PRESSURE_STALE
-        if vs in stale:
-            flags |= FLAG_VALVE_STATUS_STALE
-        self._flags = (self._flags & ~(FLAG_ENCODER_STALE | FLAG_PRESSURE_STALE |
-                                       FLAG_VALVE_STATUS_STALE)) | flags
-        if flags & (FLAG_ENCODER_STALE | FLAG_PRESSURE_STALE) and self._k >= 0:
+        self._set(FLAG_ENCODER_STALE, enc in stale)
+        self._set(FLAG_PRESSURE_STALE, prs in stale)
+        self._set(FLAG_VALVE_STATUS_STALE, vs in stale)
+        if self._k < 0:  # before the first sample: wait (the plant may start later)
+            if self._waiting_since is None:
+                self._waiting_since = now
+            give_up = self.cfg.supervision.give_up_s
+            if not self._warned_waiting and give_up > 0 and now - self._waiting_since > give_up:
+                self._warned_waiting = True
+                log.warning("no sensor sample after %.0f s: waiting for the plant", give_up)
+            return
+        if now - self._last_sample_t > self._sample_timeout_s:
+            if not self._conditions & FLAG_INCOMPLETE:
+                self.counts["sample_timeouts"] += 1
+            self._set(FLAG_INCOMPLETE, True)
+        if self._conditions & (FLAG_ENCODER_STALE | FLAG_PRESSURE_STALE | FLAG_INCOMPLETE):
             self.supervisor.update(False)
+            give_up = self.cfg.supervision.give_up_s
+            if give_up > 0 and now - self._last_sample_t > give_up:
+                self._fail(f"no sensor sample for {now - self._last_sample_t:.1f} s: stopped")
             if self.supervisor.mode == MODE_SAFE and now - self._last_null_t >= self.period_s:
                 self.controller.applied(0.0)
                 self._send_command(COMMAND_NULL, 0.0, self._last_sample_counter or 0)
@@ -300,15 +465,29 @@ class GatewayNode:
                     self._send_status()
 
     # -- the loop ----------------------------------------------------------------------
+    def _recv(self) -> can.Message | None:
+        timeout = self.period_s
+        if self._pending_enc is not None:  # wake up when its pressures are due
+            timeout = max(0.0, self._pending_enc[1] + self._pair_wait_s - self.clock())
+        try:
+            return self.bus.recv(timeout=timeout)
+        except can.CanOperationError as exc:
+            self.counts["rx_errors"] += 1
+            self._events |= FLAG_BUS
+            if exc.error_code in BUS_DOWN_ERRNOS:
+                self._fail(f"CAN bus went down: {exc}")
+            return None
+
     def run(self, stop: threading.Event) -> dict[str, Any]:
-        """Run until ``duration_s`` of sample time has passed or ``stop`` is set."""
+        """Run until ``duration_s`` of sample time has passed, ``stop`` is set, or an
+        error stops the loop (the report's ``error`` says which)."""
         start = time.perf_counter()
         n_samples = int(round(self.opt.duration_s / self.period_s))
-        while not stop.is_set() and self._k < n_samples - 1:
-            msg = self.bus.recv(timeout=self.period_s)
+        while not stop.is_set() and self._k < n_samples - 1 and self.error is None:
+            msg = self._recv()
             if msg is not None:
                 self.on_message(msg)
-            self._check_health(self.clock())
+            self.check_health(self.clock())
         self.supervisor.stop()
         self._send_command(COMMAND_STOP, 0.0, self._last_sample_counter or 0)
         self._send_status()
@@ -331,12 +510,14 @@ class GatewayNode:
         e = res.error_rad
         e = e[np.isfinite(e)]
         monitor = self.monitor.summary()
-        frames = [self.codec.encoder.name, self.codec.pressures.name]
+        sensors = [monitor[self.codec.encoder.name], monitor[self.codec.pressures.name]]
+        c = self.counts
         return {
             "controller": self.opt.controller,
             "plant_clock": "lockstep" if self.lockstep else "realtime",
             "duration_s": self.opt.duration_s,
             "wall_time_s": wall_s,
+            "error": self.error,
             "tracking": {
                 "max_abs_error_rad": float(np.max(np.abs(e))) if len(e) else None,
                 "rms_error_rad": float(np.sqrt(np.mean(e * e))) if len(e) else None,
@@ -353,18 +534,30 @@ class GatewayNode:
                 "latency_us": percentiles_us(self.stats.latency_s),
                 "compute_us": percentiles_us(self.stats.compute_s),
                 "deadline_misses": self.stats.deadline_misses,
-                "stale_events": sum(monitor[f]["stale_events"] for f in frames),
-                "crc_errors": self.counts["crc_errors"],
-                "counter_errors": sum(monitor[f]["counter_errors"] for f in frames),
                 "safe_state_entries": self.supervisor.safe_entries,
                 "final_mode": MODE_NAMES[self.supervisor.mode],
-                "unknown_frames": self.counts["unknown_frames"],
-                "wrong_dlc": self.counts["wrong_dlc"],
-                "malformed_frames": self.counts["malformed_frames"],
-                "error_frames": self.counts["error_frames"],
-                "incomplete_samples": self.counts["incomplete_samples"],
-                "duplicate_samples": self.counts["duplicate_samples"],
-                "tx_errors": self.counts["tx_errors"],
+                "stale_events": sum(f["stale_events"] for f in sensors),
+                "sample_timeouts": c["sample_timeouts"],
+                "crc_errors": c["crc_errors"],
+                "counter_jumps": sum(f["counter_jumps"] for f in sensors),
+                "counter_repeats": sum(f["counter_repeats"] for f in sensors),
+                "out_of_order": sum(f["out_of_order"] for f in sensors),
+                "frames_lost": sum(f["frames_lost"] for f in sensors),
+                "samples_lost": c["samples_lost"],
+                "incomplete_samples": c["incomplete_samples"],
+                "held_pressures": c["held_pressures"],
+                "late_samples": c["late_samples"],
+                "duplicate_samples": c["duplicate_samples"],
+                "implausible_samples": {k: c[f"implausible_{k}"]
+                                        for k in ("range", "jump", "stuck")},
+                "supply_low_events": c["supply_low_events"],
+                "valve_faults": c["valve_faults"],
+                "unknown_frames": c["unknown_frames"],
+                "wrong_dlc": c["wrong_dlc"],
+                "malformed_frames": c["malformed_frames"],
+                "error_frames": c["error_frames"],
+                "tx_errors": c["tx_errors"],
+                "rx_errors": c["rx_errors"],
             },
             "frames": monitor,
         }

@@ -1,19 +1,26 @@
 """Loop timing and frame health checks; pure: every method takes the time as an argument.
 
 For each message the gateway reads, :class:`FrameMonitor` checks the received period
-and jitter against the DBC cycle time, the alive counter (each frame must advance it
-by exactly one, modulo 16) and staleness (no frame for ``timeout_cycles`` cycle times,
-like opendbc's CANParser or CANoe's timeout checks). :class:`LoopStats` keeps the
+and jitter against the DBC cycle time, the alive counter and staleness (no fresh frame
+for ``timeout_cycles`` cycle times, like opendbc's CANParser or CANoe's timeout checks).
+The counter check follows AUTOSAR E2E profile 2's receiver: a step of 1 is OK, a step of
+2 .. ``MAX_DELTA_COUNTER`` means frames were lost (the frame is used, the gap booked), a
+step of 0 is a repeat, and a larger step within two cycle times of the last frame an
+older frame arriving late; neither is fresh data, so they are dropped and do not reset
+the stale timer. A larger step after a longer gap is a jump over lost frames. :class:`LoopStats` keeps the
 per-cycle compute time, latency and deadline misses. :class:`Supervisor` turns health
 into the gateway mode, with hysteresis on the way back.
 """
 
 from __future__ import annotations
 
+import math
 from array import array
 from dataclasses import dataclass, field
 
 import numpy as np
+
+from .config import SupervisionConfig
 
 MODE_INIT, MODE_RUN, MODE_SAFE, MODE_STOPPED = 0, 1, 2, 3
 MODE_NAMES = {MODE_INIT: "init", MODE_RUN: "run", MODE_SAFE: "safe", MODE_STOPPED: "stopped"}
@@ -24,7 +31,15 @@ FLAG_CRC = 1 << 2
 FLAG_COUNTER = 1 << 3
 FLAG_DEADLINE = 1 << 4
 FLAG_VALVE_STATUS_STALE = 1 << 5
-FLAG_INCOMPLETE = 1 << 6
+FLAG_INCOMPLETE = 1 << 6  # no complete sample (Encoder + Pressures) within the timeout
+FLAG_SENSOR = 1 << 7  # a reading out of range, jumping or stuck
+FLAG_SUPPLY_LOW = 1 << 8  # supply below supply_low_fraction: degraded
+FLAG_VALVE = 1 << 9  # the valve does not follow the commands
+FLAG_BUS = 1 << 10  # send or receive errors on the bus
+
+#: Largest alive-counter step still taken as "frames lost" rather than "out of order".
+MAX_DELTA_COUNTER = 7
+FRAME_OK, FRAME_LOST, FRAME_REPEAT, FRAME_OLD = "ok", "lost", "repeat", "old"
 
 
 def percentiles_us(samples: array | list[float]) -> dict[str, float | None]:
@@ -44,7 +59,11 @@ class _Track:
     last_t: float | None = None
     last_counter: int | None = None
     frames: int = 0
-    counter_errors: int = 0
+    counter_jumps: int = 0  # gaps not explained by frames discarded here
+    frames_lost: int = 0
+    repeats: int = 0
+    out_of_order: int = 0
+    discarded: int = 0  # since the last good frame (bad CRC, DLC): not lost, rejected
     stale: bool = True  # nothing received yet
     stale_events: int = 0
     periods: array = field(default_factory=lambda: array("d"))
@@ -60,19 +79,39 @@ class FrameMonitor:
     def set_timeout(self, frame_id: int, timeout_s: float) -> None:
         self.tracks[frame_id].timeout_s = timeout_s
 
-    def on_frame(self, frame_id: int, t_s: float, counter: int) -> bool:
-        """Book a valid frame received at ``t_s``; return False on a counter jump or repeat."""
+    def on_frame(self, frame_id: int, t_s: float, counter: int) -> str:
+        """Book a frame that passed its CRC, received at ``t_s``; return its verdict.
+
+        Returns
+        -------
+        str
+            ``FRAME_OK`` or ``FRAME_LOST`` (fresh: use it), ``FRAME_REPEAT`` or
+            ``FRAME_OLD`` (not fresh: drop it).
+        """
         tr = self.tracks[frame_id]
-        ok = True
-        if tr.last_counter is not None and (counter - tr.last_counter) % 16 != 1:
-            tr.counter_errors += 1
-            ok = False
-        if tr.last_t is not None:
+        verdict = FRAME_OK
+        if tr.last_counter is not None:
+            delta = (counter - tr.last_counter) % 16
+            if delta == 0:
+                tr.repeats += 1
+                return FRAME_REPEAT
+            if delta > MAX_DELTA_COUNTER and t_s - tr.last_t < 2 * tr.cycle_s:
+                tr.out_of_order += 1
+                return FRAME_OLD
+            if delta - 1 > tr.discarded:
+                tr.counter_jumps += 1
+                tr.frames_lost += delta - 1 - tr.discarded
+                verdict = FRAME_LOST
             tr.periods.append(t_s - tr.last_t)
+        tr.discarded = 0
         tr.last_t, tr.last_counter = t_s, counter
         tr.frames += 1
         tr.stale = False
-        return ok
+        return verdict
+
+    def on_discard(self, frame_id: int) -> None:
+        """A frame of this message arrived but was rejected (CRC, length): not a loss."""
+        self.tracks[frame_id].discarded += 1
 
     def check(self, t_s: float) -> set[int]:
         """The messages stale at ``t_s``; a fresh-to-stale change counts one stale event."""
@@ -95,7 +134,10 @@ class FrameMonitor:
                 "period_us": percentiles_us(tr.periods),
                 "period_mean_us": None if p is None else float(p.mean() * 1e6),
                 "jitter_us": None if p is None else float(np.std(p) * 1e6),
-                "counter_errors": tr.counter_errors,
+                "counter_jumps": tr.counter_jumps,
+                "frames_lost": tr.frames_lost,
+                "counter_repeats": tr.repeats,
+                "out_of_order": tr.out_of_order,
                 "stale_events": tr.stale_events,
                 "timeout_us": tr.timeout_s * 1e6,
             }
@@ -157,3 +199,103 @@ class Supervisor:
 
     def stop(self) -> None:
         self.mode = MODE_STOPPED
+
+
+class SampleChecks:
+    """Plausibility of each sensor sample, the supply, and whether the valve follows.
+
+    Pure: every call takes what it judges as arguments. Limits come from the
+    configuration's ``[supervision]`` section (angles in rad, pressures in Pa, commands
+    in V). A reading is implausible when it is
+
+    - out of range: angle outside ``[angle_min_rad, angle_max_rad]``, a pressure outside
+      ``[0, pressure_max_pa]`` or not finite;
+    - jumping: ``|q_k - q_(k-n)| / (n T) > angle_rate_max_rad_s`` over the ``n`` periods
+      since the last sample (an offset appearing, a burst of noise);
+    - stuck: an angle unchanged for ``stuck_samples`` samples in a row while the valve is
+      open by at least ``stuck_command_v``, or a pressure unchanged while the boom
+      travelled ``stuck_travel_rad`` (gravity's load, hence the pressure, changes with
+      the angle); stuck until the value changes. A pressure at the supply or tank
+      pressure (a relief or anti-cavitation valve open) is not taken as stuck.
+    """
+
+    def __init__(self, sup: SupervisionConfig, supply_nominal_pa: float, tank_pa: float,
+                 period_s: float) -> None:
+        self.sup = sup
+        self.tank_pa = tank_pa
+        self.supply_nominal_pa = supply_nominal_pa
+        self.period_s = period_s
+        self._last_angle: float | None = None
+        self._angle_same = 0  # samples the angle has not changed with the valve open
+        self._moved_from = [0.0, 0.0, 0.0]  # the angle when each pressure last changed
+        self._last_raw: list[float | None] = [None, None, None]
+        self._stuck = [False, False, False]
+        self._valve_mismatch = self._valve_ok = 0
+        self._valve_fault = False
+        self._commands = [0.0] * max(1, round(sup.valve_response_s / period_s))
+        self._ci = 0
+
+    def sample(self, angle_rad: float, p1_pa: float, p2_pa: float, supply_pa: float,
+               steps: int, command_v: float) -> str | None:
+        """Why the sample is implausible (``range``, ``jump``, ``stuck``), or None."""
+        s = self.sup
+        values = (angle_rad, p1_pa, p2_pa)
+        if not all(math.isfinite(v) for v in values):
+            return "range"
+        why = None
+        if not s.angle_min_rad <= angle_rad <= s.angle_max_rad or \
+                not (0.0 <= p1_pa <= s.pressure_max_pa and 0.0 <= p2_pa <= s.pressure_max_pa):
+            why = "range"
+        last, self._last_angle = self._last_angle, angle_rad
+        if why is None and last is not None and steps <= MAX_DELTA_COUNTER and \
+                abs(angle_rad - last) > s.angle_rate_max_rad_s * steps * self.period_s:
+            why = "jump"
+        # The angle: unchanged while the valve is open. A pressure: unchanged while the
+        # boom travelled stuck_travel_rad (the load, hence the pressure, changes with it).
+        if angle_rad != self._last_raw[0]:
+            self._angle_same, self._stuck[0] = 0, False
+        elif abs(command_v) >= s.stuck_command_v:
+            self._angle_same += 1
+            self._stuck[0] = self._stuck[0] or self._angle_same >= s.stuck_samples
+        for i, v in ((1, p1_pa), (2, p2_pa)):
+            held = not self.tank_pa * 1.01 < v < supply_pa * 0.99
+            if v != self._last_raw[i] or held:
+                self._moved_from[i], self._stuck[i] = angle_rad, False
+            elif abs(angle_rad - self._moved_from[i]) >= s.stuck_travel_rad:
+                self._stuck[i] = True
+        self._last_raw = [angle_rad, p1_pa, p2_pa]
+        if why is None and any(self._stuck):
+            why = "stuck"
+        return why
+
+    def supply(self, supply_pa: float) -> tuple[bool, bool]:
+        """``(low, too_low)``: below ``supply_low_fraction`` and ``supply_min_fraction``."""
+        r = supply_pa / self.supply_nominal_pa if math.isfinite(supply_pa) else 0.0
+        return r < self.sup.supply_low_fraction, r < self.sup.supply_min_fraction
+
+    def command(self, command_v: float) -> None:
+        """Book the command sent this cycle (V), for the valve check."""
+        self._commands[self._ci] = command_v
+        self._ci = (self._ci + 1) % len(self._commands)
+
+    def valve(self, following: bool, spool_v: float, commanding: bool) -> bool:
+        """Book one ValveStatus; True from ``valve_fault_frames`` frames in a row in which
+        the valve did not follow until as many in a row in which it did. The spool must lie within
+        ``valve_tolerance_v`` of the range of the commands sent over the last
+        ``valve_response_s`` (a spool takes that long to get there), and the valve must
+        say it follows while ``commanding``."""
+        tol = self.sup.valve_tolerance_v
+        lo, hi = min(self._commands), max(self._commands)
+        ok = lo - tol <= spool_v <= hi + tol and (following or not commanding)
+        if ok:
+            self._valve_ok += 1
+            self._valve_mismatch = 0
+        else:
+            self._valve_mismatch += 1
+            self._valve_ok = 0
+        n = self.sup.valve_fault_frames
+        if self._valve_mismatch >= n:
+            self._valve_fault = True
+        elif self._valve_ok >= n:
+            self._valve_fault = False
+        return self._valve_fault

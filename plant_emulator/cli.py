@@ -101,8 +101,22 @@ def _cmd_open_loop(args: argparse.Namespace) -> int:
     return 0
 
 
+def interface_down(interface: str | None, channel: str | None) -> str | None:
+    """Why a SocketCAN channel cannot carry frames (missing or down), or None if it can."""
+    if interface != "socketcan" or not channel:
+        return None
+    try:
+        flags = int(Path(f"/sys/class/net/{channel}/flags").read_text(), 16)
+    except (OSError, ValueError):
+        return f"no such CAN interface {channel!r}"
+    return None if flags & 0x1 else f"CAN interface {channel} is down (ip link set up {channel})"
+
+
 def open_bus(args: argparse.Namespace, **kwargs) -> can.BusABC:
     """The bus named by python-can's standard options, config file or environment."""
+    why = interface_down(getattr(args, "interface", None), getattr(args, "channel", None))
+    if why:
+        raise BusError(f"cannot open CAN bus: {why}")
     try:
         return can.cli.create_bus_from_namespace(args, **kwargs)
     except (argparse.ArgumentError, can.CanError, ValueError, OSError, ImportError) as exc:
@@ -123,7 +137,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     import threading
 
     from .codec import PlantCodec, load_dbc
-    from .node import Emulator, EmulatorOptions
+    from .faults import Scenario, load_scenario, parse_fault
+    from .node import BusDown, Emulator, EmulatorOptions
     from .sensors import make_plant
 
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
@@ -132,22 +147,38 @@ def _cmd_run(args: argparse.Namespace) -> int:
         raise InputError(f"--null-after must be >= 1 period, got {args.null_after}")
     codec = PlantCodec(load_dbc(args.dbc))
     plant = make_plant(args.sensing, args.seed, args.params)
+    scenario = load_scenario(args.faults) if args.faults else Scenario(seed=args.seed)
+    scenario = Scenario(scenario.faults + tuple(parse_fault(f) for f in args.fault),
+                        scenario.seed)
     options = EmulatorOptions(mode=args.mode, null_after_periods=args.null_after,
                               lockstep_timeout_s=args.lockstep_timeout, duration_s=args.duration)
     stop = threading.Event()
     for sig in (signal.SIGINT, signal.SIGTERM):
         signal.signal(sig, lambda *_: stop.set())
+    # A valve listens to its command and the gateway's status only: on SocketCAN the
+    # kernel drops the rest, so other traffic (a flood) costs this process nothing.
+    if getattr(args, "can_filters", None) is None:  # can.cli's --filter, if given, wins
+        args.can_filters = [{"can_id": fid, "can_mask": 0x7FF, "extended": False}
+                            for fid in (codec.command.frame_id, codec.gateway_status_id)]
     bus = open_bus(args)
+    emulator = Emulator(bus, codec, plant, options, faults=scenario)
+    error = None
     try:
         print(f"plant emulator: {args.mode}, sensing {args.sensing}, "
-              f"period {codec.cycle_s('Encoder') * 1e3:g} ms", file=sys.stderr)
-        stats = Emulator(bus, codec, plant, options).run(stop)
+              f"period {codec.cycle_s('Encoder') * 1e3:g} ms, "
+              f"{len(scenario.faults)} faults scheduled", file=sys.stderr)
+        emulator.run(stop)
+    except BusDown as exc:
+        error = exc
     finally:
         bus.shutdown()
-    doc = stats.as_dict()
+    doc = emulator.stats.as_dict()
     print(json.dumps(doc))
     if args.stats_json:
         Path(args.stats_json).write_text(json.dumps(doc, indent=2) + "\n")
+    if error is not None:
+        print(f"error: {error}", file=sys.stderr)
+        return 1
     return 0
 
 
@@ -188,6 +219,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="wall seconds to wait for a command in lockstep (default 1)")
     r.add_argument("--dbc", default=None, help="DBC file (default: the project's)")
     r.add_argument("--stats-json", help="write the final statistics to this file")
+    r.add_argument("--faults", metavar="SCENARIO.toml",
+                   help="fault injection scenario (TOML [[fault]] tables; see README)")
+    r.add_argument("--fault", action="append", default=[], metavar="KIND[:TARGET][@T0[-T1]][,k=v]",
+                   help="one fault, e.g. drop:sensors@2-4,rate=0.2 (repeatable)")
     r.set_defaults(func=_cmd_run)
     return parser
 

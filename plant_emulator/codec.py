@@ -48,6 +48,14 @@ def data_id(frame_id: int, counter: int) -> int:
     return (frame_id + 16 * counter) & 0xFF
 
 
+def protect(frame_id: int, data: bytes, counter: int) -> bytes:
+    """``data`` with alive counter ``counter`` and the CRC that goes with it."""
+    payload = bytearray(data)
+    payload[1] = (payload[1] & 0xF0) | (counter & 0x0F)
+    payload[0] = e2e_crc(frame_id, payload)
+    return bytes(payload)
+
+
 def load_dbc(path: str | Path | None = None) -> cantools.database.can.Database:
     """Load the DBC strictly; a missing message raises :class:`ConfigError` naming it."""
     path = Path(path or os.environ.get("HIL_DBC") or DEFAULT_DBC)
@@ -95,9 +103,7 @@ class PlantCodec:
     def _build(self, msg, counter: int, values: dict) -> bytes:
         values["E2E_CRC"] = 0
         values["E2E_Counter"] = counter & 0x0F
-        payload = bytearray(msg.encode(values, scaling=True, strict=False))
-        payload[0] = e2e_crc(msg.frame_id, payload)
-        return bytes(payload)
+        return protect(msg.frame_id, msg.encode(values, scaling=True, strict=False), counter)
 
     def encode_encoder(self, counter: int, angle_rad: float, velocity_rad_s: float | None) -> bytes:
         lim = self._angle_lim

@@ -227,6 +227,15 @@ class Plant:
         self.t_s += dt_s
 
     @property
+    def supply_pressure_pa(self) -> float:
+        return float(self._p[_PS])
+
+    @supply_pressure_pa.setter
+    def supply_pressure_pa(self, value_pa: float) -> None:
+        """Change the supply pressure (Pa) from now on, as a failing pump would."""
+        self._p[_PS] = float(value_pa)
+
+    @property
     def angle_rad(self) -> float:
         return float(self.x[0])
 

@@ -20,21 +20,30 @@ a valid command. Bad frames are counted by kind, never raised.
 
 from __future__ import annotations
 
+import errno
 import logging
 import threading
 import time
 from collections import Counter
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from typing import Callable
 
 import can
 
 from .codec import (MODE_CONTROL, MODE_STOP, STATE_FOLLOWING, STATE_NULL, TRUTH_NAMES, CommandError,
-                    PlantCodec)
+                    PlantCodec, protect)
+from .faults import FaultInjector, Scenario
+from .params import PlantEmulatorError
 from .sensors import SensedPlant
 
 log = logging.getLogger(__name__)
+#: errno values of a send or receive on an interface that is down or gone.
+BUS_DOWN_ERRNOS = (errno.ENETDOWN, errno.ENODEV, errno.ENXIO)
 FRAME_LOG_LEVEL = 5  # below DEBUG, as python-can does for per-frame messages
+
+
+class BusDown(PlantEmulatorError):
+    """The CAN interface went down or away while running."""
 
 
 @dataclass(frozen=True)
@@ -54,22 +63,30 @@ class EmulatorStats:
     null_entries: int = 0
     bad_frames: Counter = field(default_factory=Counter)
     send_errors: int = 0
+    receive_errors: int = 0
+    commands_ignored: int = 0
     wall_s: float = 0.0
     final_state: str = "null"
+    fault_events: list = field(default_factory=list)
+    faults_injected: dict = field(default_factory=dict)
 
     def as_dict(self) -> dict:
         return {"periods": self.periods, "commands": self.commands,
                 "final_state": self.final_state,
                 "missed_periods": self.missed_periods, "late_commands": self.late_commands,
                 "null_entries": self.null_entries, "bad_frames": dict(self.bad_frames),
-                "send_errors": self.send_errors, "wall_s": self.wall_s}
+                "send_errors": self.send_errors, "receive_errors": self.receive_errors,
+                "commands_ignored": self.commands_ignored,
+                "wall_s": self.wall_s, "faults_injected": self.faults_injected,
+                "fault_events": self.fault_events}
 
 
 class Emulator:
     """Valve, cylinder and sensors behind one CAN bus."""
 
     def __init__(self, bus: can.BusABC, codec: PlantCodec, plant: SensedPlant,
-                 options: EmulatorOptions, clock: Callable[[], float] = time.monotonic) -> None:
+                 options: EmulatorOptions, clock: Callable[[], float] = time.monotonic,
+                 faults: Scenario | None = None) -> None:
         self.bus = bus
         self.codec = codec
         self.plant = plant
@@ -87,6 +104,11 @@ class Emulator:
         self._status_counter = 0
         self._truth_counter = 0
         self._got_command_for_k = False
+        self._sent_counter = -1  # alive counter of this sample's Encoder frame
+        self._ps_nominal = plant.params.supply.supply_pressure_pa
+        ids = {m.name: m.frame_id for m in (codec.encoder, codec.pressures, codec.valve_status,
+                                             codec.truth)}
+        self.faults = FaultInjector(faults or Scenario(), ids, protect)
 
     # -- I/O wrappers --------------------------------------------------------------
     def _send(self, frame_id: int, data: bytes) -> None:
@@ -95,9 +117,12 @@ class Emulator:
                           timeout=self.period_s)
         except can.CanError as exc:  # e.g. ENOBUFS: full tx queue
             self.stats.send_errors += 1
+            if getattr(exc, "error_code", None) in BUS_DOWN_ERRNOS:
+                raise BusDown(f"CAN bus went down: {exc}") from exc
             log.debug("send of 0x%03X failed: %s", frame_id, exc)
 
-    def _handle(self, msg: can.Message) -> None:
+    def on_message(self, msg: can.Message) -> None:
+        """Dispatch one received frame: valve commands are used, the rest ignored."""
         if msg.is_error_frame or msg.is_remote_frame:
             self.stats.bad_frames["error_or_remote"] += 1
             return
@@ -110,12 +135,15 @@ class Emulator:
             self.stats.bad_frames[exc.kind] += 1
             return
         self.stats.commands += 1
+        if self.faults.commands_ignored():
+            self.stats.commands_ignored += 1
+            return
         if cmd.mode == MODE_STOP:  # the gateway is leaving: null now, whatever the sample
             self._u, self._state = 0.0, STATE_NULL
             self._since_command = 0
             self._got_command_for_k = True
             return
-        if cmd.source_counter != self._k & 0x0F:
+        if cmd.source_counter != self._sent_counter:
             self.stats.late_commands += 1
             if self.opt.mode == "lockstep":
                 return
@@ -125,28 +153,51 @@ class Emulator:
         self._got_command_for_k = True
 
     # -- one period ------------------------------------------------------------------
-    def _send_samples(self) -> None:
+    def _spool_v(self) -> float:
+        stuck = self.faults.stuck_spool_v()
+        if stuck is not None:
+            return stuck
+        return float(self.plant.plant.x[4]) if self.plant.params.valve.spool_dynamics \
+            else self._u
+
+    def send_samples(self) -> None:
+        """Start period ``k``: switch faults, then send status, sensor and truth frames."""
+        t_s = self._k * self.period_s
+        for ev in self.faults.begin_period(self._k, t_s):
+            wall = time.time()
+            self.stats.fault_events.append({**asdict(ev), "wall_time": wall})
+            log.warning("fault %s %s at sample %d (t = %.3f s, counter %d, wall %.6f)",
+                        ev.fault, ev.what, ev.sample, ev.t_s, ev.sample & 0x0F, wall)
+        ps = self.faults.supply_pressure_pa(self._ps_nominal)
+        if ps != self.plant.plant.supply_pressure_pa:
+            self.plant.plant.supply_pressure_pa = ps
+        frames = []
         # Status first, so that a gateway knows the plant's clock before the first sample.
         if self._k % self.status_every == 0:
-            self._send(self.codec.valve_status.frame_id, self.codec.encode_valve_status(
+            frames.append((self.codec.valve_status.frame_id, self.codec.encode_valve_status(
                 self._status_counter, self._state, self.opt.mode == "lockstep",
-                float(self.plant.plant.x[4]) if self.plant.params.valve.spool_dynamics
-                else self._u, self.stats.missed_periods, sum(self.stats.bad_frames.values())))
+                self._spool_v(), self.stats.missed_periods, sum(self.stats.bad_frames.values()))))
             self._status_counter += 1
         r = self.plant.read()
         k = self._k & 0x0F
-        ps = self.plant.params.supply.supply_pressure_pa
-        encoder = self.codec.encode_encoder(k, r.angle_rad, r.velocity_rad_s)
-        pressures = self.codec.encode_pressures(k, r.pressure_a_pa, r.pressure_b_pa, ps)
-        self._send(self.codec.encoder.frame_id, encoder)  # both built first: sent together
-        self._send(self.codec.pressures.frame_id, pressures)
+        fault = self.faults.sensor
+        vel = None if r.velocity_rad_s is None else fault("velocity", r.velocity_rad_s)
+        frames.append((self.codec.encoder.frame_id, self.codec.encode_encoder(
+            k, fault("angle", r.angle_rad), vel)))
+        frames.append((self.codec.pressures.frame_id, self.codec.encode_pressures(
+            k, fault("pressure_a", r.pressure_a_pa), fault("pressure_b", r.pressure_b_pa),
+            fault("supply", ps))))
         if self._k % self.truth_every == 0:
             i = self._truth_counter % len(TRUTH_NAMES)
-            self._send(self.codec.truth.frame_id,
-                       self.codec.encode_truth(self._truth_counter, i, self._truth[i]))
+            frames.append((self.codec.truth.frame_id,
+                           self.codec.encode_truth(self._truth_counter, i, self._truth[i])))
             self._truth_counter += 1
+        for fid, data in self.faults.frames(frames):  # all built first: sent back to back
+            self._send(fid, data)
+        self._sent_counter = self.faults.counters[self.codec.encoder.frame_id]
 
-    def _advance(self) -> None:
+    def advance(self) -> None:
+        """End period ``k``: book a missing command, integrate the plant over one period."""
         if not self._got_command_for_k:
             self.stats.missed_periods += 1
             self._since_command += 1
@@ -156,7 +207,8 @@ class Emulator:
                 self.stats.null_entries += 1
                 log.info("no valid valve command for %d periods: spool to null",
                          self._since_command)
-        self.plant.advance(self._u, self.period_s)
+        stuck = self.faults.stuck_spool_v()
+        self.plant.advance(self._u if stuck is None else stuck, self.period_s)
         self._k += 1
         self.stats.periods += 1
         self._got_command_for_k = False
@@ -165,15 +217,25 @@ class Emulator:
         d = self.opt.duration_s
         return stop.is_set() or (d is not None and self._k * self.period_s >= d - 1e-12)
 
+    def _recv(self, timeout: float) -> can.Message | None:
+        try:
+            return self.bus.recv(timeout=timeout)
+        except can.CanOperationError as exc:
+            self.stats.receive_errors += 1
+            if exc.error_code in BUS_DOWN_ERRNOS:
+                raise BusDown(f"CAN bus went down: {exc}") from exc
+            log.debug("receive failed: %s", exc)
+            return None
+
     def _drain_until(self, deadline: float, stop: threading.Event,
                      until_command: bool = False) -> None:
         while not stop.is_set():
             remaining = deadline - self.clock()
             if remaining <= 0.0:
                 return
-            msg = self.bus.recv(timeout=remaining)
+            msg = self._recv(remaining)
             if msg is not None:
-                self._handle(msg)
+                self.on_message(msg)
                 if until_command and self._got_command_for_k:
                     return
 
@@ -181,45 +243,58 @@ class Emulator:
         """Lockstep: hold at t = 0 until a gateway is on the bus (its status or command)."""
         ids = {self.codec.command.frame_id, self.codec.gateway_status_id}
         while not stop.is_set():
-            msg = self.bus.recv(timeout=0.1)
+            msg = self._recv(0.1)
             if msg is not None and msg.arbitration_id in ids:
                 if msg.arbitration_id == self.codec.command.frame_id:
-                    self._handle(msg)
+                    self.on_message(msg)
                 return
 
     def run(self, stop: threading.Event) -> EmulatorStats:
-        """Run until ``stop`` is set or the duration is reached; return the statistics."""
+        """Run until ``stop`` is set or the duration is reached; return the statistics.
+
+        Raises
+        ------
+        BusDown
+            When the interface goes away; ``stats`` holds the run up to then.
+        """
         start = self.clock()
+        try:
+            self._run(stop, start)
+        finally:
+            self.stats.wall_s = self.clock() - start
+            self.stats.faults_injected = dict(self.faults.injected)
+            self.stats.final_state = {STATE_NULL: "null", STATE_FOLLOWING: "following"}.get(
+                self._state, "fault")
+        return self.stats
+
+    def _run(self, stop: threading.Event, start: float) -> None:
         if self.opt.mode == "lockstep":
             self._wait_for_gateway(stop)
             while not self._done(stop):
-                self._send_samples()
+                self.send_samples()
                 self._drain_until(self.clock() + self.opt.lockstep_timeout_s, stop,
                                   until_command=True)
                 if stop.is_set():
                     break
-                self._advance()
+                self.advance()
         else:
             next_t = start
             while not self._done(stop):
-                self._send_samples()
+                self.send_samples()
                 next_t += self.period_s
                 self._drain_until(next_t, stop)
                 if stop.is_set():
                     break
-                self._advance()
+                self.advance()
                 late = self.clock() - next_t
                 if late > self.period_s:  # far behind: do not try to catch up in a burst
                     next_t = self.clock()
-        self.stats.wall_s = self.clock() - start
-        self.stats.final_state = {STATE_NULL: "null", STATE_FOLLOWING: "following"}.get(
-            self._state, "fault")
-        return self.stats
 
 
 def start_in_thread(bus: can.BusABC, mode: str = "realtime", duration_s: float | None = None,
                     sensing: str = "dbc", seed: int = 0, params: str | None = None,
-                    dbc: str | None = None) -> tuple[threading.Thread, threading.Event, Emulator]:
+                    dbc: str | None = None, faults: Scenario | None = None,
+                    lockstep_timeout_s: float = 1.0) -> tuple[threading.Thread, threading.Event, Emulator]:
     """Run an emulator on ``bus`` in a daemon thread (for an in-process virtual bus).
 
     Returns the thread, the event that stops it, and the emulator (its ``stats``).
@@ -228,7 +303,8 @@ def start_in_thread(bus: can.BusABC, mode: str = "realtime", duration_s: float |
     from .sensors import make_plant
 
     emulator = Emulator(bus, PlantCodec(load_dbc(dbc)), make_plant(sensing, seed, params),
-                        EmulatorOptions(mode=mode, duration_s=duration_s))
+                        EmulatorOptions(mode=mode, duration_s=duration_s,
+                                        lockstep_timeout_s=lockstep_timeout_s), faults=faults)
     stop = threading.Event()
     thread = threading.Thread(target=emulator.run, args=(stop,), name="plant-emulator",
                               daemon=True)

@@ -49,7 +49,7 @@ def test_lockstep_can_loop_adds_nothing_but_dbc_quantisation():
     loop = report["loop"]
     assert report["plant_clock"] == "lockstep"
     assert loop["cycles"] == 5000 and loop["safe_state_entries"] == 0
-    assert loop["crc_errors"] == loop["counter_errors"] == loop["stale_events"] == 0
+    assert loop["crc_errors"] == loop["counter_jumps"] == loop["stale_events"] == 0
     assert report["parameters"]["true"][0] == pytest.approx(1.3867, abs=1e-4)
     assert emulator.stats.missed_periods == 0 and emulator.stats.late_commands == 0
 
@@ -100,7 +100,7 @@ def feed_sample(node, plant_codec, clock, k, angle=0.17, corrupt=False):
                       (0x102, plant_codec.encode_pressures(k, p1, p2, 7e6))):
         node.on_message(can.Message(arbitration_id=fid, data=data, is_extended_id=False,
                                     timestamp=clock.t))
-    node._check_health(clock.t)
+    node.check_health(clock.t)
 
 
 def commands(sniffer):
@@ -119,7 +119,7 @@ def test_stale_sensors_send_null_and_recover_with_hysteresis(rig):
     assert node.supervisor.mode == MODE_RUN
     assert all(c["Mode"] == 1 for c in commands(sniffer))
     clock.t += 5.5e-3  # sensors silent for more than 5 cycle times
-    node._check_health(clock.t)
+    node.check_health(clock.t)
     assert node.supervisor.mode == MODE_SAFE
     sent = commands(sniffer)
     assert sent and sent[-1]["Mode"] == 0 and sent[-1]["Command"] == 0.0
@@ -145,8 +145,13 @@ def test_crc_error_is_counted_and_never_controls(rig):
     commands(sniffer)
     feed_sample(node, pc, clock, 25 & 15, corrupt=True)
     assert node.report(0.0)["loop"]["crc_errors"] == 1
-    assert node.counts["incomplete_samples"] == 1
     assert commands(sniffer) == []  # no command from a sample that failed its check
+    clock.t += 1e-3
+    feed_sample(node, pc, clock, 26 & 15)
+    loop = node.report(0.0)["loop"]
+    assert loop["incomplete_samples"] == 1 and loop["samples_lost"] == 1
+    assert loop["counter_jumps"] == 0  # the gap is the discarded frame, not a loss
+    assert node.supervisor.mode == MODE_RUN and len(commands(sniffer)) == 1
 
 
 def test_emulator_returns_spool_to_null_without_commands():
@@ -155,11 +160,11 @@ def test_emulator_returns_spool_to_null_without_commands():
                         EmulatorOptions(mode="lockstep", null_after_periods=10))
     emulator._u, emulator._state = 1.5, STATE_FOLLOWING
     for _ in range(9):
-        emulator._send_samples()
-        emulator._advance()
+        emulator.send_samples()
+        emulator.advance()
     assert emulator._state == STATE_FOLLOWING and emulator._u == 1.5
-    emulator._send_samples()
-    emulator._advance()
+    emulator.send_samples()
+    emulator.advance()
     assert emulator._state == STATE_NULL and emulator._u == 0.0
     assert emulator.stats.missed_periods == 10 and emulator.stats.null_entries == 1
     bus.shutdown()
@@ -195,7 +200,7 @@ def test_repeated_sample_is_not_acted_on(rig):
         clock.t += 1e-3
     commands(sniffer)
     feed_sample(node, pc, clock, 24 & 15)  # the same sample again
-    assert node.counts["duplicate_samples"] == 1 and node._k == 24
+    assert node.report(0.0)["loop"]["counter_repeats"] == 2 and node._k == 24
     assert commands(sniffer) == []
 
 

@@ -53,6 +53,10 @@ def test_plant_params_errors_name_the_key(edit, message):
     (lambda d: d["estimator"].update(theta_initial=[30.0, 5, 1, 0, 6.7e-10, 0, 0]),
      r"theta_initial\[0\] \(I\) must lie within its bounds"),
     (lambda d: d.update(extra={}), "unknown section"),
+    (lambda d: d["supervision"].pop("give_up_s"), r"\[supervision\]: missing key 'give_up_s'"),
+    (lambda d: d["supervision"].update(angle_max_rad=1.0), "trajectory must lie inside"),
+    (lambda d: d["supervision"].update(supply_min_fraction=0.9), "supply_min_fraction <"),
+    (lambda d: d["supervision"].update(valve_tolerance_v=0.0), "valve_tolerance_v must be > 0"),
 ])
 def test_gateway_config_errors_name_the_key(edit, message):
     doc = _gateway_doc()
@@ -159,3 +163,15 @@ def test_gateway_run_rejects_bad_options_before_touching_the_bus(tmp_path):
     assert r.returncode == 2 and "--duration must be a positive" in r.stderr
     r = _run("gateway", "run", "-i", "virtual", "-c", "x", "--controller", "pid")
     assert r.returncode == 2 and "unknown controller 'pid'" in r.stderr
+    r = _run("gateway", "run", "-i", "virtual", "-c", "x", "--give-up", "-1")
+    assert r.returncode == 2 and "--give-up must be >= 0" in r.stderr
+
+
+def test_plant_run_rejects_a_bad_fault_before_touching_the_bus(tmp_path):
+    r = _run("plant_emulator", "run", "-i", "virtual", "-c", "x", "--fault", "drop:Nope")
+    assert r.returncode == 2 and "fault drop needs target" in r.stderr
+    scenario = tmp_path / "s.toml"
+    scenario.write_text("[[fault]]\nkind = 'noise'\ntarget = 'angle'\nvalue = -1.0\n")
+    r = _run("plant_emulator", "run", "-i", "virtual", "-c", "x", "--faults", str(scenario))
+    assert r.returncode == 2 and "fault[0]: noise needs value = rms > 0" in r.stderr
+    assert r.stderr.strip().count("\n") == 0

@@ -25,16 +25,34 @@ pytestmark = pytest.mark.vcan
 DB = cantools.database.load_file(str(DEFAULT_DBC), strict=True)
 
 
+@pytest.fixture(autouse=True)
+def no_leftover_processes():
+    """Whatever a test started and left running is killed, so the next one has the bus."""
+    yield
+    for proc in STARTED:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait(timeout=30)
+    STARTED.clear()
+
+
+STARTED: list[subprocess.Popen] = []
+
+
+def _start(*cmd):
+    proc = subprocess.Popen([sys.executable, "-m", *cmd], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True)
+    STARTED.append(proc)
+    return proc
+
+
 def emulator(*args):
-    return subprocess.Popen([sys.executable, "-m", "plant_emulator", "run", "-i", "socketcan",
-                             "-c", "vcan0", "--mode", "lockstep", *args],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return _start("plant_emulator", "run", "-i", "socketcan", "-c", "vcan0", "--mode",
+                  "lockstep", *args)
 
 
 def gateway(*args):
-    return subprocess.Popen([sys.executable, "-m", "gateway", "run", "-i", "socketcan",
-                             "-c", "vcan0", *args],
-                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return _start("gateway", "run", "-i", "socketcan", "-c", "vcan0", *args)
 
 
 def stop(proc, sig=signal.SIGINT, timeout=60):
@@ -157,3 +175,133 @@ def test_demo_uses_vcan0_when_it_is_up(tmp_path):
     assert "vcan0 is up" in r.stdout
     assert (tmp_path / "report.json").exists() and (tmp_path / "demo.png").exists()
     assert len(list(can.LogReader(str(tmp_path / "traffic.blf")))) > 2000
+
+
+# -- bad input from outside, on real SocketCAN ------------------------------------------
+
+def test_cangen_flood_is_counted_and_does_not_disturb_the_loop(tmp_path):
+    """30 s of random extended frames (random ID, length and data) from cangen while the
+    lockstep loop runs and logs. The rate is what this VM holds: under TCG cangen itself
+    tops out near 950 frames/s, and the gateway, logging every frame, keeps up with
+    about 550; a 1 ms gap gives about 530."""
+    plant = emulator("--sensing", "dbc")
+    log, report = tmp_path / "traffic.log", tmp_path / "report.json"
+    gw = gateway("--duration", "1000", "--log", str(log), "--report", str(report))
+    wait_for_frames(log, 3000)
+    n = 16000
+    t0 = time.monotonic()
+    flood = subprocess.run(["cangen", "vcan0", "-e", "-I", "r", "-L", "r", "-D", "r",
+                            "-g", "1", "-n", str(n)], timeout=600)
+    flood_s = time.monotonic() - t0
+    assert flood.returncode == 0
+    time.sleep(1.0)
+    rc, out, err = stop(gw)
+    rep = json.loads(report.read_text())
+    loop = rep["loop"]
+    print(f"flood: {n} frames in {flood_s:.1f} s ({n / flood_s:.0f} frames/s); "
+          f"{loop['cycles']} cycles; max |e| {rep['tracking']['max_abs_error_rad']:.3e} rad; "
+          f"unknown frames counted {loop['unknown_frames']}")
+    assert rc == 0, err
+    stop(plant)
+    assert flood_s >= 25.0
+    assert loop["unknown_frames"] == n  # every foreign frame seen and counted
+    assert loop["safe_state_entries"] == 0
+    foreign = [m for m in can.LogReader(str(log)) if m.is_extended_id]
+    assert len(foreign) == n  # and logged
+    sim = simulate(load_config(), "diarc", make_plant("dbc", 0), loop["cycles"] * 1e-3, "dbc")
+    assert rep["tracking"]["max_abs_error_rad"] <= 2 * sim.summary()["tracking"][
+        "max_abs_error_rad"]
+
+
+def test_hand_made_bad_frames_are_counted_by_both_nodes(tmp_path):
+    plant = emulator("--sensing", "dbc", "--stats-json", str(tmp_path / "plant.json"))
+    log, report = tmp_path / "traffic.log", tmp_path / "report.json"
+    gw = gateway("--duration", "1000", "--log", str(log), "--report", str(report))
+    wait_for_frames(log, 3000)
+    sends = ["080#0011223344556677"] * 5 + [  # valve commands with a bad CRC
+        "101#0011",  # an encoder frame 2 bytes long
+        "123#DEADBEEF",  # an ID nobody uses
+        "101#R",  # a remote frame
+    ]
+    for frame in sends:
+        subprocess.run(["cansend", "vcan0", frame], check=True, timeout=60)
+    time.sleep(1.0)
+    rc, out, err = stop(gw)
+    assert rc == 0, err
+    rc, out, err = stop(plant)
+    stats = json.loads(out.strip().splitlines()[-1])
+    assert stats["bad_frames"]["crc"] == 5
+    loop = json.loads(report.read_text())["loop"]
+    assert loop["wrong_dlc"] == 1 and loop["unknown_frames"] == 2
+    assert loop["safe_state_entries"] == 0
+
+
+def test_interface_going_down_stops_both_with_an_error_and_intact_logs(tmp_path):
+    plant = emulator("--sensing", "dbc")
+    log, report = tmp_path / "traffic.blf", tmp_path / "report.json"
+    gw = gateway("--duration", "1000", "--log", str(log), "--report", str(report))
+    try:  # candump -n returns after that many frames: the loop is running
+        subprocess.run(["candump", "-n", "3000", "vcan0"], stdout=subprocess.DEVNULL,
+                       check=True, timeout=600)
+        subprocess.run(["ip", "link", "set", "vcan0", "down"], check=True)
+        out, err = gw.communicate(timeout=120)
+        assert gw.returncode == 1 and "error: CAN bus went down" in err, err
+        pout, perr = plant.communicate(timeout=120)
+        assert plant.returncode == 1 and "error: CAN bus went down" in perr, perr
+    finally:
+        subprocess.run(["ip", "link", "set", "vcan0", "up"], check=True)
+    rep = json.loads(report.read_text())
+    assert "went down" in rep["error"] and rep["loop"]["cycles"] > 500
+    frames = list(can.LogReader(str(log)))  # the BLF was closed properly
+    assert sum(m.arbitration_id == 0x101 for m in frames) >= rep["loop"]["cycles"]
+
+
+def test_sigkill_of_the_plant_makes_the_gateway_safe_then_give_up(tmp_path):
+    plant = emulator("--sensing", "dbc")
+    log, report = tmp_path / "traffic.log", tmp_path / "report.json"
+    gw = gateway("--duration", "1000", "--give-up", "3", "--log", str(log),
+                 "--report", str(report))
+    wait_for_frames(log, 3000)
+    plant.send_signal(signal.SIGKILL)
+    plant.wait(timeout=30)
+    out, err = gw.communicate(timeout=300)
+    assert gw.returncode == 1 and "no sensor sample" in err, err
+    rep = json.loads(report.read_text())
+    assert rep["loop"]["safe_state_entries"] == 1 and rep["loop"]["final_mode"] == "stopped"
+    frames = list(can.LogReader(str(log)))
+    cmds = [DB.decode_message(0x080, bytes(m.data), decode_choices=False)
+            for m in frames if m.arbitration_id == 0x080]
+    assert cmds[-2]["Mode"] == 0 and cmds[-1]["Mode"] == 2  # null, then the stop
+
+
+def test_sigkill_of_the_gateway_nulls_the_valve_and_leaves_a_readable_log(tmp_path):
+    plant = emulator("--sensing", "dbc", "--lockstep-timeout", "0.05")
+    log = tmp_path / "traffic.log"
+    gw = gateway("--duration", "1000", "--log", str(log))
+    wait_for_frames(log, 3000)
+    gw.send_signal(signal.SIGKILL)
+    gw.wait(timeout=30)
+    frames = list(can.LogReader(str(log)))  # whole lines only, up to the last flush
+    assert len(frames) >= 3000
+    for m in frames:
+        DB.decode_message(m.arbitration_id, bytes(m.data))
+    time.sleep(2.0)  # at 0.05 s per silent lockstep period: 40 periods without commands
+    rc, out, err = stop(plant, signal.SIGTERM)
+    assert rc == 0, err
+    stats = json.loads(out.strip().splitlines()[-1])
+    assert stats["final_state"] == "null" and stats["missed_periods"] >= 10
+
+
+def test_a_down_or_missing_interface_at_start_is_one_line_and_exit_2():
+    subprocess.run(["ip", "link", "add", "dev", "vcan1", "type", "vcan"], check=True)
+    try:  # a new interface starts down
+        for cmd in (["gateway", "run"], ["plant_emulator", "run"]):
+            r = subprocess.run([sys.executable, "-m", *cmd, "-i", "socketcan", "-c", "vcan1",
+                                "--duration", "1"], capture_output=True, text=True, timeout=300)
+            assert r.returncode == 2 and r.stderr.strip() == \
+                "error: cannot open CAN bus: CAN interface vcan1 is down (ip link set up vcan1)"
+            r = subprocess.run([sys.executable, "-m", *cmd, "-i", "socketcan", "-c", "vcan7",
+                                "--duration", "1"], capture_output=True, text=True, timeout=300)
+            assert r.returncode == 2 and "no such CAN interface 'vcan7'" in r.stderr
+    finally:
+        subprocess.run(["ip", "link", "del", "dev", "vcan1"], check=True)

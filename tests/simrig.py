@@ -1,0 +1,114 @@
+"""The two nodes on python-can's in-process virtual bus, stepped in simulated time.
+
+One period: the emulator switches its faults and sends its frames; the gateway receives
+every frame (time-stamped on the simulated clock) and answers; it checks health later
+in the period; the emulator takes the commands and advances the plant. Nothing sleeps
+and no thread runs, so a 20 s run takes seconds and is the same every time.
+"""
+
+from __future__ import annotations
+
+import itertools
+from dataclasses import dataclass, field
+
+import can
+
+from gateway.codec import GatewayCodec, load_dbc
+from gateway.config import load_config
+from gateway.node import GatewayNode, GatewayOptions
+from gateway.timing import MODE_NAMES
+from plant_emulator.codec import PlantCodec
+from plant_emulator.codec import load_dbc as load_plant_dbc
+from plant_emulator.faults import Fault, Scenario
+from plant_emulator.node import Emulator, EmulatorOptions
+from plant_emulator.sensors import make_plant
+
+_channels = itertools.count()
+RX_DELAY_S = 50e-6  # when the gateway sees a frame, after the period starts
+HEALTH_AT_S = 520e-6  # when the gateway checks health: after its pair wait (450 us)
+
+
+class SimClock:
+    def __init__(self) -> None:
+        self.t = 0.0
+
+    def __call__(self) -> float:
+        return self.t
+
+
+@dataclass
+class Period:
+    """What happened in one period, for assertions."""
+
+    k: int
+    mode: str
+    commands: list = field(default_factory=list)  # (mode, volts, source counter)
+    status: tuple[int, int] | None = None  # GatewayStatus (mode, fault flags), if sent
+
+
+class SimRig:
+    def __init__(self, faults: tuple[Fault, ...] = (), sensing: str = "dbc", seed: int = 0,
+                 controller: str = "diarc", params: str | None = None,
+                 options: GatewayOptions | None = None, config: str = "default") -> None:
+        channel = f"simrig-{next(_channels)}"
+        self.clock = SimClock()
+        self.plant_bus = can.Bus(interface="virtual", channel=channel)
+        self.gateway_bus = can.Bus(interface="virtual", channel=channel)
+        self.emulator = Emulator(self.plant_bus, PlantCodec(load_plant_dbc()),
+                                 make_plant(sensing, seed, params),
+                                 EmulatorOptions(mode="realtime"), clock=self.clock,
+                                 faults=Scenario(tuple(faults), seed))
+        opts = options or GatewayOptions(controller=controller, duration_s=1e9)
+        self.node = GatewayNode(self.gateway_bus, GatewayCodec(load_dbc()), load_config(config),
+                                opts, clock=self.clock)
+        self.codec = GatewayCodec(load_dbc())
+        self.period_s = self.emulator.period_s
+        self.periods: list[Period] = []
+
+    def step(self) -> Period:
+        k = self.emulator._k
+        t0 = k * self.period_s
+        self.clock.t = t0
+        self.emulator.send_samples()
+        self.clock.t = t0 + RX_DELAY_S
+        while (msg := self.gateway_bus.recv(timeout=0)) is not None:
+            msg.timestamp = self.clock.t
+            self.node.on_message(msg)
+        self.clock.t = t0 + HEALTH_AT_S
+        self.node.check_health(self.clock.t)
+        period = Period(k, MODE_NAMES[self.node.supervisor.mode])
+        while (msg := self.plant_bus.recv(timeout=0)) is not None:
+            if msg.arbitration_id == self.codec.command.frame_id:
+                c = self.codec.command.decode(bytes(msg.data), decode_choices=False)
+                period.commands.append((c["Mode"], c["Command"], c["SourceCounter"]))
+            elif msg.arbitration_id == self.codec.status.frame_id:
+                c = self.codec.status.decode(bytes(msg.data), decode_choices=False)
+                period.status = (c["Mode"], c["FaultFlags"])
+            self.emulator.on_message(msg)
+        self.emulator.advance()
+        self.periods.append(period)
+        return period
+
+    def run(self, duration_s: float) -> "SimRig":
+        for _ in range(int(round(duration_s / self.period_s))):
+            self.step()
+            if self.node.error is not None:
+                break
+        return self
+
+    def report(self) -> dict:
+        return self.node.report(0.0)
+
+    def modes(self, t0_s: float, t1_s: float) -> list[str]:
+        return [p.mode for p in self.periods if t0_s <= p.k * self.period_s < t1_s]
+
+    def first(self, mode: str, after_s: float) -> float | None:
+        """Sample time of the first period at or after ``after_s`` in ``mode``."""
+        for p in self.periods:
+            if p.k * self.period_s >= after_s - 1e-12 and p.mode == mode:
+                return p.k * self.period_s
+        return None
+
+    def close(self) -> None:
+        self.plant_bus.shutdown()
+        self.gateway_bus.shutdown()
