@@ -126,6 +126,7 @@ class SupervisionConfig:
     valve_fault_limit: float = _key()  # this many valve-fault safe states: stop, error
     pressure_hold_samples: float = _key(">= 0")  # a lost Pressures frame: use the last
     #                                               if at most this many samples old
+    resume_ramp_s: float = _key()  # back in control: onto the reference over this long
     give_up_s: float = _key(">= 0")  # sensors silent this long (wall s): stop; 0: never
 
 

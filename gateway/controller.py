@@ -171,6 +171,10 @@ class Diarc:
         """The command actually held on the valve (the safe state may override ours)."""
         self._u_held = command_v
 
+    def restart(self) -> None:
+        """After a long gap in the samples: the estimator's filters start again."""
+        self.estimator.restart_filters()
+
 
 class Darc:
     """Direct ARC baseline: ``theta_hat`` adapted from the tracking errors z2, z3."""
@@ -208,6 +212,9 @@ class Darc:
 
     def applied(self, command_v: float) -> None:
         """DARC adapts from tracking errors only; the applied command does not enter."""
+
+    def restart(self) -> None:
+        """DARC keeps no filters: nothing to restart after a gap."""
 
 
 CONTROLLERS = {"diarc": Diarc, "darc": Darc}

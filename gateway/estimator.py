@@ -207,6 +207,11 @@ class Estimator:
         self.tau1, self.tau2 = float(self._tau[0]), float(self._tau[1])
         return self.theta
 
+    def restart_filters(self) -> None:
+        """After a gap in the data: start the filters again at the next sample's values
+        (as at start-up), keeping ``theta`` and what ``P`` and ``Q`` have learnt."""
+        self._y1 = self._y2 = self._x = None
+
     def residuals(self, theta: np.ndarray) -> tuple[float, float]:
         """``tau_if - phi_if^T theta`` of the last update: zero for the true ``theta``."""
         return (self.tau1 - float(self.phi1 @ theta[:4]),

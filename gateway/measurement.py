@@ -57,6 +57,10 @@ class StateObserver:
         self.period_s = t
         self._x: tuple[float, float, float] | None = None
 
+    def reset(self) -> None:
+        """Start again from the next sample (after a long gap in the samples)."""
+        self._x = None
+
     def predict(self, model_accel_rad_s2: float) -> None:
         """Advance one period without a measurement (a sample lost on the bus)."""
         if self._x is not None:

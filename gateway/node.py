@@ -12,7 +12,7 @@ and not the wall clock's: deadline checks are off and the stale timeout becomes
 ``lockstep_timeout_s`` of wall time.
 
 The reference trajectory advances only while the gateway is in control: after a safe
-state it resumes where it stopped instead of where the clock would have put it.
+state it resumes where it stopped, from rest, along a ramp (``trajectory.resume``).
 """
 
 from __future__ import annotations
@@ -44,7 +44,7 @@ from .timing import (FLAG_BUS, FLAG_COUNTER, FLAG_CRC, FLAG_DEADLINE, FLAG_ENCOD
                      FLAG_VALVE, FLAG_VALVE_STATUS_STALE, FRAME_OK, FRAME_OLD, FRAME_REPEAT,
                      MAX_DELTA_COUNTER, MODE_NAMES, MODE_RUN, MODE_SAFE, FrameMonitor, LoopStats,
                      SampleChecks, Supervisor, percentiles_us)
-from .trajectory import PointToPoint
+from .trajectory import PointToPoint, resume
 
 log = logging.getLogger(__name__)
 #: errno values of a send or receive on an interface that is down or gone.
@@ -52,7 +52,6 @@ BUS_DOWN_ERRNOS = (errno.ENETDOWN, errno.ENODEV, errno.ENXIO)
 FLUSH_EVERY_S = 0.2  # the traffic log reaches the OS at least this often
 PAIR_WAIT_PERIODS = 0.45  # an Encoder frame waits this long for its Pressures frame: they
 # are sent back to back; in-process threads (the virtual bus) can part them by 0.3 T
-MAX_FILL_IN = 100  # samples interpolated at most over a gap, for the estimator
 FRAME_LOG_LEVEL = 5  # below DEBUG, as python-can does for per-frame messages
 
 
@@ -172,6 +171,7 @@ class GatewayNode:
         self._theta_trace: list[np.ndarray] = []
         self._channel = None  # the bus's channel name, as received frames carry it
         self._t_ref = 0.0  # time along the reference trajectory (s)
+        self._resume_from: tuple[float, float, float] | None = None  # ramp after safe
         self._last_null_t = -1.0  # null commands while stale go out once per period
         self._t_last = 0.0  # sample time of the last cycle (s)
         gc.collect()
@@ -286,7 +286,7 @@ class GatewayNode:
             self._pending_prs = (frame, t)
             return
         if self._pending_enc is not None:  # its pressures did not come in time
-            self._resolve_pending(t)
+            self._resolve_pending()
         pending = self._pending_prs
         self._pending_prs = None
         if pending is not None and pending[0].counter == frame.counter:
@@ -303,14 +303,14 @@ class GatewayNode:
             return
         self._cycle(enc, prs, t_first)
 
-    def _resolve_pending(self, now: float) -> None:
-        """An Encoder frame without its Pressures: hold the last pressures, or drop it."""
+    def _resolve_pending(self) -> None:
+        """An Encoder frame whose Pressures did not come: hold the last pressures if they
+        are recent enough, or drop the sample."""
         enc, t_enc = self._pending_enc
         self._pending_enc = None
         held = self._last_prs
         age = None if held is None else (enc.counter - held.counter) % 16
-        if age is not None and 1 <= age <= self.cfg.supervision.pressure_hold_samples and \
-                (self.lockstep or now - t_enc <= 0.5 * self.period_s):
+        if age is not None and 1 <= age <= self.cfg.supervision.pressure_hold_samples:
             self.counts["held_pressures"] += 1
             self._cycle(enc, held, t_enc)
         else:
@@ -354,16 +354,13 @@ class GatewayNode:
         else:
             step = (enc.counter - self._last_sample_counter) % 16
             gap, T = rx_t - self._last_sample_t, self.period_s
-            if not self.lockstep and gap > (MAX_DELTA_COUNTER + 0.5) * T:
-                step = max(1, round(gap / T))  # after a long gap the clock says how long
+            if not self.lockstep and gap > 15.5 * T:
+                step = max(1, round(gap / T))  # the counter has wrapped: the clock says
             elif step == 0 or (step > MAX_DELTA_COUNTER and gap < 2 * T):
                 self.counts["duplicate_samples"] += 1  # not newer than the last one
                 return
-            elif not self.lockstep and gap - step * T > 0.5 * T:
-                self.counts["late_samples"] += 1  # a whole period behind its schedule
-                return
-            elif not self.lockstep and step > 1:  # a counter that skips is not time passing
-                step = min(step, max(1, round(gap / T)))
+            # Otherwise the counter says how many samples passed: a sender catching up
+            # after a stall bunches its frames, so arrival times cannot.
             self._k += step
         self._last_sample_counter = enc.counter
         self._last_sample_t = rx_t
@@ -385,19 +382,35 @@ class GatewayNode:
         healthy = not (self._conditions & (FLAG_SENSOR | FLAG_VALVE)) and not too_low
         was_run = self.supervisor.mode == MODE_RUN
         mode = self.supervisor.update(healthy)
-        if was_run:  # the motion profile runs only while in control, and resumes from there
-            self._t_ref += (t_s - self._t_last)
+        if mode == MODE_RUN and not was_run and self.supervisor.safe_entries:
+            # Back from a safe state with the boom at rest: ramp onto the reference.
+            paused = self.trajectory.at(self._t_ref)
+            self._resume_from = (t_s, self._t_ref, enc.angle_rad - paused.angle_rad)
+        if mode == MODE_RUN and self._resume_from is not None:
+            t_resumed, tau0, offset = self._resume_from
+            ramp = self.cfg.supervision.resume_ramp_s
+            ref, self._t_ref = resume(self.trajectory.at, tau0, offset, ramp, t_s - t_resumed)
+            if t_s - t_resumed >= ramp:
+                self._resume_from = None
+        else:
+            if was_run:  # the motion profile runs only while in control
+                self._t_ref += (t_s - self._t_last)
+            ref = self.trajectory.at(self._t_ref)
         self._t_last = t_s
-        ref = self.trajectory.at(self._t_ref)
         if why is None:
             m = Measurement(t_s, enc.angle_rad, enc.velocity_rad_s, prs.pressure_a_pa,
                             prs.pressure_b_pa)
-            for _ in range(step - 1):  # samples lost on the bus
-                self.observer.predict(self._accel)
-            x = self.observer.update(m, self._accel)
-            if self._x is not None:  # ... interpolated for the estimator's filters (the
-                for j in range(max(1, step - MAX_FILL_IN), step):  # last 100 of a long gap)
-                    self.controller.observe(_interpolate(self._x, x, j / step))
+            if step > MAX_DELTA_COUNTER:  # a long gap: observer and filters start again
+                self.observer.reset()
+                self.controller.restart()
+                x = self.observer.update(m, self._accel)
+            else:
+                for _ in range(step - 1):  # a few samples lost on the bus
+                    self.observer.predict(self._accel)
+                x = self.observer.update(m, self._accel)
+                if self._x is not None:  # ... interpolated for the estimator's filters
+                    for j in range(1, step):
+                        self.controller.observe(_interpolate(self._x, x, j / step))
             self._x = x
         if mode == MODE_RUN:
             out = self.controller.step(ref, x, step if step <= MAX_DELTA_COUNTER else 1)
@@ -426,11 +439,15 @@ class GatewayNode:
         if self._k // self.estimate_every != (self._k - step) // self.estimate_every:
             self._send_estimate()
 
-    def check_health(self, now: float) -> None:
-        """Between frames: a sample still waiting for its pressures, staleness, the safe
-        command while stale, giving up."""
+    def idle(self, now: float) -> None:
+        """Nothing left to read at ``now``: settle a sample still waiting for its
+        pressures, then check health."""
         if self._pending_enc is not None and now - self._pending_enc[1] >= self._pair_wait_s:
-            self._resolve_pending(now)
+            self._resolve_pending()
+        self.check_health(now)
+
+    def check_health(self, now: float) -> None:
+        """Staleness at ``now``, the safe command while stale, giving up."""
         status_cycle = self.codec.cycle_s(self.codec.status.frame_id)
         if self._k < 0 and now - self._last_status_t >= status_cycle:
             self._send_status()  # announce the gateway (mode init) before the first sample
@@ -487,7 +504,11 @@ class GatewayNode:
             msg = self._recv()
             if msg is not None:
                 self.on_message(msg)
-            self.check_health(self.clock())
+                # Judged at the frame's time, not now: a backlog read after a stall is
+                # not stale data while fresher frames wait behind it.
+                self.check_health(msg.timestamp or self.clock())
+            else:
+                self.idle(self.clock())
         self.supervisor.stop()
         self._send_command(COMMAND_STOP, 0.0, self._last_sample_counter or 0)
         self._send_status()
@@ -539,6 +560,8 @@ class GatewayNode:
                 "stale_events": sum(f["stale_events"] for f in sensors),
                 "sample_timeouts": c["sample_timeouts"],
                 "crc_errors": c["crc_errors"],
+                "counter_errors": sum(f["counter_jumps"] + f["counter_repeats"] +
+                                      f["out_of_order"] for f in sensors),
                 "counter_jumps": sum(f["counter_jumps"] for f in sensors),
                 "counter_repeats": sum(f["counter_repeats"] for f in sensors),
                 "out_of_order": sum(f["out_of_order"] for f in sensors),

@@ -62,3 +62,38 @@ class PointToPoint:
         k = sign * self.span
         m = self.move
         return Reference(start + k * s, k * ds / m, k * d2s / m**2, k * d3s / m**3)
+
+
+def resume(reference_at, tau0_s: float, offset_rad: float, ramp_s: float,
+           t_s: float) -> tuple[Reference, float]:
+    """Back onto a reference after a pause, from rest: the reference ``t_s`` s after
+    resuming, and the reference time it has reached.
+
+    Reference time runs at a rate ``sigma = s(t / ramp_s)`` that rises from 0 to 1 along
+    the septic, so it starts at rest, and the offset between the boom and the reference
+    at the pause, ``offset_rad``, fades along ``1 - s``. With ``r(tau)`` the nominal
+    reference (``reference_at``)::
+
+        tau = tau0 + ramp_s S(t / ramp_s),  S(u) = 7u^5 - 14u^6 + 10u^7 - 2.5u^8
+        q_d = r(tau) + offset (1 - s),  and its derivatives by the chain rule.
+
+    After the ramp ``tau = tau0 + t_s - ramp_s / 2``: the cycle runs on half a ramp
+    late. All four derivatives are continuous, as the backstepping law needs.
+    """
+    if t_s >= ramp_s:
+        return reference_at(tau0_s + t_s - 0.5 * ramp_s), tau0_s + t_s - 0.5 * ramp_s
+    u = max(t_s, 0.0) / ramp_s
+    u4 = u ** 4
+    tau = tau0_s + ramp_s * u4 * u * (7.0 - 14.0 * u + 10.0 * u * u - 2.5 * u ** 3)
+    s, ds, d2s, d3s = septic(u)
+    r = ramp_s
+    sig, sig1, sig2 = s, ds / r, d2s / (r * r)
+    ref = reference_at(tau)
+    fade = offset_rad
+    return Reference(
+        ref.angle_rad + fade * (1.0 - s),
+        ref.velocity_rad_s * sig - fade * ds / r,
+        ref.accel_rad_s2 * sig * sig + ref.velocity_rad_s * sig1 - fade * d2s / r**2,
+        ref.jerk_rad_s3 * sig**3 + 3.0 * ref.accel_rad_s2 * sig * sig1
+        + ref.velocity_rad_s * sig2 - fade * d3s / r**3,
+    ), tau

@@ -17,7 +17,7 @@ drop                    message        frame not sent (``rate`` per frame, at mo
 silence                 message        every frame of the target not sent
 delay                   message        frame sent ``value`` periods late (an integer >= 1)
 duplicate               message        frame sent twice
-reorder                 message        frame of sample k sent after that of sample k+1
+reorder                 message        frames of samples k and k+1 swapped
 corrupt                 message        one data bit flipped, CRC left as it was
 bad_crc                 message        CRC byte wrong
 freeze_counter          message        alive counter stops (CRC recomputed: valid frames)
@@ -341,7 +341,8 @@ class FaultInjector:
                 self._delayed.append((self._k + int(delay[0].fault.value), fid, data))
                 continue
             reorder = [a for a in acts if a.fault.kind == "reorder"]
-            if reorder and self._hits(reorder[0], name):
+            swapped = any(f == fid for f, _ in self._held)  # k+1 goes out before k
+            if reorder and not swapped and self._hits(reorder[0], name):
                 held_now.append((fid, data))
                 continue
             out.append((fid, data))

@@ -75,7 +75,7 @@ class SimRig:
             msg.timestamp = self.clock.t
             self.node.on_message(msg)
         self.clock.t = t0 + HEALTH_AT_S
-        self.node.check_health(self.clock.t)
+        self.node.idle(self.clock.t)
         period = Period(k, MODE_NAMES[self.node.supervisor.mode])
         while (msg := self.plant_bus.recv(timeout=0)) is not None:
             if msg.arbitration_id == self.codec.command.frame_id:

@@ -49,7 +49,7 @@ def test_lockstep_can_loop_adds_nothing_but_dbc_quantisation():
     loop = report["loop"]
     assert report["plant_clock"] == "lockstep"
     assert loop["cycles"] == 5000 and loop["safe_state_entries"] == 0
-    assert loop["crc_errors"] == loop["counter_jumps"] == loop["stale_events"] == 0
+    assert loop["crc_errors"] == loop["counter_errors"] == loop["stale_events"] == 0
     assert report["parameters"]["true"][0] == pytest.approx(1.3867, abs=1e-4)
     assert emulator.stats.missed_periods == 0 and emulator.stats.late_commands == 0
 

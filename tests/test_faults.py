@@ -163,12 +163,10 @@ def test_a_low_supply_degrades_the_valve_map_to_the_measured_pressure():
     assert report["tracking"]["max_abs_error_rad"] < 1.5 * ref
 
 
-def test_a_skipping_counter_is_booked_but_does_not_move_the_clock():
-    """Realtime: the counter says frames were lost, the arrival times say not."""
+def test_a_skipping_counter_is_booked_as_lost_samples_not_a_fault():
     rig, report = run(Fault("skip_counter", "sensors", T0, T1, count=4))
-    assert report["loop"]["counter_jumps"] == 8 and report["loop"]["samples_lost"] == 0
+    assert report["loop"]["counter_jumps"] == 8 and report["loop"]["samples_lost"] == 4
     assert report["loop"]["safe_state_entries"] == 0
-    assert report["tracking"] == baseline()[0]["tracking"]
 
 
 def test_commands_ignored_briefly_are_retried_and_for_long_stop_with_an_error():
@@ -238,7 +236,7 @@ frame_id = 0x555
     assert inj["bad_crc:Encoder"] == 17 and skipped > 40 and 200 < inj["unknown_frame:0x555"]
     loop = report["loop"]
     assert loop["crc_errors"] == 17
-    assert loop["counter_jumps"] == skipped
+    assert loop["counter_jumps"] == loop["counter_errors"] == skipped
     assert loop["unknown_frames"] == inj["unknown_frame:0x555"]
 
 
@@ -316,3 +314,14 @@ def test_one_off_faults_from_the_command_line():
         with pytest.raises(ConfigError, match=message):
             parse_fault(text)
 
+
+
+@pytest.mark.parametrize("fault", [Fault("silence", "sensors", T0, T1),
+                                   Fault("supply_drop", "", T0, T1, value=3.0e6)])
+def test_after_a_safe_state_control_ramps_back_onto_the_reference(fault):
+    """From rest, with the estimator's filters restarted after a long gap: the tracking
+    error after recovery is no worse than without the fault."""
+    rig, report = run(fault)
+    assert report["loop"]["safe_state_entries"] == 1
+    assert report["tracking"]["max_abs_error_rad"] < 1.5 * baseline()[0]["tracking"][
+        "max_abs_error_rad"]

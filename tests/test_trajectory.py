@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from gateway.config import load_config
-from gateway.trajectory import PointToPoint, septic
+from gateway.trajectory import PointToPoint, resume, septic
 
 
 @pytest.fixture(scope="module")
@@ -46,3 +46,27 @@ def test_derivatives_are_consistent_and_continuous(traj):
     for t_join in (1.0, 5.0, 6.0, 10.0):
         assert traj.at(t_join - 1e-7).jerk_rad_s3 == pytest.approx(
             traj.at(t_join + 1e-7).jerk_rad_s3, abs=1e-4)
+
+
+def test_resume_starts_at_rest_where_the_boom_is_and_joins_the_cycle_smoothly():
+    traj = PointToPoint(load_config().trajectory)
+    ramp, tau0, offset = 0.3, 2.0, 0.004
+
+    def at(t):
+        return resume(traj.at, tau0, offset, ramp, t)[0]
+
+    start = at(0.0)
+    assert start.angle_rad == pytest.approx(traj.at(tau0).angle_rad + offset)
+    assert start.velocity_rad_s == start.accel_rad_s2 == start.jerk_rad_s3 == 0.0
+    h = 1e-5
+    for t in (0.05, 0.15, 0.29):  # the chain rule, against finite differences
+        a, b, c = at(t - h), at(t), at(t + h)
+        assert (c.angle_rad - a.angle_rad) / (2 * h) == pytest.approx(b.velocity_rad_s, abs=1e-7)
+        assert (c.velocity_rad_s - a.velocity_rad_s) / (2 * h) == pytest.approx(
+            b.accel_rad_s2, abs=1e-6)
+        assert (c.accel_rad_s2 - a.accel_rad_s2) / (2 * h) == pytest.approx(
+            b.jerk_rad_s3, abs=1e-5)
+    before, after = at(ramp - 1e-9), at(ramp)
+    for field in ("angle_rad", "velocity_rad_s", "accel_rad_s2", "jerk_rad_s3"):
+        assert getattr(before, field) == pytest.approx(getattr(after, field), abs=1e-6)
+    assert after == traj.at(tau0 + ramp / 2)  # then the cycle, half a ramp late
