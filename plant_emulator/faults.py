@@ -42,7 +42,7 @@ from __future__ import annotations
 import math
 import tomllib
 from collections import Counter
-from dataclasses import asdict, dataclass, field
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
@@ -230,7 +230,6 @@ class FaultInjector:
     frame_ids: dict[str, int]
     protect: Callable[[int, bytes, int], bytes]
     injected: Counter = field(default_factory=Counter)
-    events: list[FaultEvent] = field(default_factory=list)
 
     def __post_init__(self) -> None:
         self._rng = np.random.default_rng(self.scenario.seed)
@@ -266,7 +265,6 @@ class FaultInjector:
             if active:
                 on.append(a)
         self._on = on
-        self.events.extend(changed)
         return changed
 
     def _hits(self, a: _Active, name: str) -> bool:
@@ -379,8 +377,4 @@ class FaultInjector:
         if self._counter_offset[fid]:
             return self.protect(fid, data, counter + self._counter_offset[fid])
         return data
-
-    def summary(self) -> dict[str, Any]:
-        return {"injected": dict(self.injected),
-                "events": [asdict(e) for e in self.events]}
 
