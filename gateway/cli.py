@@ -1,4 +1,5 @@
-"""``gateway`` command line: ``simulate`` (no CAN), ``run`` (on a CAN bus), ``demo``.
+"""``gateway`` command line: ``simulate`` (no CAN), ``run`` (on a CAN bus), ``demo``,
+``analyze`` (offline estimation from CAN logs).
 
 Errors the user can fix print one line, ``error: ...``, and exit with code 2; ``--debug``
 shows the traceback instead.
@@ -267,6 +268,54 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 1 if report["error"] else 0
 
 
+def _output_per_run(path: str, source: str, several: bool) -> Path:
+    """``out.png`` for one run; ``out_<log>[_<run>].png`` beside it for several."""
+    p = Path(path)
+    if not several:
+        return p
+    tag = "".join(c if c.isalnum() or c in "-_" else "_" for c in source)
+    return p.with_name(f"{p.stem}_{tag}{p.suffix}")
+
+
+def _cmd_analyze(args: argparse.Namespace) -> int:
+    from .analysis import analyze_logs, markdown_report, table
+    from .config import ConfigError
+
+    for p in args.logs:
+        if not Path(p).is_file():
+            raise ConfigError(f"no such log file: {p}")
+    bar = _progress("analyze")
+    results = analyze_logs(args.logs, args.dbc, args.config, args.jobs, args.scheduler, bar)
+    if bar is not None:
+        bar(1.0)
+        sys.stderr.write("\n")
+    failed = [r for r in results if r.error is not None]
+    if len(failed) == len(results) == 1:
+        raise GatewayError(failed[0].error)
+    for r in failed:
+        print(f"error: {r.error}", file=sys.stderr)
+    print(table(results))
+    analyses = [a for r in results for a in r.analyses]
+    plots: dict[str, str] = {}
+    if args.plot and analyses:
+        from .plots import plot_analysis
+
+        for a in analyses:
+            out = _output_per_run(args.plot, a.source, len(analyses) > 1)
+            plot_analysis(a, out)
+            plots[a.source] = str(out)
+    if args.json:
+        doc = {"logs": [{"path": r.path, "error": r.error, "wall_time_s": r.wall_s,
+                         "frames": r.frames, "runs": [a.summary() for a in r.analyses]}
+                        for r in results]}
+        Path(args.json).write_text(json.dumps(doc, indent=2))
+    if args.report:
+        base = Path(args.report).resolve().parent
+        rel = {k: os.path.relpath(Path(v).resolve(), base) for k, v in plots.items()}
+        Path(args.report).write_text(markdown_report(results, rel))
+    return 1 if failed else 0
+
+
 def _add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--controller", default="diarc", help="diarc or darc (default: diarc)")
     p.add_argument("--duration", type=float, default=20.0,
@@ -329,6 +378,26 @@ def build_parser() -> argparse.ArgumentParser:
     d.add_argument("--out", default="out/demo", help="output folder (default: out/demo)")
     d.add_argument("--log-format", default=".blf", help="traffic log suffix (default .blf)")
     d.set_defaults(func=_cmd_demo)
+
+    a = sub.add_parser("analyze", help="estimate the plant's parameters from CAN logs",
+                       description="Read CAN logs (any format python-can reads, by suffix: "
+                                   ".blf .asc .log .csv .trc .mf4, and .gz of the text "
+                                   "ones), rebuild the loop's samples with the DBC, replay "
+                                   "the online estimator and fit the parameters by bounded "
+                                   "batch least squares, with uncertainties.")
+    a.add_argument("logs", nargs="+", metavar="LOG", help="log files")
+    a.add_argument("--dbc", default=None, help="DBC file (default: the project's)")
+    a.add_argument("--config", default="default",
+                   help="gateway TOML file or preset name the run used (default: default)")
+    a.add_argument("--json", help="write the results as JSON to this file")
+    a.add_argument("--plot", help="write a figure per run (PNG, SVG, PDF); with several "
+                                  "runs, _<run> is added to the name")
+    a.add_argument("--report", help="write a Markdown report (embedding the plots)")
+    a.add_argument("--jobs", type=int, default=1, help="logs analysed in parallel (default 1)")
+    a.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="run on this Dask cluster (e.g. tcp://host:8786); the workers must "
+                        "be able to read the log paths")
+    a.set_defaults(func=_cmd_analyze)
     return parser
 
 

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import cantools
+import numpy as np
 from fastcrc import crc8
 
 from .config import THETA_NAMES, ConfigError, GatewayError
@@ -78,6 +79,81 @@ def protect(frame_id: int, payload: bytearray, counter: int) -> bytes:
 def crc_ok(frame_id: int, data: bytes) -> bool:
     """Whether byte 0 is the E2E CRC of the rest, under the frame's data ID."""
     return e2e_crc(frame_id, data) == data[0]
+
+
+def _crc8_table(poly: int = 0x2F) -> np.ndarray:
+    """The byte-wise table of the CRC-8 register update for ``poly`` (MSB first)."""
+    table = np.empty(256, dtype=np.uint8)
+    for b in range(256):
+        c = b
+        for _ in range(8):
+            c = ((c << 1) ^ poly) & 0xFF if c & 0x80 else (c << 1) & 0xFF
+        table[b] = c
+    return table
+
+
+_CRC8_TABLE = _crc8_table()
+
+
+def crc_ok_columns(frame_id: int, data: np.ndarray) -> np.ndarray:
+    """:func:`crc_ok` for many frames at once: ``data`` is ``(n, 8)`` uint8, one frame a
+    row; returns a boolean array (the same CRC-8/AUTOSAR, table-driven in numpy)."""
+    crc = np.full(len(data), 0xFF, dtype=np.uint8)
+    for i in range(1, 8):
+        crc = _CRC8_TABLE[crc ^ data[:, i]]
+    ids = ((frame_id + 16 * (data[:, 1].astype(np.int64) & 0x0F)) & 0xFF).astype(np.uint8)
+    crc = _CRC8_TABLE[crc ^ ids] ^ 0xFF
+    return crc == data[:, 0]
+
+
+def decode_columns(message: cantools.database.can.Message, data: np.ndarray,
+                   names: tuple[str, ...] | None = None) -> dict[str, np.ndarray]:
+    """Decode many frames of one message at once, as cantools decodes one.
+
+    Parameters
+    ----------
+    message : cantools Message
+        Its signals' layout (start bit, length, byte order, sign, float or integer,
+        scale and offset) is read from the DBC; any layout cantools accepts for a frame
+        of up to 8 bytes works.
+    data : ndarray, shape (n, 8), uint8
+        One frame's payload a row, zero-padded to 8 bytes.
+    names : tuple of str, optional
+        The signals to decode (default all).
+
+    Returns
+    -------
+    dict
+        Signal name -> float64 array of physical values (raw times scale plus offset);
+        multiplexed signals are decoded in every row, whatever the multiplexer says.
+    """
+    rows = np.ascontiguousarray(data, dtype=np.uint8)
+    little = rows.view("<u8").ravel()
+    big = None
+    out = {}
+    for sig in message.signals:
+        if names is not None and sig.name not in names:
+            continue
+        n = sig.length
+        mask = np.uint64((1 << n) - 1)
+        if sig.byte_order == "little_endian":
+            raw = (little >> np.uint64(sig.start)) & mask
+        else:  # Motorola: start is the MSB in the DBC's sawtooth numbering
+            if big is None:
+                big = rows.view(">u8").ravel()
+            msb = (sig.start // 8) * 8 + (7 - sig.start % 8)
+            raw = (big >> np.uint64(64 - msb - n)) & mask
+        if sig.is_float:
+            value = raw.astype(np.uint32).view(np.float32) if n == 32 else raw.view(np.float64)
+            with np.errstate(invalid="ignore"):  # signalling NaNs stay NaN
+                value = value.astype(np.float64)
+        elif sig.is_signed:
+            value = raw.astype(np.int64)
+            value = np.where(value >= 1 << (n - 1), value - (1 << n), value).astype(np.float64)
+        else:
+            value = raw.astype(np.float64)
+        out[sig.name] = value * sig.scale + sig.offset
+    return out
 
 
 def load_dbc(path: str | Path | None = None) -> cantools.database.can.Database:
@@ -166,7 +242,8 @@ class GatewayCodec:
             self.truth.frame_id: self._truth,
         }
         self._own = {self.command.frame_id, self.status.frame_id, self.estimate.frame_id}
-        self._cmd_limit = self.command.get_signal_by_name("Command").maximum or 10.0
+        self._cmd_signal = self.command.get_signal_by_name("Command")
+        self._cmd_limit = self._cmd_signal.maximum or 10.0
 
     def cycle_s(self, frame_id: int) -> float:
         """The DBC cycle time (GenMsgCycleTime) of a message, in seconds."""
@@ -221,12 +298,20 @@ class GatewayCodec:
         payload = bytearray(msg.encode(values, scaling=True, strict=False))
         return protect(msg.frame_id, payload, counter)
 
-    def encode_command(self, counter: int, mode: int, command_v: float,
-                       source_counter: int) -> bytes:
-        """ValveCommand; the command is saturated to the DBC's range (+-10 V)."""
+    def command_as_sent(self, command_v: float) -> float:
+        """The command (V) a ValveCommand frame carries for ``command_v``: saturated to
+        the DBC's range (+-10 V) and rounded to the signal's resolution as cantools
+        encodes it; what the valve gets, hence what the estimator must learn from."""
         lim = self._cmd_limit
         u = min(max(command_v, -lim), lim) if math.isfinite(command_v) else 0.0
-        return self._build(self.command, counter, {"Mode": mode, "Command": u,
+        conv = self._cmd_signal.conversion
+        return float(conv.raw_to_scaled(conv.numeric_scaled_to_raw(u)))
+
+    def encode_command(self, counter: int, mode: int, command_v: float,
+                       source_counter: int) -> bytes:
+        """ValveCommand, carrying :meth:`command_as_sent` of ``command_v``."""
+        return self._build(self.command, counter, {"Mode": mode,
+                                                   "Command": self.command_as_sent(command_v),
                                                    "SourceCounter": source_counter & 0x0F})
 
     def encode_status(self, counter: int, mode: int, fault_flags: int, safe_entries: int,

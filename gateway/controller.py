@@ -84,6 +84,18 @@ class BacksteppingLaw:
         fl = x.pressure_a_pa * self.act.s1 - x.pressure_b_pa * self.act.s2
         theta[3] = min(max(kin.gravity_nm - kin.jx * fl, self.theta_min[3]), self.theta_max[3])
 
+    @staticmethod
+    def _accel(kin, fl: float, s: float, w: float, theta: np.ndarray) -> float:
+        """Paper eq. (1) solved for ``q''`` (rad/s^2) under ``theta``."""
+        return (kin.jx * fl - kin.gravity_nm - theta[1] * s - theta[2] * w + theta[3]) / theta[0]
+
+    def model_accel(self, x: StateEstimate, theta: np.ndarray) -> float:
+        """The model's acceleration (rad/s^2) at state ``x`` under ``theta``, as
+        :meth:`compute` gives it; the observer predicts with it."""
+        fl = x.pressure_a_pa * self.act.s1 - x.pressure_b_pa * self.act.s2
+        return self._accel(self.act.kinematics(x.angle_rad), fl,
+                           math.tanh(x.velocity_rad_s / self.eps), x.velocity_rad_s, theta)
+
     def compute(self, ref: Reference, x: StateEstimate, theta: np.ndarray,
                 dc1: float, dc2: float) -> ControlOutput:
         act, k1, c1 = self.act, self.k1, self.c1
@@ -105,7 +117,7 @@ class BacksteppingLaw:
         fl = p1 * act.s1 - p2 * act.s2
         z3 = fl - f_ld
 
-        acc = (jx * fl - kin.gravity_nm - f_h * s - bf_h * w + d1_h) / i_h
+        acc = self._accel(kin, fl, s, w, theta)
         n_q = kin.dgravity_nm_rad - c1 * k1
         n_w = -i_h * k1 + f_h * ds + bf_h - c1
         n_t = i_h * (ref.jerk_rad_s3 + k1 * ref.accel_rad_s2) + \
@@ -148,11 +160,7 @@ class Diarc:
     def step(self, ref: Reference, x: StateEstimate, periods: int = 1) -> ControlOutput:
         """One control period; ``periods`` > 1 after samples lost on the bus (the fast
         compensation integrates over the time that passed)."""
-        theta = self.estimator.update(x.angle_rad, x.velocity_rad_s, x.pressure_a_pa,
-                                      x.pressure_b_pa, self._u_held)
-        if not self._started:
-            self._started = True
-            self.law.tare_static_load(x, theta)
+        theta = self._learn(x)
         out = self.law.compute(ref, x, theta, self.dc1, self.dc2)
         dt = self.dt * periods
         self.dc1 = min(max(self.dc1 + dt * self.gamma_dc1 * out.z2_rad_s, -self.dc1_max),
@@ -161,6 +169,22 @@ class Diarc:
                        self.dc2_max)
         self._u_held = out.command_v
         return out
+
+    def _learn(self, x: StateEstimate) -> np.ndarray:
+        """The estimator's update with the command held over the last period; the first
+        sample in control also tares ``d1n``."""
+        theta = self.estimator.update(x.angle_rad, x.velocity_rad_s, x.pressure_a_pa,
+                                      x.pressure_b_pa, self._u_held)
+        if not self._started:
+            self._started = True
+            self.law.tare_static_load(x, theta)
+        return theta
+
+    def replay(self, x: StateEstimate) -> float:
+        """A recorded sample in control: learn as :meth:`step` does, without computing a
+        command (the log has it; :meth:`applied` books it), and return the model's
+        acceleration (rad/s^2) for the observer. Offline analysis runs through this."""
+        return self.law.model_accel(x, self._learn(x))
 
     def observe(self, x: StateEstimate) -> None:
         """A sample while not in control (safe state): keep the estimator's filters fed."""

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import Protocol
 
 import numpy as np
 
@@ -84,3 +85,49 @@ class StateObserver:
             k0, k1, k2 = self.gain
             self._x = (q_pred + k0 * e, v_pred + k1 * e, b + k2 * e)
         return StateEstimate(m.angle_rad, self._x[1], m.pressure_a_pa, m.pressure_b_pa)
+
+
+def _interpolate(a: StateEstimate, b: StateEstimate, f: float) -> StateEstimate:
+    """The state a fraction ``f`` of the way from ``a`` to ``b``."""
+    return StateEstimate(a.angle_rad + f * (b.angle_rad - a.angle_rad),
+                         a.velocity_rad_s + f * (b.velocity_rad_s - a.velocity_rad_s),
+                         a.pressure_a_pa + f * (b.pressure_a_pa - a.pressure_a_pa),
+                         a.pressure_b_pa + f * (b.pressure_b_pa - a.pressure_b_pa))
+
+
+class Learner(Protocol):
+    def observe(self, x: StateEstimate) -> None: ...
+
+    def restart(self) -> None: ...
+
+
+class SampleFeed:
+    """The observer and the estimator's filters across samples lost on the bus.
+
+    Shared by the online loop and the offline replay of a log, so that both treat a
+    gap alike: up to ``max_gap`` periods since the last sample, the observer predicts
+    over the lost ones and the estimator's filters are fed states interpolated between
+    the last sample and this one; after a longer gap both start again.
+    """
+
+    def __init__(self, observer: StateObserver, learner: Learner, max_gap: int) -> None:
+        self.observer = observer
+        self.learner = learner
+        self.max_gap = max_gap
+        self._x: StateEstimate | None = None
+
+    def state(self, m: Measurement, steps: int, model_accel_rad_s2: float) -> StateEstimate:
+        """The state at sample ``m``, ``steps`` periods after the last one."""
+        if steps > self.max_gap:
+            self.observer.reset()
+            self.learner.restart()
+            x = self.observer.update(m, model_accel_rad_s2)
+        else:
+            for _ in range(steps - 1):
+                self.observer.predict(model_accel_rad_s2)
+            x = self.observer.update(m, model_accel_rad_s2)
+            if self._x is not None:
+                for j in range(1, steps):
+                    self.learner.observe(_interpolate(self._x, x, j / steps))
+        self._x = x
+        return x

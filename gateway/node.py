@@ -36,8 +36,8 @@ from .codec import (COMMAND_CONTROL, COMMAND_NULL, COMMAND_STOP, VALVE_FOLLOWING
                     EncoderFrame, FrameError, GatewayCodec, PressureFrame, TruthFrame,
                     ValveStatusFrame)
 from .config import THETA_NAMES, GatewayConfig
-from .controller import CONTROLLERS, StateEstimate
-from .measurement import Measurement, StateObserver
+from .controller import CONTROLLERS
+from .measurement import Measurement, SampleFeed, StateObserver
 from .simulate import RunResult, Trace
 from .timing import (FLAG_BUS, FLAG_COUNTER, FLAG_CRC, FLAG_DEADLINE, FLAG_ENCODER_STALE,
                      FLAG_INCOMPLETE, FLAG_PRESSURE_STALE, FLAG_SENSOR, FLAG_SUPPLY_LOW,
@@ -53,14 +53,6 @@ FLUSH_EVERY_S = 0.2  # the traffic log reaches the OS at least this often
 PAIR_WAIT_PERIODS = 0.45  # an Encoder frame waits this long for its Pressures frame: they
 # are sent back to back; in-process threads (the virtual bus) can part them by 0.3 T
 FRAME_LOG_LEVEL = 5  # below DEBUG, as python-can does for per-frame messages
-
-
-def _interpolate(a: StateEstimate, b: StateEstimate, f: float) -> StateEstimate:
-    """The state a fraction ``f`` of the way from ``a`` to ``b``."""
-    return StateEstimate(a.angle_rad + f * (b.angle_rad - a.angle_rad),
-                         a.velocity_rad_s + f * (b.velocity_rad_s - a.velocity_rad_s),
-                         a.pressure_a_pa + f * (b.pressure_a_pa - a.pressure_a_pa),
-                         a.pressure_b_pa + f * (b.pressure_b_pa - a.pressure_b_pa))
 
 
 class BackgroundLogger(can.Listener):
@@ -134,6 +126,7 @@ class GatewayNode:
         self.actuator = Actuator(cfg.actuator)
         self.controller = CONTROLLERS[options.controller](cfg, self.actuator)
         self.observer = StateObserver(cfg.observer.bandwidth_hz, self.period_s)
+        self.feed = SampleFeed(self.observer, self.controller, MAX_DELTA_COUNTER)
         self.trajectory = PointToPoint(cfg.trajectory)
         watched = {m.frame_id: (m.name, m.cycle_time / 1000.0)
                    for m in (codec.encoder, codec.pressures, codec.valve_status)}
@@ -159,7 +152,6 @@ class GatewayNode:
         self._waiting_since: float | None = None
         self._warned_waiting = False
         self._sample_timeout_s = options.timeout_cycles * self.period_s
-        self._x: StateEstimate | None = None
         self._last_u = 0.0  # the last command sent (V)
         self._events = 0  # fault flags since the last status frame
         self._conditions = 0  # fault flags that hold now
@@ -400,22 +392,11 @@ class GatewayNode:
         if why is None:
             m = Measurement(t_s, enc.angle_rad, enc.velocity_rad_s, prs.pressure_a_pa,
                             prs.pressure_b_pa)
-            if step > MAX_DELTA_COUNTER:  # a long gap: observer and filters start again
-                self.observer.reset()
-                self.controller.restart()
-                x = self.observer.update(m, self._accel)
-            else:
-                for _ in range(step - 1):  # a few samples lost on the bus
-                    self.observer.predict(self._accel)
-                x = self.observer.update(m, self._accel)
-                if self._x is not None:  # ... interpolated for the estimator's filters
-                    for j in range(1, step):
-                        self.controller.observe(_interpolate(self._x, x, j / step))
-            self._x = x
+            x = self.feed.state(m, step, self._accel)
         if mode == MODE_RUN:
             out = self.controller.step(ref, x, step if step <= MAX_DELTA_COUNTER else 1)
             self._accel = out.model_accel_rad_s2
-            u, cmd_mode = out.command_v, COMMAND_CONTROL
+            u, cmd_mode = self.codec.command_as_sent(out.command_v), COMMAND_CONTROL
         else:  # valve at null; the estimator keeps watching (plausible samples only)
             if why is None:
                 self.controller.observe(x)

@@ -18,6 +18,18 @@ _LABELS = {"I": "I", "f": "f", "Bf": "B_f", "d1n": "d_{1n}", "inv_beta": "1/\\be
            "d21n": "d_{21n}", "d22n": "d_{22n}"}
 
 
+def _finish_parameter_axis(ax, i: int, truth: float | None) -> None:
+    """Title, true value and style of the axis of parameter ``THETA_NAMES[i]``."""
+    if truth is not None:
+        ax.axhline(truth, color="k", ls=":", lw=1, label="true")
+    ax.set_title(f"${_LABELS[THETA_NAMES[i]]}$ ({THETA_UNITS[i]})", fontsize=10)
+    ax.set_xlabel("t (s)", fontsize=8)
+    ax.tick_params(labelsize=8)
+    ax.grid(alpha=0.3)
+    if i == 0:
+        ax.legend(fontsize=7)
+
+
 def plot_runs(runs: Sequence[RunResult], path: str | Path) -> None:
     """Tracking error of every run on one axis (paper Fig. 4b), and each parameter
     estimate against its true value (paper Fig. 3)."""
@@ -45,19 +57,53 @@ def plot_runs(runs: Sequence[RunResult], path: str | Path) -> None:
         ax = fig.add_subplot(grid[1 + i // 4, i % 4])
         for run in runs:
             ax.plot(run.trace.t_s, run.trace.theta[:, i], lw=1, label=run.controller.upper())
-        truth = runs[0].true_theta.get(name) if runs[0].true_theta else None
-        if truth is not None:
-            ax.axhline(truth, color="k", ls=":", lw=1, label="true")
-        ax.set_title(f"${_LABELS[name]}$ ({THETA_UNITS[i]})", fontsize=10)
-        ax.set_xlabel("t (s)", fontsize=8)
-        ax.tick_params(labelsize=8)
-        ax.grid(alpha=0.3)
-        if i == 0:
-            ax.legend(fontsize=7)
+        _finish_parameter_axis(ax, i, runs[0].true_theta.get(name) if runs[0].true_theta
+                               else None)
     ax = fig.add_subplot(grid[2, 3])
     for run in runs:
         ax.plot(run.trace.t_s, run.trace.command_v, lw=0.6, label=run.controller.upper())
     ax.set(title="Valve command", xlabel="t (s)", ylabel="u (V)")
     ax.grid(alpha=0.3)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def plot_analysis(result, path: str | Path) -> None:
+    """``gateway analyze``: each estimate over time (the replayed online estimator, the
+    online estimates from the log, the batch value with its 95 % band, the true value
+    where the log has it), the excitation, and the batch fit's residuals.
+
+    ``result`` is a :class:`gateway.analysis.Analysis`.
+    """
+    s = result.summary()
+    fig = plt.figure(figsize=(13, 9), layout="constrained")
+    grid = fig.add_gridspec(3, 4)
+    for i, name in enumerate(THETA_NAMES):
+        ax = fig.add_subplot(grid[i // 4, i % 4])
+        row = s["parameters"][i]
+        ax.plot(result.t_s, result.theta[:, i], lw=1, label="online estimator, replayed")
+        hit = result.online_index == i
+        if hit.any():
+            ax.plot(result.online_t_s[hit], result.online_value[hit], ".", ms=2, alpha=0.5,
+                    label="online, from the log")
+        b, u = row["batch"], row["uncertainty_95"]
+        ax.axhline(b, color="C3", lw=1, label="batch fit")
+        ax.axhspan(b - u, b + u, color="C3", alpha=0.15, lw=0)
+        _finish_parameter_axis(ax, i, row.get("true"))
+    ax = fig.add_subplot(grid[1, 3])
+    ex = np.where(result.excitation > 0.0, result.excitation, np.nan)  # log axis
+    ax.semilogy(result.excitation_t_s, ex[:, 0], lw=1, label="P1 (force)")
+    ax.semilogy(result.excitation_t_s, ex[:, 1], lw=1, label="P2 (flow)")
+    ax.set(title="Excitation: $\\lambda_{min}(P)$", xlabel="t (s)")
+    ax.legend(fontsize=7)
+    ax.grid(alpha=0.3)
+    for j, (title, unit) in enumerate((("force regression", "N m"),
+                                       ("flow regression", "m^2/s"))):
+        ax = fig.add_subplot(grid[2, 2 * j:2 * j + 2])
+        ax.plot(result.residual_t_s, result.residuals[:, j], lw=0.5)
+        ax.set(title=f"Batch residuals, {title}", xlabel="t (s)", ylabel=unit)
+        ax.ticklabel_format(axis="y", style="sci", scilimits=(0, 0))
+        ax.grid(alpha=0.3)
+    fig.suptitle(f"{result.source}: offline estimation", fontsize=11)
     fig.savefig(path, dpi=110)
     plt.close(fig)

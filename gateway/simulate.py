@@ -4,7 +4,8 @@ The plant is not imported: it is named by ``module:factory`` (default
 ``plant_emulator.sensors:make_plant``) and loaded at run time, so the gateway's code never
 depends on the plant model. A factory takes ``(sensing, seed, params)`` and returns an
 object with ``read()`` (a sample with ``angle_rad``, ``velocity_rad_s`` or None,
-``pressure_a_pa``, ``pressure_b_pa``, ``t_s``), ``advance(u_v, dt_s)``,
+``pressure_a_pa``, ``pressure_b_pa``, ``t_s``), ``advance(u_v, dt_s)`` (returning the
+command the valve got, after its resolution, or None),
 ``true_angle_rad`` and ``true_parameters()``: the same things the plant emulator will
 say on the bus.
 
@@ -36,7 +37,7 @@ class SimulatedPlant(Protocol):
 
     def read(self) -> Any: ...
 
-    def advance(self, u_v: float, dt_s: float) -> None: ...
+    def advance(self, u_v: float, dt_s: float) -> float | None: ...
 
     def true_parameters(self) -> dict[str, float]: ...
 
@@ -149,9 +150,11 @@ def simulate(cfg: GatewayConfig, controller: str, plant: SimulatedPlant, duratio
         accel = out.model_accel_rad_s2
         ref[k] = reference.angle_rad
         angle[k] = plant.true_angle_rad
-        command[k] = out.command_v
         theta[k] = ctrl.theta
-        plant.advance(out.command_v, period)
+        applied = plant.advance(out.command_v, period)
+        if applied is not None:  # the valve's resolution: learn from what it got
+            ctrl.applied(applied)
+        command[k] = out.command_v if applied is None else applied
         if progress is not None and k % step_every == 0:
             progress(k / n)
     wall = time.perf_counter() - start

@@ -86,8 +86,12 @@ class SensedPlant:
             pressure_b_pa=_quantise(p2, s.pressure_quantum_pa),
         )
 
-    def advance(self, u_v: float, dt_s: float) -> None:
-        self.plant.advance(_quantise(u_v, self.sensing.command_quantum_v), dt_s)
+    def advance(self, u_v: float, dt_s: float) -> float:
+        """Hold ``u_v`` (V) for ``dt_s`` (s); return the command the valve got (V), after
+        the resolution of its input."""
+        u = _quantise(u_v, self.sensing.command_quantum_v)
+        self.plant.advance(u, dt_s)
+        return u
 
     @property
     def true_angle_rad(self) -> float:

@@ -25,6 +25,7 @@ from plant_emulator.sensors import make_plant
 
 _channels = itertools.count()
 RX_DELAY_S = 50e-6  # when the gateway sees a frame, after the period starts
+COMPUTE_S = 20e-6  # time stamps of the gateway's answers, after the frame's
 HEALTH_AT_S = 520e-6  # when the gateway checks health: after its pair wait (450 us)
 
 
@@ -49,7 +50,8 @@ class Period:
 class SimRig:
     def __init__(self, faults: tuple[Fault, ...] = (), sensing: str = "dbc", seed: int = 0,
                  controller: str = "diarc", params: str | None = None,
-                 options: GatewayOptions | None = None, config: str = "default") -> None:
+                 options: GatewayOptions | None = None, config: str = "default",
+                 traffic_log: can.Listener | None = None) -> None:
         channel = f"simrig-{next(_channels)}"
         self.clock = SimClock()
         self.plant_bus = can.Bus(interface="virtual", channel=channel)
@@ -60,7 +62,7 @@ class SimRig:
                                  faults=Scenario(tuple(faults), seed))
         opts = options or GatewayOptions(controller=controller, duration_s=1e9)
         self.node = GatewayNode(self.gateway_bus, GatewayCodec(load_dbc()), load_config(config),
-                                opts, clock=self.clock)
+                                opts, traffic_log=traffic_log, clock=self.clock)
         self.codec = GatewayCodec(load_dbc())
         self.period_s = self.emulator.period_s
         self.periods: list[Period] = []
@@ -70,9 +72,9 @@ class SimRig:
         t0 = k * self.period_s
         self.clock.t = t0
         self.emulator.send_samples()
-        self.clock.t = t0 + RX_DELAY_S
         while (msg := self.gateway_bus.recv(timeout=0)) is not None:
-            msg.timestamp = self.clock.t
+            msg.timestamp = t0 + RX_DELAY_S
+            self.clock.t = msg.timestamp + COMPUTE_S  # what the gateway sends comes later
             self.node.on_message(msg)
         self.clock.t = t0 + HEALTH_AT_S
         self.node.idle(self.clock.t)

@@ -16,6 +16,7 @@ import cantools
 import numpy as np
 import pytest
 
+from gateway.analysis import analyze_log
 from gateway.codec import DEFAULT_DBC
 from gateway.config import load_config
 from gateway.simulate import simulate
@@ -109,6 +110,22 @@ def test_two_processes_lockstep_match_simulate_and_candump(tmp_path):
     enc_dump = [bytes(m.data) for m in dumped if m.arbitration_id == 0x101]
     enc_log = [bytes(m.data) for m in frames if m.arbitration_id == 0x101]
     assert enc_dump[:len(enc_log)] == enc_log
+
+    # Offline analysis of both logs, the gateway's BLF and candump's (which also has the
+    # few samples the plant sent after the gateway had stopped): the online estimates
+    # reproduced from both, the batch estimates within 2 % and alike.
+    batches = []
+    for path in (log, capture):
+        res = analyze_log(str(path))
+        assert res.error is None, res.error
+        s = res.analyses[0].summary()
+        assert s["online"]["reproduced"], (path.name, s["online"], s["counts"])
+        assert 20000 <= s["samples"] <= 20100, (path.name, s["counts"])
+        batches.append(np.array([p["batch"] for p in s["parameters"]]))
+        for p in s["parameters"]:
+            if p["name"] in ("I", "f", "Bf", "inv_beta"):
+                assert abs(p["batch_error_rel"]) <= 0.02, p
+    np.testing.assert_allclose(batches[0][[0, 1, 2, 4]], batches[1][[0, 1, 2, 4]], rtol=1e-3)
 
 
 @pytest.mark.parametrize("suffix", [".asc", ".log"])

@@ -1,0 +1,435 @@
+"""From a CAN log file to the runs of the loop it recorded: frames -> decode -> samples.
+
+A log is read with python-can's :class:`can.LogReader` (the format by suffix: .blf,
+.asc, .log from ``candump -l``, .csv, .trc, .mf4, and .gz of the text ones) into
+columns, one row per frame in file order. Each message of the DBC is then decoded in
+one go (:func:`gateway.codec.decode_columns`) and CRC-checked
+(:func:`gateway.codec.crc_ok_columns`); frames of other IDs, extended, remote and error
+frames are other traffic, counted and left out.
+
+The samples are rebuilt as the online gateway builds them (:mod:`gateway.node`): the
+same :class:`~gateway.timing.FrameMonitor` judges each sensor frame's alive counter
+(repeats and older frames are dropped, jumps are losses), an Encoder frame is paired
+with the Pressures frame of the same counter in either order, or with the last
+pressures at most ``pressure_hold_samples`` old, and the sample index follows the
+counter (the clock only after a gap long enough for it to have wrapped). Order in the
+file, not time stamps, says what came before what: a log's time stamps may be another
+clock's than the gateway's.
+
+The valve command held over the period that ends at a sample is the last ValveCommand
+before that sample in the file; the command that answered the sample is the next one
+whose ``SourceCounter`` is the sample's counter, and its ``Mode`` says whether the
+gateway was in control. The gateway's online estimates (ParameterEstimate) are tied to
+the last sample before them. A log holds several runs where sensor frames pause for
+more than :data:`RUN_GAP_S` or time jumps back that far (files joined together).
+"""
+
+from __future__ import annotations
+
+import os
+from array import array
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+import can
+import numpy as np
+
+from .codec import COMMAND_CONTROL, GatewayCodec, crc_ok_columns, decode_columns
+from .config import THETA_NAMES, GatewayConfig, GatewayError
+from .timing import FRAME_OLD, FRAME_REPEAT, MAX_DELTA_COUNTER, FrameMonitor
+
+#: Sensor frames pausing this long (s), or time stamps jumping back as far, start a new run.
+RUN_GAP_S = 1.0
+#: Key of frames that can match no DBC message (remote and error frames).
+_OTHER = 0xFFFFFFFF
+_EXTENDED = 0x80000000
+
+
+class LogError(GatewayError):
+    """A log that cannot be read, or that holds nothing to analyse."""
+
+
+@dataclass(frozen=True)
+class Frames:
+    """The frames of a log file as columns, in file order."""
+
+    path: str
+    timestamp_s: np.ndarray  # float64
+    key: np.ndarray  # uint32: the CAN ID; bit 31 set for extended IDs; remote/error: _OTHER
+    dlc: np.ndarray  # uint8: payload length
+    data: np.ndarray  # (n, 8) uint8, zero-padded
+
+    def __len__(self) -> int:
+        return len(self.key)
+
+    def slice(self, lo: int, hi: int) -> "Frames":
+        return Frames(self.path, self.timestamp_s[lo:hi], self.key[lo:hi], self.dlc[lo:hi],
+                      self.data[lo:hi])
+
+
+def _position(reader) -> int | None:
+    """Bytes of the file read so far, where the reader's file tells (for progress)."""
+    f = getattr(reader, "file", None)
+    buffer = getattr(f, "buffer", None)
+    # The compressed file under a .gz first; a text file's binary buffer (a text file
+    # being iterated cannot tell); the file itself.
+    for obj in (getattr(buffer, "fileobj", None), getattr(f, "fileobj", None), buffer, f):
+        if obj is None or not hasattr(obj, "tell"):
+            continue
+        try:
+            return obj.tell()
+        except (OSError, ValueError):
+            continue
+    return None
+
+
+def read_frames(path: str | Path, progress: Callable[[float], None] | None = None) -> Frames:
+    """Read every frame of a log file.
+
+    Raises
+    ------
+    LogError
+        Naming the file, and the frame where reading failed.
+    """
+    path = str(path)
+    try:
+        size = os.path.getsize(path)
+        reader = can.LogReader(path)
+    except OSError as exc:
+        raise LogError(f"cannot read {path}: {exc.strerror or exc}") from exc
+    except (ValueError, ImportError, NotImplementedError) as exc:
+        raise LogError(f"{path}: {exc}") from exc
+    except Exception as exc:  # a reader that fails on the file's header
+        raise LogError(f"{path}: not a readable log: {exc}") from exc
+    ts, keys, dlcs, data = array("d"), array("I"), array("B"), bytearray()
+    pad = bytes(8)
+    n = 0
+    try:
+        with reader:
+            for msg in reader:
+                d = msg.data
+                if msg.is_error_frame or msg.is_remote_frame:
+                    key = _OTHER
+                else:
+                    key = msg.arbitration_id | (_EXTENDED if msg.is_extended_id else 0)
+                ts.append(msg.timestamp)
+                keys.append(key)
+                m = len(d)
+                dlcs.append(min(m, 255))
+                data += d[:8] if m >= 8 else bytes(d) + pad[m:]
+                n += 1
+                if progress is not None and n % 50000 == 0:
+                    pos = _position(reader)
+                    if pos is not None and size:
+                        progress(min(pos / size, 1.0))
+    except Exception as exc:  # each reader raises its own kinds on a bad record
+        raise LogError(f"{path}: cannot read frame {n + 1} "
+                       f"(after {n} good frames): {type(exc).__name__}: {exc}") from exc
+    return Frames(path, np.frombuffer(ts, dtype=np.float64), np.frombuffer(keys, np.uint32),
+                  np.frombuffer(dlcs, np.uint8),
+                  np.frombuffer(bytes(data), np.uint8).reshape(-1, 8))
+
+
+@dataclass(frozen=True)
+class Run:
+    """One run of the loop in a log: one row per sensor sample, in sample order.
+
+    Attributes
+    ----------
+    k : ndarray of int
+        Sample index from the run's first sample; holes are samples lost on the bus.
+    steps : ndarray of int
+        Periods since the previous sample (1 normally, more after losses; 1 at the first).
+    timestamp_s : ndarray
+        Log time (s) of each sample's Encoder frame.
+    angle_rad, velocity_rad_s : ndarray
+        Encoder angle (rad) and velocity (rad/s; NaN where the encoder sends none).
+    pressure_a_pa, pressure_b_pa, pressure_supply_pa : ndarray
+        Chamber and supply pressures (Pa).
+    held_command_v : ndarray
+        The valve command (V) held over the period that ends at the sample.
+    command_v : ndarray
+        The command that answered the sample (NaN where none did).
+    in_control : ndarray of bool
+        Whether that answer was a control command (the gateway in run mode).
+    estimate_row, estimate_index, estimate_value : ndarray
+        The gateway's online estimates: sample row each was sent after, index into
+        ``THETA_NAMES``, value (float32 on the bus).
+    truth : tuple
+        The plant's true parameters where the emulator sent them (PlantTruth), else None.
+    """
+
+    source: str
+    period_s: float
+    lockstep: bool
+    k: np.ndarray
+    steps: np.ndarray
+    timestamp_s: np.ndarray
+    angle_rad: np.ndarray
+    velocity_rad_s: np.ndarray
+    pressure_a_pa: np.ndarray
+    pressure_b_pa: np.ndarray
+    pressure_supply_pa: np.ndarray
+    held_command_v: np.ndarray
+    command_v: np.ndarray
+    in_control: np.ndarray
+    estimate_row: np.ndarray
+    estimate_index: np.ndarray
+    estimate_value: np.ndarray
+    truth: tuple[float | None, ...]
+    counts: dict[str, int] = field(default_factory=dict)
+
+    @property
+    def t_s(self) -> np.ndarray:
+        """Sample time (s) from the run's first sample."""
+        return self.k * self.period_s
+
+    def __len__(self) -> int:
+        return len(self.k)
+
+
+def _split_runs(frames: Frames, sensor_ids: tuple[int, ...]) -> list[tuple[int, int]]:
+    """``(lo, hi)`` frame ranges of the runs: cut where sensor frames pause or jump back
+    by more than RUN_GAP_S."""
+    pos = np.flatnonzero(np.isin(frames.key, sensor_ids))
+    if len(pos) == 0:
+        return []
+    t = frames.timestamp_s[pos]
+    breaks = np.flatnonzero(np.abs(np.diff(t)) > RUN_GAP_S)
+    cuts = [0]
+    for b in breaks:  # the old run keeps what came within RUN_GAP_S/2 of its last frame
+        last, nxt = pos[b], pos[b + 1]
+        ts = frames.timestamp_s[last + 1:nxt]
+        far = np.flatnonzero(np.abs(ts - frames.timestamp_s[last]) > RUN_GAP_S / 2)
+        cuts.append(last + 1 + (int(far[0]) if len(far) else nxt - last - 1))
+    cuts.append(len(frames))
+    return list(zip(cuts[:-1], cuts[1:]))
+
+
+class _Message:
+    """The good frames of one DBC message in a run: positions and decoded signals."""
+
+    def __init__(self, frames: Frames, message, counts: dict[str, int],
+                 names: tuple[str, ...] | None = None) -> None:
+        pos = np.flatnonzero(frames.key == message.frame_id)
+        bad_len = frames.dlc[pos] != message.length
+        counts["wrong_dlc"] += int(bad_len.sum())
+        pos = pos[~bad_len]
+        crc = crc_ok_columns(message.frame_id, frames.data[pos])
+        counts["crc_errors"] += int((~crc).sum())
+        self.discarded = pos[~crc]  # positions of frames rejected for their CRC
+        self.pos = pos[crc]
+        self.t = frames.timestamp_s[self.pos]
+        self.s = decode_columns(message, frames.data[self.pos], names)
+        self.counter = self.s["E2E_Counter"].astype(np.int64) if "E2E_Counter" in self.s \
+            else None
+        self.message = message
+
+    def keep_fresh(self, timeout_cycles: float) -> int:
+        """Drop frames the alive counter calls repeats or older ones (an echo, a second
+        logger), as the gateway's FrameMonitor judges them; return how many."""
+        m = self.message
+        monitor = FrameMonitor({m.frame_id: (m.name, m.cycle_time / 1000.0)}, timeout_cycles)
+        keep = np.array([monitor.on_frame(m.frame_id, t, c) not in (FRAME_REPEAT, FRAME_OLD)
+                         for t, c in zip(self.t.tolist(), self.counter.tolist())], dtype=bool)
+        self.pos, self.t, self.counter = self.pos[keep], self.t[keep], self.counter[keep]
+        self.s = {k: v[keep] for k, v in self.s.items()}
+        return int((~keep).sum())
+
+
+def build_runs(frames: Frames, codec: GatewayCodec, cfg: GatewayConfig,
+               timeout_cycles: float = 10.0) -> list[Run]:
+    """The runs in a log's frames.
+
+    Raises
+    ------
+    LogError
+        When the log holds none of the DBC's sensor frames, or no valve command.
+    """
+    enc_id, prs_id = codec.encoder.frame_id, codec.pressures.frame_id
+    spans = _split_runs(frames, (enc_id, prs_id))
+    if not spans:
+        known = ", ".join(f"{m.name} 0x{m.frame_id:03X}" for m in codec.db.messages)
+        raise LogError(f"{frames.path}: none of the DBC's sensor frames in {len(frames)} "
+                       f"frames (the DBC has {known})")
+    multi = len(spans) > 1
+    runs = [_build_run(frames.slice(lo, hi), codec, cfg, timeout_cycles,
+                       f"{Path(frames.path).name}" + (f"#{i + 1}" if multi else ""))
+            for i, (lo, hi) in enumerate(spans)]
+    runs = [r for r in runs if len(r) > 0]
+    if not runs:
+        raise LogError(f"{frames.path}: no complete sensor sample (Encoder with Pressures "
+                       f"of the same counter and a good CRC)")
+    return runs
+
+
+def _build_run(frames: Frames, codec: GatewayCodec, cfg: GatewayConfig,
+               timeout_cycles: float, source: str) -> Run:
+    counts: dict[str, int] = {"frames": len(frames), "wrong_dlc": 0, "crc_errors": 0}
+    known = {m.frame_id for m in codec.db.messages}
+    counts["other_frames"] = int((~np.isin(frames.key, list(known))).sum())
+    enc = _Message(frames, codec.encoder, counts)
+    prs = _Message(frames, codec.pressures, counts)
+    cmd = _Message(frames, codec.command, counts)
+    vst = _Message(frames, codec.valve_status, counts, ("E2E_Counter", "Lockstep"))
+    est = _Message(frames, codec.estimate, counts)
+    # The gateway's own frames twice (its log holds what it sent and, on a bus that
+    # echoes, what it received back; or two loggers merged): repeats of the counter go.
+    counts["repeated_gateway_frames"] = cmd.keep_fresh(timeout_cycles) + \
+        est.keep_fresh(timeout_cycles)
+    tru = _Message(frames, codec.truth, counts)
+    if len(cmd.pos) == 0:
+        raise LogError(f"{frames.path}: no {codec.command.name} frame (0x"
+                       f"{codec.command.frame_id:03X}) in {source}: the estimator needs "
+                       f"the valve command")
+    period = codec.cycle_s(enc_id := codec.encoder.frame_id)
+    prs_id = codec.pressures.frame_id
+    lockstep_from = int(vst.pos[np.flatnonzero(vst.s["Lockstep"] > 0)[0]]) \
+        if np.any(vst.s["Lockstep"] > 0) else len(frames) + 1
+
+    # Sensor frames in file order, judged and paired as the gateway does.
+    monitor = FrameMonitor({enc_id: (codec.encoder.name, period),
+                            prs_id: (codec.pressures.name, period)}, timeout_cycles)
+    all_pos = np.concatenate([enc.pos, prs.pos, enc.discarded, prs.discarded])
+    kinds = np.repeat([0, 1, 2, 3], [len(enc.pos), len(prs.pos), len(enc.discarded),
+                                     len(prs.discarded)])
+    rows_of = np.concatenate([np.arange(len(enc.pos)), np.arange(len(prs.pos)),
+                              np.zeros(len(enc.discarded) + len(prs.discarded), np.int64)])
+    order = np.argsort(all_pos, kind="stable")
+    events = zip(all_pos[order].tolist(), kinds[order].tolist(), rows_of[order].tolist())
+    hold = cfg.supervision.pressure_hold_samples
+    samples: list[tuple[int, int, int]] = []  # (encoder row, pressures row, completing pos)
+    c_enc, c_prs = enc.counter.tolist(), prs.counter.tolist()
+    t_enc, t_prs = enc.t.tolist(), prs.t.tolist()
+    pend_enc = pend_prs = None
+    last_prs = None
+    held = incomplete = late = 0
+
+    def resolve() -> None:  # an Encoder frame whose Pressures did not come
+        nonlocal held, incomplete
+        i, p = pend_enc
+        age = None if last_prs is None else (c_enc[i] - c_prs[last_prs]) % 16
+        if age is not None and 1 <= age <= hold:
+            held += 1
+            samples.append((i, last_prs, p))
+        else:
+            incomplete += 1
+
+    for p, kind, i in events:
+        if kind >= 2:
+            monitor.on_discard(enc_id if kind == 2 else prs_id)
+            continue
+        fid, t, c = (enc_id, t_enc[i], c_enc[i]) if kind == 0 else (prs_id, t_prs[i], c_prs[i])
+        if monitor.on_frame(fid, t, c) in (FRAME_REPEAT, FRAME_OLD):
+            continue
+        if kind == 1:
+            last_prs = i
+            if pend_enc is not None and c_enc[pend_enc[0]] == c:
+                if p < lockstep_from and t - t_enc[pend_enc[0]] > 0.5 * period:
+                    late += 1
+                else:
+                    samples.append((pend_enc[0], i, p))
+                pend_enc = None
+                continue
+            if pend_prs is not None:
+                incomplete += 1
+            pend_prs = (i, p)
+            continue
+        if pend_enc is not None:
+            resolve()
+            pend_enc = None
+        if pend_prs is not None and c_prs[pend_prs[0]] == c:
+            if p < lockstep_from and t - t_prs[pend_prs[0]] > 0.5 * period:
+                late += 1
+            else:
+                samples.append((i, pend_prs[0], p))
+            pend_prs = None
+            continue
+        if pend_prs is not None:
+            incomplete += 1
+            pend_prs = None
+        pend_enc = (i, p)
+    if pend_enc is not None:
+        resolve()
+
+    # Sample index from the counter, as GatewayNode._cycle counts it.
+    rows, ks, steps = [], [], []
+    k = -1
+    last_c = last_t = None
+    duplicates = lost = 0
+    for i, j, p in samples:
+        c, t = c_enc[i], t_enc[i]
+        if last_c is None:
+            step, k = 1, 0
+        else:
+            step = (c - last_c) % 16
+            gap = t - last_t
+            if p < lockstep_from and gap > 15.5 * period:
+                step = max(1, round(gap / period))
+            elif step == 0 or (step > MAX_DELTA_COUNTER and gap < 2 * period):
+                duplicates += 1
+                continue
+            k += step
+            lost += step - 1
+        last_c, last_t = c, t
+        rows.append((i, j, p))
+        ks.append(k)
+        steps.append(step)
+    ri = np.array([r[0] for r in rows], dtype=np.int64)
+    rj = np.array([r[1] for r in rows], dtype=np.int64)
+    rp = np.array([r[2] for r in rows], dtype=np.int64)
+
+    # Commands: the one held before each sample, and the one that answered it.
+    mode = cmd.s["Mode"].astype(np.int64)
+    value = cmd.s["Command"]
+    before = np.searchsorted(cmd.pos, rp) - 1
+    held_u = np.where(before >= 0, value[np.maximum(before, 0)], 0.0)
+    nxt = np.searchsorted(cmd.pos, rp)
+    nxt_ok = nxt < len(cmd.pos)
+    nxt_c = np.minimum(nxt, len(cmd.pos) - 1)
+    following = np.append(rp[1:], len(frames) + 1)
+    answered = nxt_ok & (cmd.s["SourceCounter"][nxt_c].astype(np.int64) == enc.counter[ri]) \
+        & (cmd.pos[nxt_c] < following)
+    command = np.where(answered, value[nxt_c], np.nan)
+    in_control = answered & (mode[nxt_c] == COMMAND_CONTROL)
+
+    # Online estimates, tied to the last sample before each.
+    if len(est.pos):
+        e_idx = est.s["Index"].astype(np.int64)
+        ok = (e_idx >= 0) & (e_idx < len(THETA_NAMES))
+        table = np.stack([est.s[f"Estimate_{n}"] for n in THETA_NAMES])
+        e_row = np.searchsorted(rp, est.pos) - 1
+        ok &= e_row >= 0
+        e_val = table[np.clip(e_idx, 0, len(THETA_NAMES) - 1), np.arange(len(e_idx))]
+        e_row, e_idx, e_val = e_row[ok], e_idx[ok], e_val[ok]
+    else:
+        e_row = e_idx = np.zeros(0, dtype=np.int64)
+        e_val = np.zeros(0)
+    truth: list[float | None] = [None] * len(THETA_NAMES)
+    for idx in range(len(THETA_NAMES)):
+        hit = np.flatnonzero(tru.s["Index"] == idx)
+        if len(hit):
+            truth[idx] = float(tru.s[f"True_{THETA_NAMES[idx]}"][hit[-1]])
+
+    vel = np.where(enc.s["VelocityValid"][ri] > 0, enc.s["Velocity"][ri], np.nan)
+    monitor_counts = [monitor.summary()[n] for n in (codec.encoder.name, codec.pressures.name)]
+    counts.update({
+        "samples": len(rows), "samples_lost": lost, "duplicate_samples": duplicates,
+        "incomplete_samples": incomplete, "held_pressures": held, "late_samples": late,
+        "counter_jumps": sum(m["counter_jumps"] for m in monitor_counts),
+        "counter_repeats": sum(m["counter_repeats"] for m in monitor_counts),
+        "out_of_order": sum(m["out_of_order"] for m in monitor_counts),
+        "commands": len(cmd.pos), "unanswered_samples": int((~answered).sum()),
+        "online_estimates": len(e_row),
+    })
+    return Run(source, period, lockstep_from <= len(frames), np.array(ks, dtype=np.int64),
+               np.array(steps, dtype=np.int64), enc.t[ri], enc.s["Angle"][ri], vel,
+               prs.s["PressureA"][rj], prs.s["PressureB"][rj], prs.s["PressureSupply"][rj],
+               held_u, command, in_control, e_row, e_idx, e_val, tuple(truth), counts)
+
+
+def read_runs(path: str | Path, codec: GatewayCodec, cfg: GatewayConfig,
+              progress: Callable[[float], None] | None = None) -> list[Run]:
+    """:func:`read_frames` then :func:`build_runs`."""
+    return build_runs(read_frames(path, progress), codec, cfg)
