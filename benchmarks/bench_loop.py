@@ -1,11 +1,13 @@
 """The CAN loop in real time on python-can's in-process virtual bus.
 
     python benchmarks/bench_loop.py [--duration 20] [--sensing realistic] [--log out.blf]
+        [--dbc dbc/hydraulic_hil_2khz.dbc]
 
 Runs the plant emulator (realtime, its own absolute-deadline clock) and the gateway in one
 process on a virtual bus for ``--duration`` seconds at the DBC's 1 kHz, and prints the
 gateway's loop figures and tracking error as a table and JSON, beside the same run in
-``gateway simulate`` (no CAN) for reference.
+``gateway simulate`` (no CAN) for reference. ``--dbc`` picks the contract, hence the
+rate (``dbc/hydraulic_hil_2khz.dbc``: 2 kHz).
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ def main() -> None:
     ap.add_argument("--sensing", default="realistic")
     ap.add_argument("--controller", default="diarc")
     ap.add_argument("--log", default=None, help="also log traffic (.blf, .asc, ...)")
+    ap.add_argument("--dbc", default=None, help="DBC (default: the project's, 1 kHz)")
     ap.add_argument("--json")
     args = ap.parse_args()
     cfg = load_config()
@@ -40,11 +43,12 @@ def main() -> None:
     plant_bus = can.Bus(interface="virtual", channel=channel)
     bus = can.Bus(interface="virtual", channel=channel)
     traffic = open_traffic_log(args.log)
-    node = GatewayNode(bus, GatewayCodec(load_dbc()), cfg,
+    node = GatewayNode(bus, GatewayCodec(load_dbc(args.dbc)), cfg,
                        GatewayOptions(controller=args.controller, duration_s=args.duration),
                        traffic)
     thread, plant_stop, emulator = start(plant_bus, mode="realtime",
-                                         duration_s=args.duration + 1.0, sensing=args.sensing)
+                                         duration_s=args.duration + 1.0, sensing=args.sensing,
+                                         dbc=args.dbc)
     try:
         report = node.run(threading.Event())
     finally:
@@ -63,6 +67,7 @@ def main() -> None:
         "machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
                     "python": platform.python_version()},
         "duration_s": args.duration, "sensing": args.sensing, "controller": args.controller,
+        "period_s": node.period_s,
         "logging": args.log,
         "cycles": loop["cycles"],
         "deadline_misses": loop["deadline_misses"],

@@ -56,9 +56,20 @@ class Actuator:
         #: Supply pressure (Pa) of the valve map: the configured one, or the measured one
         #: while the gateway runs degraded on a low supply.
         self.supply_pressure_pa = cfg.supply_pressure_pa
+        self._kin_q: float | None = None
+        self._kin: Kinematics | None = None
 
     def kinematics(self, q: float) -> Kinematics:
-        """Jacobian, its derivative, chamber volumes and gravity torque at angle ``q``."""
+        """Jacobian, its derivative, chamber volumes and gravity torque at angle ``q``.
+
+        The last result is kept: the estimator and the control law ask for the same
+        angle in each cycle."""
+        if q == self._kin_q:
+            return self._kin
+        self._kin_q, self._kin = q, self._kinematics(q)
+        return self._kin
+
+    def _kinematics(self, q: float) -> Kinematics:
         c = self.cfg
         phi = q + c.linkage_phi0_rad
         lc = math.sqrt(self._a2b2 - 2 * self._ab * math.cos(phi))

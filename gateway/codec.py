@@ -12,8 +12,10 @@ from __future__ import annotations
 
 import math
 import os
+import struct
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import cantools
 import numpy as np
@@ -156,6 +158,70 @@ def decode_columns(message: cantools.database.can.Message, data: np.ndarray,
     return out
 
 
+class FrameLayout:
+    """A message's signals as shifts and masks of its payload read as one integer.
+
+    Built from the DBC (start bit, length, byte order, sign, integer or IEEE float,
+    scale and offset, as cantools reads them); encodes and decodes exactly as cantools
+    does (a test holds them equal byte for byte), in a fraction of the time: this is
+    the per-frame path of the loop. Multiplexed signals are encoded and decoded as named,
+    whatever the multiplexer says.
+    """
+
+    def __init__(self, message: cantools.database.can.Message) -> None:
+        self.length = message.length
+        nbits = 8 * message.length
+        self.fields: dict[str, tuple] = {}
+        for sig in message.signals:
+            n = sig.length
+            if sig.byte_order == "little_endian":
+                shift, big = sig.start, False
+            else:  # Motorola: start is the MSB in the DBC's sawtooth numbering
+                shift, big = nbits - ((sig.start // 8) * 8 + (7 - sig.start % 8)) - n, True
+            kind = 2 if sig.is_float else (1 if sig.is_signed else 0)
+            self.fields[sig.name] = (shift, (1 << n) - 1, n, kind, big, float(sig.scale),
+                                     float(sig.offset))
+
+    def decoder(self, *names: str) -> Callable[[bytes], list[float]]:
+        """A function from a payload to the physical values of ``names``, in order."""
+        spec = [self.fields[n] for n in names]
+        any_big = any(f[4] for f in spec)
+        unpack = {32: struct.Struct("<f").unpack, 64: struct.Struct("<d").unpack}
+
+        def decode(data: bytes) -> list[float]:
+            little = int.from_bytes(data, "little")
+            big = int.from_bytes(data, "big") if any_big else 0
+            out = []
+            for shift, mask, n, kind, is_big, scale, offset in spec:
+                raw = ((big if is_big else little) >> shift) & mask
+                if kind == 1:
+                    if raw >> (n - 1):
+                        raw -= 1 << n
+                elif kind == 2:
+                    raw = unpack[n](raw.to_bytes(n // 8, "little"))[0]
+                out.append(raw * scale + offset)
+            return out
+
+        return decode
+
+    def encode(self, values: dict[str, float]) -> bytearray:
+        """The payload carrying ``values`` (physical); signals not named are zero."""
+        little = big = 0
+        for name, v in values.items():
+            shift, mask, n, kind, is_big, scale, offset = self.fields[name]
+            if kind == 2:
+                raw = int.from_bytes(struct.pack("<f" if n == 32 else "<d", v), "little")
+            else:
+                raw = round((v - offset) / scale) & mask
+            if is_big:
+                big |= raw << shift
+            else:
+                little |= raw << shift
+        if big:
+            little |= int.from_bytes(big.to_bytes(self.length, "big"), "little")
+        return bytearray(little.to_bytes(self.length, "little"))
+
+
 def load_dbc(path: str | Path | None = None) -> cantools.database.can.Database:
     """Load the DBC in strict mode and check it has every message and signal we use.
 
@@ -242,8 +308,23 @@ class GatewayCodec:
             self.truth.frame_id: self._truth,
         }
         self._own = {self.command.frame_id, self.status.frame_id, self.estimate.frame_id}
+        self._layouts = {msg.frame_id: FrameLayout(msg) for msg in (
+            self.command, self.encoder, self.pressures, self.valve_status, self.status,
+            self.estimate, self.truth)}
+        lay = self._layouts
+        self._dec_encoder = lay[self.encoder.frame_id].decoder(
+            "E2E_Counter", "VelocityValid", "Angle", "Velocity")
+        self._dec_pressures = lay[self.pressures.frame_id].decoder(
+            "E2E_Counter", "PressureA", "PressureB", "PressureSupply")
+        self._dec_valve_status = lay[self.valve_status.frame_id].decoder(
+            "E2E_Counter", "State", "Lockstep", "SpoolPosition", "CommandsMissed",
+            "CommandsInvalid")
+        self._dec_truth = lay[self.truth.frame_id].decoder("E2E_Counter", "Index")
+        self._dec_truth_value = [lay[self.truth.frame_id].decoder(f"True_{n}")
+                                 for n in THETA_NAMES]
         self._cmd_signal = self.command.get_signal_by_name("Command")
         self._cmd_limit = self._cmd_signal.maximum or 10.0
+        self._cmd_scale = (float(self._cmd_signal.scale), float(self._cmd_signal.offset))
 
     def cycle_s(self, frame_id: int) -> float:
         """The DBC cycle time (GenMsgCycleTime) of a message, in seconds."""
@@ -270,33 +351,29 @@ class GatewayCodec:
         return fn(data)
 
     def _encoder(self, data: bytes) -> EncoderFrame:
-        s = self.encoder.decode(data, decode_choices=False)
-        vel = s["Velocity"] if s["VelocityValid"] else None
-        return EncoderFrame(s["E2E_Counter"], s["Angle"], vel)
+        c, valid, angle, vel = self._dec_encoder(data)
+        return EncoderFrame(int(c), angle, vel if valid else None)
 
     def _pressures(self, data: bytes) -> PressureFrame:
-        s = self.pressures.decode(data, decode_choices=False)
-        return PressureFrame(s["E2E_Counter"], s["PressureA"], s["PressureB"],
-                             s["PressureSupply"])
+        c, pa, pb, ps = self._dec_pressures(data)
+        return PressureFrame(int(c), pa, pb, ps)
 
     def _valve_status(self, data: bytes) -> ValveStatusFrame:
-        s = self.valve_status.decode(data, decode_choices=False)
-        return ValveStatusFrame(s["E2E_Counter"], s["State"], bool(s["Lockstep"]),
-                                s["SpoolPosition"], s["CommandsMissed"], s["CommandsInvalid"])
+        c, state, lockstep, spool, missed, invalid = self._dec_valve_status(data)
+        return ValveStatusFrame(int(c), int(state), bool(lockstep), spool, int(missed),
+                                int(invalid))
 
     def _truth(self, data: bytes) -> TruthFrame:
-        s = self.truth.decode(data, decode_choices=False)
-        index = s["Index"]
+        c, index = self._dec_truth(data)
+        index = int(index)
         if not 0 <= index < len(THETA_NAMES):
             raise FrameError(f"PlantTruth index {index} out of range")
-        return TruthFrame(s["E2E_Counter"], index, s[f"True_{THETA_NAMES[index]}"])
+        return TruthFrame(int(c), index, self._dec_truth_value[index](data)[0])
 
     # -- frames the gateway sends ------------------------------------------------------
     def _build(self, msg, counter: int, values: dict) -> bytes:
-        values["E2E_CRC"] = 0
         values["E2E_Counter"] = counter & 0x0F
-        payload = bytearray(msg.encode(values, scaling=True, strict=False))
-        return protect(msg.frame_id, payload, counter)
+        return protect(msg.frame_id, self._layouts[msg.frame_id].encode(values), counter)
 
     def command_as_sent(self, command_v: float) -> float:
         """The command (V) a ValveCommand frame carries for ``command_v``: saturated to
@@ -304,8 +381,8 @@ class GatewayCodec:
         encodes it; what the valve gets, hence what the estimator must learn from."""
         lim = self._cmd_limit
         u = min(max(command_v, -lim), lim) if math.isfinite(command_v) else 0.0
-        conv = self._cmd_signal.conversion
-        return float(conv.raw_to_scaled(conv.numeric_scaled_to_raw(u)))
+        scale, offset = self._cmd_scale
+        return round((u - offset) / scale) * scale + offset
 
     def encode_command(self, counter: int, mode: int, command_v: float,
                        source_counter: int) -> bytes:

@@ -101,7 +101,7 @@ class BacksteppingLaw:
         act, k1, c1 = self.act, self.k1, self.c1
         q, w = x.angle_rad, x.velocity_rad_s
         p1, p2 = x.pressure_a_pa, x.pressure_b_pa
-        i_h, f_h, bf_h, d1_h, ib_h, d21_h, d22_h = (float(v) for v in theta)
+        i_h, f_h, bf_h, d1_h, ib_h, d21_h, d22_h = theta.tolist()
         kin = act.kinematics(q)
         jx = kin.jx
 

@@ -25,7 +25,7 @@ import threading
 import time
 from array import array
 from collections import Counter
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any, Callable
 
 import can
@@ -123,6 +123,9 @@ class GatewayNode:
         if abs(self.period_s - cfg.loop.period_s) > 1e-9:
             log.warning("DBC sensor cycle %.4g s differs from the configured period %.4g s; "
                         "using the DBC's", self.period_s, cfg.loop.period_s)
+            # The estimator's filters and the fast compensation integrate over it too.
+            cfg = replace(cfg, loop=replace(cfg.loop, period_s=self.period_s))
+            self.cfg = cfg
         self.actuator = Actuator(cfg.actuator)
         self.controller = CONTROLLERS[options.controller](cfg, self.actuator)
         self.observer = StateObserver(cfg.observer.bandwidth_hz, self.period_s)

@@ -16,12 +16,18 @@ counter (the clock only after a gap long enough for it to have wrapped). Order i
 file, not time stamps, says what came before what: a log's time stamps may be another
 clock's than the gateway's.
 
-The valve command held over the period that ends at a sample is the last ValveCommand
-before that sample in the file; the command that answered the sample is the next one
-whose ``SourceCounter`` is the sample's counter, and its ``Mode`` says whether the
-gateway was in control. The gateway's online estimates (ParameterEstimate) are tied to
-the last sample before them. A log holds several runs where sensor frames pause for
-more than :data:`RUN_GAP_S` or time jumps back that far (files joined together).
+The gateway's own frames keep its send order in any log, but interleave with the
+plant's differently: in the gateway's log a cycle's status and estimate frames follow
+its command, on the bus the plant may already have answered that command with the next
+sample. So commands are tied to samples by their ``SourceCounter`` (the sample they
+answer, the last one of that counter before them), and everything else follows from
+the commands: the first command naming a sample is its answer (``Mode`` says whether
+the gateway was in control), the last one naming an earlier sample is the command held
+over the period that ends at it, and each ParameterEstimate belongs to the cycle of
+the command before it. Repeats of the gateway's counters (a bus that echoes frames to
+their sender, two loggers merged) are dropped. A log holds several runs where sensor
+frames pause for more than :data:`RUN_GAP_S` or time jumps back that far (files joined
+together).
 """
 
 from __future__ import annotations
@@ -380,26 +386,40 @@ def _build_run(frames: Frames, codec: GatewayCodec, cfg: GatewayConfig,
     rj = np.array([r[1] for r in rows], dtype=np.int64)
     rp = np.array([r[2] for r in rows], dtype=np.int64)
 
-    # Commands: the one held before each sample, and the one that answered it.
+    # Commands, in the gateway's own send order (which every log keeps, however its
+    # frames interleave with the plant's): each answers the sample its SourceCounter
+    # names, the last one completed before it (or a few before, for a late command).
     mode = cmd.s["Mode"].astype(np.int64)
     value = cmd.s["Command"]
-    before = np.searchsorted(cmd.pos, rp) - 1
+    names_sample = cmd.s["SourceCounter"].astype(np.int64)
+    counter = enc.counter[ri]
+    last = np.searchsorted(rp, cmd.pos) - 1
+    cmd_row = np.full(len(cmd.pos), -1, dtype=np.int64)
+    for back in range(MAX_DELTA_COUNTER + 1):
+        r = last - back
+        hit = (cmd_row < 0) & (r >= 0) & (counter[np.maximum(r, 0)] == names_sample)
+        cmd_row[hit] = r[hit]
+    cmd_row = np.maximum.accumulate(cmd_row)  # one that names no sample: the one before
+    # The first command naming a sample is its answer; the last one naming an earlier
+    # sample is the command the valve held over the period that ends at it.
+    n_rows = len(rp)
+    first = np.flatnonzero(np.diff(np.append(-1, cmd_row)) > 0)
+    answered = np.zeros(n_rows, dtype=bool)
+    answered[cmd_row[first]] = True
+    command = np.full(n_rows, np.nan)
+    command[cmd_row[first]] = value[first]
+    in_control = np.zeros(n_rows, dtype=bool)
+    in_control[cmd_row[first]] = mode[first] == COMMAND_CONTROL
+    before = np.searchsorted(cmd_row, np.arange(n_rows), side="left") - 1
     held_u = np.where(before >= 0, value[np.maximum(before, 0)], 0.0)
-    nxt = np.searchsorted(cmd.pos, rp)
-    nxt_ok = nxt < len(cmd.pos)
-    nxt_c = np.minimum(nxt, len(cmd.pos) - 1)
-    following = np.append(rp[1:], len(frames) + 1)
-    answered = nxt_ok & (cmd.s["SourceCounter"][nxt_c].astype(np.int64) == enc.counter[ri]) \
-        & (cmd.pos[nxt_c] < following)
-    command = np.where(answered, value[nxt_c], np.nan)
-    in_control = answered & (mode[nxt_c] == COMMAND_CONTROL)
 
-    # Online estimates, tied to the last sample before each.
+    # Online estimates: sent right after the command of their cycle.
     if len(est.pos):
         e_idx = est.s["Index"].astype(np.int64)
         ok = (e_idx >= 0) & (e_idx < len(THETA_NAMES))
         table = np.stack([est.s[f"Estimate_{n}"] for n in THETA_NAMES])
-        e_row = np.searchsorted(rp, est.pos) - 1
+        prev_cmd = np.searchsorted(cmd.pos, est.pos) - 1
+        e_row = np.where(prev_cmd >= 0, cmd_row[np.maximum(prev_cmd, 0)], -1)
         ok &= e_row >= 0
         e_val = table[np.clip(e_idx, 0, len(THETA_NAMES) - 1), np.arange(len(e_idx))]
         e_row, e_idx, e_val = e_row[ok], e_idx[ok], e_val[ok]

@@ -26,7 +26,7 @@ from plant_emulator.sensors import make_plant
 _channels = itertools.count()
 RX_DELAY_S = 50e-6  # when the gateway sees a frame, after the period starts
 COMPUTE_S = 20e-6  # time stamps of the gateway's answers, after the frame's
-HEALTH_AT_S = 520e-6  # when the gateway checks health: after its pair wait (450 us)
+HEALTH_AT_PERIODS = 0.52  # when the gateway checks health: after its pair wait (0.45 T)
 
 
 class SimClock:
@@ -51,19 +51,19 @@ class SimRig:
     def __init__(self, faults: tuple[Fault, ...] = (), sensing: str = "dbc", seed: int = 0,
                  controller: str = "diarc", params: str | None = None,
                  options: GatewayOptions | None = None, config: str = "default",
-                 traffic_log: can.Listener | None = None) -> None:
+                 traffic_log: can.Listener | None = None, dbc: str | None = None) -> None:
         channel = f"simrig-{next(_channels)}"
         self.clock = SimClock()
         self.plant_bus = can.Bus(interface="virtual", channel=channel)
         self.gateway_bus = can.Bus(interface="virtual", channel=channel)
-        self.emulator = Emulator(self.plant_bus, PlantCodec(load_plant_dbc()),
+        self.emulator = Emulator(self.plant_bus, PlantCodec(load_plant_dbc(dbc)),
                                  make_plant(sensing, seed, params),
                                  EmulatorOptions(mode="realtime"), clock=self.clock,
                                  faults=Scenario(tuple(faults), seed))
         opts = options or GatewayOptions(controller=controller, duration_s=1e9)
-        self.node = GatewayNode(self.gateway_bus, GatewayCodec(load_dbc()), load_config(config),
+        self.node = GatewayNode(self.gateway_bus, GatewayCodec(load_dbc(dbc)), load_config(config),
                                 opts, traffic_log=traffic_log, clock=self.clock)
-        self.codec = GatewayCodec(load_dbc())
+        self.codec = GatewayCodec(load_dbc(dbc))
         self.period_s = self.emulator.period_s
         self.periods: list[Period] = []
 
@@ -76,7 +76,7 @@ class SimRig:
             msg.timestamp = t0 + RX_DELAY_S
             self.clock.t = msg.timestamp + COMPUTE_S  # what the gateway sends comes later
             self.node.on_message(msg)
-        self.clock.t = t0 + HEALTH_AT_S
+        self.clock.t = t0 + HEALTH_AT_PERIODS * self.period_s
         self.node.idle(self.clock.t)
         period = Period(k, MODE_NAMES[self.node.supervisor.mode])
         while (msg := self.plant_bus.recv(timeout=0)) is not None:

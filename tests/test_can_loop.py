@@ -255,3 +255,19 @@ def test_full_tx_queue_is_retried_with_a_bound_and_counted():
     feed_sample(node, pc, clock, 1)
     assert node.counts["tx_errors"] == 5 and node.stats.cycles == 1
     bus.shutdown()
+
+
+def test_the_2khz_contract_runs_the_loop_at_half_the_period():
+    """dbc/hydraulic_hil_2khz.dbc: the same frames at 0.5 ms. Both nodes take the period
+    from it (the gateway's controller and estimator too, whatever the config says)."""
+    from simrig import SimRig
+
+    from gateway.codec import DEFAULT_DBC
+    rig = SimRig(dbc=str(DEFAULT_DBC.with_name("hydraulic_hil_2khz.dbc"))).run(6.0)
+    rig.close()
+    report = rig.report()
+    assert rig.period_s == rig.node.period_s == rig.node.cfg.loop.period_s == 5e-4
+    assert rig.node.controller.estimator.period_s == 5e-4
+    assert report["loop"]["cycles"] == 12000 and report["loop"]["safe_state_entries"] == 0
+    # As good as at 1 kHz (1.30e-5 rad over 20 s there).
+    assert report["tracking"]["max_abs_error_rad"] < 2.6e-5

@@ -142,3 +142,42 @@ def test_random_commands_round_trip_within_one_millivolt(counter, u, source):
     cmd = PL.decode_command(GW.encode_command(counter, 1, u, source))
     assert abs(cmd.command_v - u) <= 0.5e-3 + 1e-12 and cmd.source_counter == source
     assert math.isfinite(cmd.command_v)
+
+
+def test_frame_layout_encodes_and_decodes_as_cantools_byte_for_byte():
+    """The loop's per-frame path (FrameLayout) against cantools, every message of the
+    DBC and a big-endian one, random values over each signal's whole raw range."""
+    import random
+
+    import cantools
+
+    from gateway.codec import FrameLayout
+    big = cantools.database.load_string(
+        'VERSION ""\nBO_ 100 M: 8 X\n SG_ A : 7|12@0- (0.5,-3) [0|0] "" X\n'
+        ' SG_ B : 11|20@0+ (1e-3,0) [0|0] "" X\n SG_ C : 39|32@0- (1,0) [0|0] "" X\n'
+        ' SG_ D : 56|3@1+ (1,0) [0|0] "" X\nSIG_VALTYPE_ 100 C : 1;\n', strict=False)
+    rng = random.Random(7)
+    for msg in list(load_dbc().messages) + list(big.messages):
+        layout = FrameLayout(msg)
+        names = [s.name for s in msg.signals]
+        decode = layout.decoder(*names)
+        for _ in range(300):
+            values = {}
+            for sig in msg.signals:
+                if sig.is_float:
+                    values[sig.name] = rng.uniform(-1e3, 1e3)
+                    continue
+                lo = -(1 << (sig.length - 1)) if sig.is_signed else 0
+                raw = rng.randrange(lo, lo + (1 << sig.length))
+                values[sig.name] = raw * sig.scale + sig.offset
+            if msg.is_multiplexed():  # one multiplexed signal at a time, as on the bus
+                index = rng.randrange(7)
+                chosen = msg.signals[3 + index].name  # after E2E_CRC, E2E_Counter, Index
+                values = {k: values[k] for k in ("E2E_CRC", "E2E_Counter", chosen)}
+                values["Index"] = index
+            ref = msg.encode(values, scaling=True, strict=False)
+            assert bytes(layout.encode(values)) == bytes(ref), (msg.name, values)
+            expect = msg.decode(ref, decode_choices=False)
+            got = dict(zip(names, decode(ref)))
+            for k, v in expect.items():
+                assert got[k] == v or abs(got[k] - v) <= 1e-9 * abs(v), (msg.name, k)

@@ -38,9 +38,14 @@ def test_lockstep_over_udp_multicast_and_its_log_analysed(tmp_path):
     assert loop["safe_state_entries"] == 0 and loop["crc_errors"] == 0
     plant = json.loads((tmp_path / "plant.json").read_text())
     assert plant["late_commands"] == 0
-    res = analyze_log(str(tmp_path / "traffic.blf"))
-    assert res.error is None, res.error
-    s = res.analyses[0].summary()
-    assert s["samples"] == 3000
+    # The gateway's own log (with the echoes) and a third listener's view of the bus
+    # (python-can's can.logger; the plant answers a command before the gateway's
+    # status and estimate frames of that cycle are out, so they interleave otherwise).
+    own = analyze_log(str(tmp_path / "traffic.blf"))
+    bus = analyze_log(str(tmp_path / "bus.log"))
+    assert own.error is None and bus.error is None, (own.error, bus.error)
+    s, b = own.analyses[0].summary(), bus.analyses[0].summary()
+    assert s["samples"] == 3000 and b["samples"] >= 2990
     assert s["counts"]["repeated_gateway_frames"] > 3000  # the echoes, recognised
     assert s["online"]["reproduced"], s["online"]
+    assert b["online"]["reproduced"], b["online"]

@@ -2,8 +2,9 @@
 # The plant emulator and the gateway as two processes over python-can's udp_multicast,
 # inside a network namespace made for them: only its loopback, so no multicast leaves.
 #   bash tests/netns/udp_loop.sh OUT_DIR DURATION_S realtime|lockstep [gateway run args...]
-# Writes OUT_DIR/traffic.blf, report.json (the gateway's) and plant.json; exits with the
-# gateway's status.
+# Writes OUT_DIR/report.json (the gateway's) and plant.json; with HIL_LOGS=1 (default)
+# also traffic.blf (the gateway's log) and bus.log: the bus as a third listener sees it
+# (python-can's can.logger). Exits with the gateway's status.
 set -euo pipefail
 if [ "${HIL_NETNS_INSIDE:-}" != 1 ]; then
   exec env HIL_NETNS_INSIDE=1 unshare --net bash "$0" "$@"
@@ -12,6 +13,7 @@ if ip -o link show | grep -v ': lo:' | grep -q .; then
   echo "error: not in a network namespace of our own; refusing to send multicast" >&2
   exit 2
 fi
+set -m  # background jobs keep SIGINT (a script's would ignore it): stop them with it
 ip link set lo up
 ip link set lo multicast on
 ip route add 224.0.0.0/4 dev lo
@@ -21,12 +23,25 @@ cd "$(dirname "$0")/../.."
 PY=${PYTHON:-.venv/bin/python}
 group=239.74.163.2
 plant_s=$("$PY" -c "print($duration + 1)")
+logs=${HIL_LOGS:-1}
+gateway_log=()
+if [ "$logs" = 1 ]; then
+  "$PY" -m can.logger -i udp_multicast -c "$group" -f "$out/bus.log" > "$out/logger.log" 2>&1 &
+  logger=$!
+  for _ in $(seq 50); do grep -q Connected "$out/logger.log" 2>/dev/null && break; sleep 0.1; done
+  gateway_log=(--log "$out/traffic.blf")
+fi
 "$PY" -m plant_emulator run -i udp_multicast -c "$group" --mode "$mode" --sensing dbc \
   --duration "$plant_s" --stats-json "$out/plant.json" > "$out/plant.log" 2>&1 &
 plant=$!
 rc=0
 "$PY" -m gateway run -i udp_multicast -c "$group" --duration "$duration" \
-  --log "$out/traffic.blf" --report "$out/report.json" "$@" > "$out/gateway.log" 2>&1 || rc=$?
+  "${gateway_log[@]}" --report "$out/report.json" "$@" > "$out/gateway.log" 2>&1 || rc=$?
 kill -INT "$plant" 2>/dev/null || true
 wait "$plant" || true
+if [ "$logs" = 1 ]; then
+  sleep 0.2
+  kill -INT "$logger" 2>/dev/null || true
+  wait "$logger" || true
+fi
 exit $rc

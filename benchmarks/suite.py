@@ -1,0 +1,457 @@
+"""The benchmark suite: where a cycle's time goes, beside the peers, as JSON and a table.
+
+    python benchmarks/suite.py [--quick] [--json out/bench.json] [--only NAME[,NAME]]
+
+Every micro figure is the median and p99 of many single calls after a warm-up, timed
+with ``time.perf_counter_ns``; each comes with its peer measured in the same run, and
+the ratio (peer / ours) holds on a noisy machine where the absolute figures do not.
+
+- ``cycle``: the gateway's whole cycle without I/O: an Encoder and a Pressures frame
+  (recorded from a real run) handed to ``GatewayNode.on_message``: decode and check,
+  plausibility, observer, DIARC with the estimator, encode the command with counter and
+  CRC, hand it to a bus that goes nowhere.
+- ``decode`` / ``encode``: the gateway's codec against cantools' own
+  ``Database.decode_message`` / ``encode_message`` by name (plus the CRC the gateway adds).
+- ``estimator``: ``Estimator.update`` (compiled step) against the same update written
+  as straightforward numpy (``regression_step_numpy``).
+- ``controller``: ``Diarc.step`` (estimator included) and the control law alone.
+- ``plant_step``: the emulator's plant over one 1 ms period (all RK4 sub-steps) and its
+  frame encoding, against cantools' encode.
+- ``simulate``: a 20 s closed-loop simulation, wall time and real-time factor.
+- ``loop_virtual``: the realtime loop on the in-process virtual bus at 1 kHz and 2 kHz:
+  latency (sensor frame sent -> command received) and deadline misses.
+- ``loop_udp``: the same between two processes over python-can's udp_multicast, inside
+  a network namespace the benchmark makes (``unshare``), so no multicast leaves it.
+- ``periodic``: the emulator's absolute-deadline sender against python-can's
+  ``send_periodic`` (thread based): jitter of the frames' arrival.
+- ``analyze``: log analysis throughput (frames/s) on a recorded run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import can
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests"))
+
+from simrig import SimRig  # noqa: E402
+
+from gateway.actuator import Actuator  # noqa: E402
+from gateway.codec import GatewayCodec, load_dbc  # noqa: E402
+from gateway.config import load_config  # noqa: E402
+from gateway.controller import Diarc, StateEstimate  # noqa: E402
+from gateway.estimator import Estimator  # noqa: E402
+from gateway.node import GatewayNode, GatewayOptions  # noqa: E402
+from gateway.trajectory import PointToPoint  # noqa: E402
+
+
+def machine() -> dict:
+    return {"python": platform.python_version(), "machine": platform.machine(),
+            "processor": platform.processor() or _cpu_model(), "cpus": os.cpu_count(),
+            "system": f"{platform.system()} {platform.release()}"}
+
+
+def _cpu_model() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return "unknown"
+
+
+def timeit(fn, reps: int, warmup: int = 200) -> dict:
+    """Median and p99 (us) of ``reps`` single calls of ``fn(i)``."""
+    for i in range(warmup):
+        fn(i)
+    out = np.empty(reps)
+    clock = time.perf_counter_ns
+    for i in range(reps):
+        t0 = clock()
+        fn(i)
+        out[i] = clock() - t0
+    return {"median_us": float(np.median(out)) / 1e3,
+            "p99_us": float(np.percentile(out, 99)) / 1e3, "reps": reps}
+
+
+def pair(ours: dict, peer: dict) -> dict:
+    return {"ours": ours, "peer": peer, "ratio": peer["median_us"] / ours["median_us"]}
+
+
+def _recorded_frames(seconds: float = 3.0) -> list[can.Message]:
+    """Frames of a short run, both nodes in simulated time (what a bus would carry)."""
+    msgs: list[can.Message] = []
+
+    class Keep(can.Listener):
+        def on_message_received(self, msg):
+            msgs.append(msg)
+
+    rig = SimRig(traffic_log=Keep())
+    rig.run(seconds)
+    rig.close()
+    return msgs
+
+
+def bench_cycle(reps: int) -> dict:
+    frames = [m for m in _recorded_frames() if m.arbitration_id in (0x101, 0x102)]
+    pairs = [(frames[i], frames[i + 1]) for i in range(0, len(frames) - 1, 2)]
+    bus = can.Bus(interface="virtual", channel=f"nowhere-{os.getpid()}")
+    now = [0.0]
+    node = GatewayNode(bus, GatewayCodec(load_dbc()), load_config(),
+                       GatewayOptions(duration_s=1e9), clock=lambda: now[0])
+    shift = [0.0]
+    n = len(pairs)
+
+    def cycle(i: int) -> None:
+        j = i % n
+        if j == 0 and i:
+            shift[0] += n * 1e-3
+        enc, prs = pairs[j]
+        now[0] = enc.timestamp + shift[0]
+        enc.timestamp = prs.timestamp = now[0]
+        node.on_message(enc)
+        node.on_message(prs)
+
+    res = timeit(cycle, reps, warmup=2000)
+    res["cycles_in_control"] = node.stats.cycles
+    bus.shutdown()
+    return res
+
+
+def bench_codec(reps: int) -> dict:
+    db = load_dbc()
+    codec = GatewayCodec(db)
+    frames = _recorded_frames(0.5)
+    enc = next(bytes(m.data) for m in frames if m.arbitration_id == 0x101)
+    prs = next(bytes(m.data) for m in frames if m.arbitration_id == 0x102)
+    decode = timeit(lambda i: (codec.decode(0x101, enc), codec.decode(0x102, prs)), reps)
+    peer_decode = timeit(lambda i: (db.decode_message("Encoder", enc),
+                                    db.decode_message("Pressures", prs)), reps)
+    encode = timeit(lambda i: codec.encode_command(i & 15, 1, 1.234, i & 15), reps)
+    values = {"E2E_CRC": 0, "E2E_Counter": 3, "Mode": 1, "Command": 1.234, "SourceCounter": 3}
+    peer_encode = timeit(lambda i: db.encode_message("ValveCommand", values), reps)
+    return {"decode_encoder_and_pressures": pair(decode, peer_decode),
+            "encode_command": pair(encode, peer_encode)}
+
+
+def _state_sequence(n: int = 4000):
+    """Samples of a simulated run: (reference, state, command) per period."""
+    from plant_emulator.sensors import make_plant
+
+    from gateway.measurement import Measurement, StateObserver
+    cfg = load_config()
+    plant = make_plant("dbc", 0)
+    ctrl = Diarc(cfg, Actuator(cfg.actuator))
+    obs = StateObserver(cfg.observer.bandwidth_hz, 1e-3)
+    traj = PointToPoint(cfg.trajectory)
+    seq, acc = [], 0.0
+    for k in range(n):
+        r = plant.read()
+        x = obs.update(Measurement(k * 1e-3, r.angle_rad, r.velocity_rad_s, r.pressure_a_pa,
+                                   r.pressure_b_pa), acc)
+        ref = traj.at(k * 1e-3)
+        out = ctrl.step(ref, x)
+        acc = out.model_accel_rad_s2
+        seq.append((ref, x, out.command_v))
+        plant.advance(out.command_v, 1e-3)
+    return cfg, seq
+
+
+def bench_controller(reps: int) -> dict:
+    cfg, seq = _state_sequence()
+    act = Actuator(cfg.actuator)
+    n = len(seq)
+    ctrl = Diarc(cfg, act)
+    step = timeit(lambda i: ctrl.step(seq[i % n][0], seq[i % n][1]), reps)
+    law = ctrl.law
+    theta = np.array(cfg.estimator.theta_initial, dtype=float)
+    compute = timeit(lambda i: law.compute(seq[i % n][0], seq[i % n][1], theta, 0.0, 0.0), reps)
+    out = {"diarc_step": step, "control_law": compute}
+    for compiled, key in ((True, "ours"), (False, "peer")):
+        est = Estimator(cfg.estimator, act, 1e-3, compiled=compiled)
+
+        def upd(i: int, est=est) -> None:
+            x: StateEstimate = seq[i % n][1]
+            est.update(x.angle_rad, x.velocity_rad_s, x.pressure_a_pa, x.pressure_b_pa,
+                       seq[i % n - 1][2])
+        out.setdefault("estimator_update", {})[key] = timeit(upd, reps)
+    e = out["estimator_update"]
+    e["ratio"] = e["peer"]["median_us"] / e["ours"]["median_us"]
+    e["peer_is"] = "the same update in straightforward numpy (regression_step_numpy)"
+    return out
+
+
+def bench_plant(reps: int) -> dict:
+    from plant_emulator.codec import PlantCodec
+    from plant_emulator.codec import load_dbc as plant_dbc
+    from plant_emulator.sensors import make_plant
+
+    plant = make_plant("dbc", 0)
+    step = timeit(lambda i: plant.advance(0.5 if (i // 500) % 2 else -0.5, 1e-3), reps)
+    db = plant_dbc()
+    codec = PlantCodec(db)
+    r = plant.read()
+    frames = timeit(lambda i: (codec.encode_encoder(i & 15, r.angle_rad, r.velocity_rad_s),
+                               codec.encode_pressures(i & 15, r.pressure_a_pa,
+                                                      r.pressure_b_pa, 7.0e6)), reps)
+    values = {"E2E_CRC": 0, "E2E_Counter": 1, "VelocityValid": 1, "Angle": r.angle_rad,
+              "Velocity": r.velocity_rad_s}
+    pvalues = {"E2E_CRC": 0, "E2E_Counter": 1, "PressureA": r.pressure_a_pa,
+               "PressureB": r.pressure_b_pa, "PressureSupply": 7.0e6}
+    peer = timeit(lambda i: (db.encode_message("Encoder", values),
+                             db.encode_message("Pressures", pvalues)), reps)
+    return {"plant_period_1ms": step, "sensor_frames_encode": pair(frames, peer)}
+
+
+def bench_simulate() -> dict:
+    from plant_emulator.sensors import make_plant
+
+    from gateway.simulate import simulate
+    simulate(load_config(), "diarc", make_plant("ideal", 0), 1.0)  # compile, caches
+    walls = []
+    for _ in range(3):
+        res = simulate(load_config(), "diarc", make_plant("ideal", 0), 20.0)
+        walls.append(res.wall_time_s)
+    wall = statistics.median(walls)
+    return {"duration_s": 20.0, "wall_s_median_of_3": wall, "real_time_factor": 20.0 / wall}
+
+
+def bench_analyze() -> dict:
+    from gateway.analysis import analyze_log
+
+    with tempfile.TemporaryDirectory() as d:
+        path = Path(d) / "run.blf"
+        with can.Logger(str(path)) as log:
+            rig = SimRig(traffic_log=log)
+            rig.run(20.0)
+            rig.close()
+        start = time.perf_counter()
+        res = analyze_log(str(path))
+        wall = time.perf_counter() - start
+    return {"frames": res.frames, "wall_s": wall, "frames_per_s": res.frames / wall}
+
+
+def _loop_figures(report: dict) -> dict:
+    loop = report["loop"]
+    cycles = loop["cycles"]
+    return {"cycles": cycles, "latency_us": loop["latency_us"], "compute_us": loop["compute_us"],
+            "period_us": loop["period_us"], "deadline_misses": loop["deadline_misses"],
+            "miss_percent": 100.0 * loop["deadline_misses"] / max(cycles, 1),
+            "safe_state_entries": loop["safe_state_entries"],
+            "max_abs_error_rad": report["tracking"]["max_abs_error_rad"]}
+
+
+def bench_loop_virtual(duration_s: float, dbc: str | None) -> dict:
+    """Both nodes in one process (separate threads), realtime, on the virtual bus, at the
+    rate of ``dbc``; run as a child process so that nothing else shares its interpreter."""
+    with tempfile.TemporaryDirectory() as d:
+        out = Path(d) / "loop.json"
+        cmd = [sys.executable, str(ROOT / "benchmarks" / "bench_loop.py"), "--duration",
+               str(duration_s), "--sensing", "dbc", "--json", str(out)]
+        if dbc:
+            cmd += ["--dbc", dbc]
+        run = subprocess.run(cmd, capture_output=True, text=True, timeout=duration_s * 5 + 120)
+        if run.returncode:
+            return {"error": (run.stderr.strip().splitlines() or ["failed"])[-1]}
+        doc = json.loads(out.read_text())
+    return {"cycles": doc["cycles"], "latency_us": doc["latency_us"],
+            "compute_us": doc["compute_us"], "period_us": doc["period_us"],
+            "deadline_misses": doc["deadline_misses"],
+            "miss_percent": doc["deadline_miss_percent"],
+            "safe_state_entries": doc["safe_state_entries"],
+            "max_abs_error_rad": doc["max_abs_error_rad"]}
+
+
+def bench_periodic(duration_s: float) -> dict:
+    """Arrival jitter of the 1 ms Encoder frame: the emulator's own realtime sender
+    (absolute deadlines, waiting in ``recv``) against python-can's thread-based
+    ``send_periodic`` of the same frame; both on the virtual bus, one receiver thread
+    time-stamping arrivals."""
+    from plant_emulator.node import start_in_thread
+
+    results = {}
+    for key in ("ours", "peer"):
+        channel = f"periodic-{key}-{os.getpid()}"
+        tx = can.Bus(interface="virtual", channel=channel)
+        rx = can.Bus(interface="virtual", channel=channel)
+        stamps: list[float] = []
+        stop = threading.Event()
+
+        def receive() -> None:
+            while not stop.is_set():
+                m = rx.recv(timeout=0.05)
+                if m is not None and m.arbitration_id == 0x101:
+                    stamps.append(time.perf_counter())
+        reader = threading.Thread(target=receive, daemon=True)
+        reader.start()
+        if key == "peer":
+            task = tx.send_periodic(can.Message(arbitration_id=0x101, data=bytes(8),
+                                                is_extended_id=False), 1e-3)
+            time.sleep(duration_s)
+            task.stop()
+        else:
+            thread, plant_stop, _ = start_in_thread(tx, mode="realtime", duration_s=duration_s)
+            thread.join(timeout=duration_s + 30)
+        stop.set()
+        reader.join()
+        tx.shutdown()
+        rx.shutdown()
+        d = np.abs(np.diff(np.array(stamps)) * 1e6 - 1000.0)
+        results[key] = {"frames": len(stamps), "jitter_p50_us": float(np.median(d)),
+                        "jitter_p99_us": float(np.percentile(d, 99)),
+                        "jitter_max_us": float(d.max())}
+    results["ratio_p99"] = results["peer"]["jitter_p99_us"] / results["ours"]["jitter_p99_us"]
+    return results
+
+
+#: Issue 6's figures: (result key, path into it, limit).
+TARGETS = [
+    ("cycle median (us)", "cycle", ("median_us",), 40.0),
+    ("cycle p99 (us)", "cycle", ("p99_us",), 100.0),
+    ("plant 1 ms period median (us)", "plant", ("plant_period_1ms", "median_us"), 40.0),
+    ("20 s simulation wall (s)", "simulate", ("wall_s_median_of_3",), 1.0),
+    ("virtual 1 kHz latency p50 (us)", "loop_virtual_1khz", ("latency_us", "p50"), 150.0),
+    ("virtual 1 kHz latency p99 (us)", "loop_virtual_1khz", ("latency_us", "p99"), 400.0),
+    ("virtual 1 kHz misses (%)", "loop_virtual_1khz", ("miss_percent",), 0.1),
+    ("virtual 2 kHz misses (%)", "loop_virtual_2khz", ("miss_percent",), 1.0),
+    ("udp 1 kHz latency p50 (us)", "loop_udp_1khz", ("latency_us", "p50"), 200.0),
+    ("udp 1 kHz latency p99 (us)", "loop_udp_1khz", ("latency_us", "p99"), 600.0),
+    ("udp 1 kHz misses (%)", "loop_udp_1khz", ("miss_percent",), 0.1),
+]
+
+
+def verdicts(results: dict) -> list[dict]:
+    """Each target figure measured in this run, against its limit."""
+    out = []
+    for label, key, path, limit in TARGETS:
+        value = results.get(key)
+        for p in path:
+            value = value.get(p) if isinstance(value, dict) else None
+        if value is not None:
+            out.append({"figure": label, "measured": value, "limit": limit,
+                        "met": value <= limit})
+    return out
+
+
+def table(doc: dict) -> str:
+    rows = [("figure", "ours", "peer", "peer/ours")]
+
+    def us(d):
+        return f"{d['median_us']:.1f} / {d['p99_us']:.1f} us"
+
+    r = doc["results"]
+    if "cycle" in r:
+        rows.append(("gateway cycle without I/O (median / p99)", us(r["cycle"]), "", ""))
+    if "codec" in r:
+        for k, v in r["codec"].items():
+            rows.append((k, us(v["ours"]), us(v["peer"]) + " cantools", f"{v['ratio']:.1f}x"))
+    if "controller" in r:
+        c = r["controller"]
+        rows.append(("DIARC step (estimator included)", us(c["diarc_step"]), "", ""))
+        rows.append(("control law alone", us(c["control_law"]), "", ""))
+        e = c["estimator_update"]
+        rows.append(("estimator update", us(e["ours"]), us(e["peer"]) + " numpy",
+                     f"{e['ratio']:.1f}x"))
+    if "plant" in r:
+        p = r["plant"]
+        rows.append(("plant: one 1 ms period (RK4 sub-steps)", us(p["plant_period_1ms"]), "",
+                     ""))
+        f = p["sensor_frames_encode"]
+        rows.append(("plant: Encoder + Pressures frames", us(f["ours"]),
+                     us(f["peer"]) + " cantools", f"{f['ratio']:.1f}x"))
+    if "simulate" in r:
+        s = r["simulate"]
+        rows.append(("20 s closed-loop simulation", f"{s['wall_s_median_of_3']:.2f} s wall, "
+                     f"{s['real_time_factor']:.0f}x real time", "", ""))
+    for key in ("loop_virtual_1khz", "loop_virtual_2khz", "loop_udp_1khz"):
+        if key in r and "latency_us" in r[key]:
+            lp = r[key]
+            rows.append((key.replace("_", " "), f"latency {lp['latency_us']['p50']:.0f} / "
+                         f"{lp['latency_us']['p99']:.0f} us, misses {lp['miss_percent']:.3f} %"
+                         f" of {lp['cycles']}", "", ""))
+        elif key in r:
+            rows.append((key.replace("_", " "), r[key].get("error", "?"), "", ""))
+    if "periodic" in r:
+        p = r["periodic"]
+        rows.append(("1 ms sender jitter (p50 / p99)",
+                     f"{p['ours']['jitter_p50_us']:.0f} / {p['ours']['jitter_p99_us']:.0f} us",
+                     f"{p['peer']['jitter_p50_us']:.0f} / {p['peer']['jitter_p99_us']:.0f} us "
+                     "send_periodic", f"{p['ratio_p99']:.1f}x"))
+    if "analyze" in r:
+        a = r["analyze"]
+        rows.append(("log analysis", f"{a['frames_per_s']:.0f} frames/s", "", ""))
+    widths = [max(len(row[i]) for row in rows) for i in range(4)]
+    return "\n".join("  ".join(c.ljust(w) for c, w in zip(row, widths)) for row in rows)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="fewer repetitions, short loops")
+    ap.add_argument("--json", help="write the JSON document to this file")
+    ap.add_argument("--only", help="comma-separated subset of the figures")
+    args = ap.parse_args()
+    reps = 5000 if args.quick else 30000
+    loop_s = 5.0 if args.quick else 60.0
+    only = set(args.only.split(",")) if args.only else None
+    plan = {
+        "cycle": lambda: bench_cycle(reps),
+        "codec": lambda: bench_codec(reps),
+        "controller": lambda: bench_controller(reps),
+        "plant": lambda: bench_plant(reps),
+        "simulate": bench_simulate,
+        "analyze": bench_analyze,
+        "periodic": lambda: bench_periodic(2.0 if args.quick else 10.0),
+        "loop_virtual_1khz": lambda: bench_loop_virtual(loop_s, None),
+        "loop_virtual_2khz": lambda: bench_loop_virtual(
+            loop_s, str(ROOT / "dbc" / "hydraulic_hil_2khz.dbc")),
+        "loop_udp_1khz": lambda: bench_loop_udp(loop_s),
+    }
+    doc = {"machine": machine(), "when": time.strftime("%Y-%m-%d %H:%M:%S"), "results": {}}
+    for name, fn in plan.items():
+        if only is not None and name not in only:
+            continue
+        print(f"  {name} ...", file=sys.stderr, flush=True)
+        doc["results"][name] = fn()
+    doc["targets"] = verdicts(doc["results"])
+    print(table(doc))
+    for v in doc["targets"]:
+        print(f"  {'met   ' if v['met'] else 'NOT met'}  {v['figure']}: {v['measured']:.3g} "
+              f"(limit {v['limit']:g})")
+    text = json.dumps(doc, indent=2)
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(text)
+    else:
+        print(text)
+
+
+def bench_loop_udp(duration_s: float) -> dict:
+    """Two processes over udp_multicast, realtime, in a network namespace of their own
+    (``tests/netns/udp_loop.sh``)."""
+    with tempfile.TemporaryDirectory() as d:
+        run = subprocess.run(["bash", str(ROOT / "tests" / "netns" / "udp_loop.sh"), d,
+                              str(duration_s), "realtime"], capture_output=True, text=True,
+                             timeout=duration_s * 5 + 180, env={**os.environ, "HIL_LOGS": "0"})
+        report = Path(d) / "report.json"
+        if not report.exists():
+            tail = (run.stderr or run.stdout).strip().splitlines()
+            return {"error": tail[-1] if tail else "failed"}
+        return _loop_figures(json.loads(report.read_text()))
+
+
+if __name__ == "__main__":
+    main()
