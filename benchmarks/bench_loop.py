@@ -77,6 +77,7 @@ def main() -> None:
         "stale_events": loop["stale_events"], "safe_state_entries": loop["safe_state_entries"],
         "emulator_missed_periods": emulator.stats.missed_periods,
         "max_abs_error_rad": report["tracking"]["max_abs_error_rad"],
+        "report": report,
         "simulate_max_abs_error_rad": sim["tracking"]["max_abs_error_rad"],
     }
     doc["error_ratio_to_simulate"] = doc["max_abs_error_rad"] / doc["simulate_max_abs_error_rad"]

@@ -267,13 +267,7 @@ def bench_loop_virtual(duration_s: float, dbc: str | None) -> dict:
         run = subprocess.run(cmd, capture_output=True, text=True, timeout=duration_s * 5 + 120)
         if run.returncode:
             return {"error": (run.stderr.strip().splitlines() or ["failed"])[-1]}
-        doc = json.loads(out.read_text())
-    return {"cycles": doc["cycles"], "latency_us": doc["latency_us"],
-            "compute_us": doc["compute_us"], "period_us": doc["period_us"],
-            "deadline_misses": doc["deadline_misses"],
-            "miss_percent": doc["deadline_miss_percent"],
-            "safe_state_entries": doc["safe_state_entries"],
-            "max_abs_error_rad": doc["max_abs_error_rad"]}
+        return _loop_figures(json.loads(out.read_text())["report"])
 
 
 def bench_periodic(duration_s: float) -> dict:

@@ -55,7 +55,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
-from scipy.linalg import cho_factor, cho_solve, solve_triangular
+from scipy.linalg import cho_solve, solve_triangular
 from scipy.optimize import lsq_linear
 
 from .actuator import Actuator
@@ -195,7 +195,7 @@ def batch_fit(a: np.ndarray, b: np.ndarray, lower: np.ndarray, upper: np.ndarray
     sol = lsq_linear(r, c, bounds=(lower * scale, upper * scale), method="bvls")
     theta = sol.x / scale
     e = b - a @ theta
-    hf = cho_factor(h)
+    hf = (r, False)  # the same factor serves the sandwich H^-1 S H^-1
     cov = cho_solve(hf, cho_solve(hf, _newey_west(s_a * e[:, None], lags)).T)
     std = np.sqrt(np.maximum(np.diag(cov), 0.0)) / scale
     span = upper - lower
