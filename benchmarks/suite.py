@@ -106,28 +106,30 @@ def _recorded_frames(seconds: float = 3.0) -> list[can.Message]:
     return msgs
 
 
-def bench_cycle(reps: int) -> dict:
-    frames = [m for m in _recorded_frames() if m.arbitration_id in (0x101, 0x102)]
+def bench_cycle(reps: int, warmup: int = 2000) -> dict:
+    """The node's cycle on a recorded run as long as the repetitions: every sample is a
+    fresh, plausible one in control (a recording replayed from its start again would
+    jump and put the node in its safe state, a cheaper path)."""
+    seconds = (reps + warmup) * 1e-3 + 0.5
+    frames = [m for m in _recorded_frames(seconds) if m.arbitration_id in (0x101, 0x102)]
     pairs = [(frames[i], frames[i + 1]) for i in range(0, len(frames) - 1, 2)]
     bus = can.Bus(interface="virtual", channel=f"nowhere-{os.getpid()}")
     now = [0.0]
     node = GatewayNode(bus, GatewayCodec(load_dbc()), load_config(),
                        GatewayOptions(duration_s=1e9), clock=lambda: now[0])
-    shift = [0.0]
-    n = len(pairs)
 
     def cycle(i: int) -> None:
-        j = i % n
-        if j == 0 and i:
-            shift[0] += n * 1e-3
-        enc, prs = pairs[j]
-        now[0] = enc.timestamp + shift[0]
-        enc.timestamp = prs.timestamp = now[0]
+        enc, prs = pairs[i]
+        now[0] = enc.timestamp
         node.on_message(enc)
         node.on_message(prs)
 
-    res = timeit(cycle, reps, warmup=2000)
-    res["cycles_in_control"] = node.stats.cycles
+    order = iter(range(len(pairs)))
+    res = timeit(lambda i: cycle(next(order)), reps, warmup=warmup)
+    res["cycles"] = node.stats.cycles
+    res["implausible_samples"] = sum(v for k, v in node.counts.items()
+                                     if k.startswith("implausible_"))
+    res["safe_entries"] = node.supervisor.safe_entries
     bus.shutdown()
     return res
 

@@ -14,7 +14,75 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+import numpy as np
+from numba import njit
+
 from .config import ActuatorConfig
+
+# The actuator's constants, in the flat array the compiled functions take
+# (``Actuator.constants``): areas S1, S2 (m^2); valve flow gain kq (m^3/(s V sqrt(Pa)));
+# command limit (V); transition pressure squared (Pa^2); tank pressure (Pa); linkage
+# a*b, a^2+b^2 (m^2), rod length at q = 0 (m), phi0 (rad); dead volumes A, B (m^3);
+# gravity torque at q = 0 (N m); friction smoothing velocity (rad/s).
+(_S1, _S2, _KQ, _UMAX, _PCR2, _PT, _AB, _A2B2, _LC0, _PHI0, _VA0, _VB0, _G0,
+ EPS) = range(14)
+
+
+@njit(cache=True)
+def kinematics(c: np.ndarray, q: float) -> tuple:  # pragma: no cover - compiled
+    """``(Jx, dJx/dq, V1, V2, G, dG/dq)`` at angle ``q`` (rad): see :class:`Kinematics`.
+
+    ``Lc = sqrt(a^2 + b^2 - 2 a b cos(q + phi0))`` is the cylinder's length, so
+    ``Jx = a b sin(q + phi0) / Lc``; the chambers' volumes grow and shrink by ``S1 x``
+    and ``S2 x`` with the stroke ``x = Lc - Lc(0)``; gravity is ``G0 cos q``.
+    """
+    phi = q + c[_PHI0]
+    lc = math.sqrt(c[_A2B2] - 2.0 * c[_AB] * math.cos(phi))
+    jx = c[_AB] * math.sin(phi) / lc
+    djx = (c[_AB] * math.cos(phi) - jx * jx) / lc
+    x = lc - c[_LC0]
+    return (jx, djx, c[_VA0] + c[_S1] * x, c[_VB0] - c[_S2] * x,
+            c[_G0] * math.cos(q), -c[_G0] * math.sin(q))
+
+
+@njit(cache=True)
+def _fp(dp: float, pcr2: float) -> float:  # pragma: no cover - compiled
+    """The regularised signed root ``dp / (dp^2 + pcr^2)^(1/4)`` (sqrt(Pa))."""
+    return dp / (dp * dp + pcr2) ** 0.25
+
+
+@njit(cache=True)
+def flow_map(c: np.ndarray, positive: bool, p1: float, p2: float, v1: float, v2: float,
+             supply_pa: float) -> float:  # pragma: no cover - compiled
+    """``g`` (m^2 / (s V)) such that the load flow is ``QL = kq u g`` for that sign of ``u``.
+
+    ``QL = S1 Q1 / V1 + S2 Q2 / V2`` with paper eq. (5) and the regularised root;
+    ``c`` is :attr:`Actuator.constants`, pressures in Pa, volumes in m^3.
+    """
+    if positive:
+        return c[_S1] * _fp(supply_pa - p1, c[_PCR2]) / v1 + \
+            c[_S2] * _fp(p2 - c[_PT], c[_PCR2]) / v2
+    return c[_S1] * _fp(p1 - c[_PT], c[_PCR2]) / v1 + \
+        c[_S2] * _fp(supply_pa - p2, c[_PCR2]) / v2
+
+
+@njit(cache=True)
+def load_flow(c: np.ndarray, u: float, p1: float, p2: float, v1: float, v2: float,
+              supply_pa: float) -> float:  # pragma: no cover - compiled
+    """``QL`` (m^2/s) for command ``u`` (V, saturated) at pressures ``p1``, ``p2`` (Pa)."""
+    u = min(max(u, -c[_UMAX]), c[_UMAX])
+    return c[_KQ] * u * flow_map(c, u >= 0.0, p1, p2, v1, v2, supply_pa)
+
+
+@njit(cache=True)
+def command_for_flow(c: np.ndarray, q_ld: float, p1: float, p2: float, v1: float,
+                     v2: float, supply_pa: float) -> float:  # pragma: no cover - compiled
+    """Invert the valve map: the command (V, saturated) that gives load flow ``q_ld``."""
+    g = flow_map(c, q_ld >= 0.0, p1, p2, v1, v2, supply_pa)
+    if g <= 0.0:
+        return 0.0
+    u = q_ld / (c[_KQ] * g)
+    return min(max(u, -c[_UMAX]), c[_UMAX])
 
 
 @dataclass(frozen=True)
@@ -29,6 +97,8 @@ class Kinematics:
         ``d Jx / dq`` (m/rad^2).
     v1, v2 : float
         Chamber volumes (m^3).
+    gravity_nm, dgravity_nm_rad : float
+        Gravity torque ``G(q)`` (N m) and its derivative (N m/rad).
     """
 
     jx: float
@@ -41,7 +111,8 @@ class Kinematics:
 
 class Actuator:
     """Nominal actuator model; all methods are pure functions of their arguments and of
-    :attr:`supply_pressure_pa`."""
+    :attr:`supply_pressure_pa`. The math is in the module's compiled functions, which
+    the compiled estimator and control law call directly."""
 
     def __init__(self, cfg: ActuatorConfig) -> None:
         self.cfg = cfg
@@ -49,10 +120,13 @@ class Actuator:
         self.s2 = cfg.area_b_m2
         self.kq = cfg.valve_flow_gain_m3_s_v_sqrtpa
         self.u_max = cfg.command_limit_v
-        self._ab = cfg.linkage_a_m * cfg.linkage_b_m
-        self._a2b2 = cfg.linkage_a_m**2 + cfg.linkage_b_m**2
-        self._lc0 = math.sqrt(self._a2b2 - 2 * self._ab * math.cos(cfg.linkage_phi0_rad))
-        self._pcr2 = cfg.valve_transition_pressure_pa**2
+        ab = cfg.linkage_a_m * cfg.linkage_b_m
+        a2b2 = cfg.linkage_a_m**2 + cfg.linkage_b_m**2
+        self.constants = np.array([
+            self.s1, self.s2, self.kq, self.u_max, cfg.valve_transition_pressure_pa**2,
+            cfg.tank_pressure_pa, ab, a2b2, math.sqrt(a2b2 - 2 * ab * math.cos(cfg.linkage_phi0_rad)),
+            cfg.linkage_phi0_rad, cfg.dead_volume_a_m3, cfg.dead_volume_b_m3,
+            cfg.gravity_torque_nm, cfg.friction_smoothing_rad_s])
         #: Supply pressure (Pa) of the valve map: the configured one, or the measured one
         #: while the gateway runs degraded on a low supply.
         self.supply_pressure_pa = cfg.supply_pressure_pa
@@ -60,25 +134,10 @@ class Actuator:
         self._kin: Kinematics | None = None
 
     def kinematics(self, q: float) -> Kinematics:
-        """Jacobian, its derivative, chamber volumes and gravity torque at angle ``q``.
-
-        The last result is kept: the estimator and the control law ask for the same
-        angle in each cycle."""
-        if q == self._kin_q:
-            return self._kin
-        self._kin_q, self._kin = q, self._kinematics(q)
+        """:func:`kinematics` at angle ``q`` (rad); the last result is kept."""
+        if q != self._kin_q:
+            self._kin_q, self._kin = q, Kinematics(*kinematics(self.constants, q))
         return self._kin
-
-    def _kinematics(self, q: float) -> Kinematics:
-        c = self.cfg
-        phi = q + c.linkage_phi0_rad
-        lc = math.sqrt(self._a2b2 - 2 * self._ab * math.cos(phi))
-        jx = self._ab * math.sin(phi) / lc
-        djx = (self._ab * math.cos(phi) - jx * jx) / lc
-        x = lc - self._lc0
-        g0 = c.gravity_torque_nm
-        return Kinematics(jx, djx, c.dead_volume_a_m3 + self.s1 * x,
-                          c.dead_volume_b_m3 - self.s2 * x, g0 * math.cos(q), -g0 * math.sin(q))
 
     def volume_potential(self, kin: Kinematics) -> float:
         """``Lambda(q) = S1 ln V1 - S2 ln V2`` (m^2) at ``kin = kinematics(q)``.
@@ -91,30 +150,14 @@ class Actuator:
         """
         return self.s1 * math.log(kin.v1) - self.s2 * math.log(kin.v2)
 
-    def _fp(self, dp: float) -> float:
-        return dp / (dp * dp + self._pcr2) ** 0.25
-
     def flow_map(self, positive: bool, p1: float, p2: float, v1: float, v2: float) -> float:
-        """``g`` (m^2 / (s V)) such that the load flow is ``QL = kq u g`` for that sign of ``u``.
-
-        ``QL = S1 Q1 / V1 + S2 Q2 / V2`` with paper eq. (5) and the regularised root.
-        """
-        c = self.cfg
-        if positive:
-            return self.s1 * self._fp(self.supply_pressure_pa - p1) / v1 + \
-                self.s2 * self._fp(p2 - c.tank_pressure_pa) / v2
-        return self.s1 * self._fp(p1 - c.tank_pressure_pa) / v1 + \
-            self.s2 * self._fp(self.supply_pressure_pa - p2) / v2
+        """:func:`flow_map` at the current supply pressure."""
+        return flow_map(self.constants, positive, p1, p2, v1, v2, self.supply_pressure_pa)
 
     def load_flow(self, u: float, p1: float, p2: float, v1: float, v2: float) -> float:
-        """``QL`` (m^2/s) for command ``u`` (V, saturated) at pressures ``p1``, ``p2`` (Pa)."""
-        u = min(max(u, -self.u_max), self.u_max)
-        return self.kq * u * self.flow_map(u >= 0.0, p1, p2, v1, v2)
+        """:func:`load_flow` at the current supply pressure."""
+        return load_flow(self.constants, u, p1, p2, v1, v2, self.supply_pressure_pa)
 
     def command_for_flow(self, q_ld: float, p1: float, p2: float, v1: float, v2: float) -> float:
-        """Invert the valve map: the command (V, saturated) that gives load flow ``q_ld``."""
-        g = self.flow_map(q_ld >= 0.0, p1, p2, v1, v2)
-        if g <= 0.0:
-            return 0.0
-        u = q_ld / (self.kq * g)
-        return min(max(u, -self.u_max), self.u_max)
+        """:func:`command_for_flow` at the current supply pressure."""
+        return command_for_flow(self.constants, q_ld, p1, p2, v1, v2, self.supply_pressure_pa)

@@ -27,8 +27,9 @@ import math
 from dataclasses import dataclass
 
 import numpy as np
+from numba import njit
 
-from .actuator import Actuator
+from .actuator import EPS, Actuator, command_for_flow, kinematics
 from .config import GatewayConfig
 from .estimator import Estimator
 from .trajectory import Reference
@@ -55,6 +56,81 @@ class ControlOutput:
     model_accel_rad_s2: float  # under theta_hat: the observer predicts with it
 
 
+@njit(cache=True)
+def model_accel(jx: float, gravity_nm: float, fl: float, s: float, w: float,
+                theta: np.ndarray) -> float:  # pragma: no cover - compiled
+    """Paper eq. (1) solved for ``q''`` (rad/s^2) under ``theta``: Jacobian ``jx``
+    (m/rad), gravity torque (N m), cylinder force ``fl`` (N), ``s = s(q')``, ``w = q'``."""
+    return (jx * fl - gravity_nm - theta[1] * s - theta[2] * w + theta[3]) / theta[0]
+
+
+@njit(cache=True)
+def backstepping_law(act, gains, qd, wd, ad, jd, q, w, p1, p2, theta, dc1, dc2, supply_pa,
+                     psi):  # pragma: no cover - compiled
+    """The law of the module docstring for one sample.
+
+    Parameters
+    ----------
+    act : ndarray
+        :attr:`gateway.actuator.Actuator.constants`.
+    gains : ndarray
+        ``k1`` (1/s), ``I_min kF1`` (N m s/rad), ``(1/beta)_min kQ1`` (m^2/(s N)),
+        ``w1/w2`` (m).
+    qd, wd, ad, jd : float
+        Reference angle (rad), velocity, acceleration and jerk (rad/s^n).
+    q, w, p1, p2 : float
+        Angle (rad), velocity (rad/s), chamber pressures (Pa).
+    theta : ndarray
+        ``theta_hat`` (7).
+    dc1, dc2 : float
+        Fast compensation ``dc1_hat`` (N m), ``dc2_hat`` (m^2/s).
+    supply_pa : float
+        The valve map's supply pressure (Pa).
+    psi : ndarray
+        Out: ``Psi1`` (4) then ``Psi2`` (3), for direct adaptation.
+
+    Returns
+    -------
+    tuple of float
+        Command (V, saturated), ``z1`` (rad), ``z2`` (rad/s), ``z3`` (N), and the
+        model's acceleration (rad/s^2) under ``theta``.
+    """
+    k1, c1, c2, coupling = gains[0], gains[1], gains[2], gains[3]
+    i_h, f_h, bf_h, d1_h, ib_h, d21_h, d22_h = (theta[0], theta[1], theta[2], theta[3],
+                                                theta[4], theta[5], theta[6])
+    jx, djx, v1, v2, g, dg = kinematics(act, q)
+    s1, s2, eps = act[0], act[1], act[EPS]
+
+    z1 = q - qd
+    xr = wd - k1 * z1
+    z2 = w - xr
+    xr_dot = ad - k1 * (w - wd)
+    s = math.tanh(w / eps)
+    ds = (1.0 - s * s) / eps
+
+    n = i_h * xr_dot + f_h * s + bf_h * w - d1_h + g - c1 * z2 - dc1
+    f_ld = n / jx
+    fl = p1 * s1 - p2 * s2
+    z3 = fl - f_ld
+
+    acc = model_accel(jx, g, fl, s, w, theta)
+    n_q = dg - c1 * k1
+    n_w = -i_h * k1 + f_h * ds + bf_h - c1
+    n_t = i_h * (jd + k1 * ad) + c1 * (ad + k1 * wd)
+    f_ld_dot = (n_q * w + n_w * acc + n_t) / jx - n * djx * w / (jx * jx)
+
+    f1 = s1 * s1 / v1 + s2 * s2 / v2
+    f2 = s1 / v1
+    f3 = s2 / v2
+    q_ld = (jx * f1 * w + ib_h * f_ld_dot - f2 * d21_h - f3 * d22_h
+            - jx * coupling * z2 - dc2 - c2 * z3)
+    u = command_for_flow(act, q_ld, p1, p2, v1, v2, supply_pa)
+
+    psi[0], psi[1], psi[2], psi[3] = xr_dot, s, w, -1.0
+    psi[4], psi[5], psi[6] = f_ld_dot, -f2, -f3
+    return u, z1, z2, z3, acc
+
+
 class BacksteppingLaw:
     """The shared control structure; ``compute`` is a pure function of its inputs."""
 
@@ -65,12 +141,13 @@ class BacksteppingLaw:
         self.c1 = cfg.estimator.theta_min[0] * g.kf1  # I_min kF1 (N m s/rad)
         self.c2 = cfg.estimator.theta_min[4] * g.kq1  # (1/beta)_min kQ1 (m^2/(s N))
         self.coupling = g.coupling_w1_w2_m
+        self._gains = np.array([self.k1, self.c1, self.c2, self.coupling])
         self.theta_min = cfg.estimator.theta_min
         self.theta_max = cfg.estimator.theta_max
         self.eps = actuator.cfg.friction_smoothing_rad_s
-        # Regressors of the last call, for direct adaptation (DARC).
-        self.psi1 = np.zeros(4)
-        self.psi2 = np.zeros(3)
+        # Regressors of the last call, for direct adaptation (DARC): views of one array.
+        self._psi = np.zeros(7)
+        self.psi1, self.psi2 = self._psi[:4], self._psi[4:]
 
     def tare_static_load(self, x: StateEstimate, theta: np.ndarray) -> None:
         """Start ``d1n_hat`` at the load that the measured force holds (boom at rest).
@@ -84,56 +161,22 @@ class BacksteppingLaw:
         fl = x.pressure_a_pa * self.act.s1 - x.pressure_b_pa * self.act.s2
         theta[3] = min(max(kin.gravity_nm - kin.jx * fl, self.theta_min[3]), self.theta_max[3])
 
-    @staticmethod
-    def _accel(kin, fl: float, s: float, w: float, theta: np.ndarray) -> float:
-        """Paper eq. (1) solved for ``q''`` (rad/s^2) under ``theta``."""
-        return (kin.jx * fl - kin.gravity_nm - theta[1] * s - theta[2] * w + theta[3]) / theta[0]
-
     def model_accel(self, x: StateEstimate, theta: np.ndarray) -> float:
         """The model's acceleration (rad/s^2) at state ``x`` under ``theta``, as
         :meth:`compute` gives it; the observer predicts with it."""
         fl = x.pressure_a_pa * self.act.s1 - x.pressure_b_pa * self.act.s2
-        return self._accel(self.act.kinematics(x.angle_rad), fl,
-                           math.tanh(x.velocity_rad_s / self.eps), x.velocity_rad_s, theta)
+        kin = self.act.kinematics(x.angle_rad)
+        return model_accel(kin.jx, kin.gravity_nm, fl, math.tanh(x.velocity_rad_s / self.eps),
+                           x.velocity_rad_s, theta)
 
     def compute(self, ref: Reference, x: StateEstimate, theta: np.ndarray,
                 dc1: float, dc2: float) -> ControlOutput:
-        act, k1, c1 = self.act, self.k1, self.c1
-        q, w = x.angle_rad, x.velocity_rad_s
-        p1, p2 = x.pressure_a_pa, x.pressure_b_pa
-        i_h, f_h, bf_h, d1_h, ib_h, d21_h, d22_h = theta.tolist()
-        kin = act.kinematics(q)
-        jx = kin.jx
-
-        z1 = q - ref.angle_rad
-        xr = ref.velocity_rad_s - k1 * z1
-        z2 = w - xr
-        xr_dot = ref.accel_rad_s2 - k1 * (w - ref.velocity_rad_s)
-        s = math.tanh(w / self.eps)
-        ds = (1.0 - s * s) / self.eps
-
-        n = i_h * xr_dot + f_h * s + bf_h * w - d1_h + kin.gravity_nm - c1 * z2 - dc1
-        f_ld = n / jx
-        fl = p1 * act.s1 - p2 * act.s2
-        z3 = fl - f_ld
-
-        acc = self._accel(kin, fl, s, w, theta)
-        n_q = kin.dgravity_nm_rad - c1 * k1
-        n_w = -i_h * k1 + f_h * ds + bf_h - c1
-        n_t = i_h * (ref.jerk_rad_s3 + k1 * ref.accel_rad_s2) + \
-            c1 * (ref.accel_rad_s2 + k1 * ref.velocity_rad_s)
-        f_ld_dot = (n_q * w + n_w * acc + n_t) / jx - n * kin.djx * w / (jx * jx)
-
-        f1 = act.s1**2 / kin.v1 + act.s2**2 / kin.v2
-        f2 = act.s1 / kin.v1
-        f3 = act.s2 / kin.v2
-        q_ld = (jx * f1 * w + ib_h * f_ld_dot - f2 * d21_h - f3 * d22_h
-                - jx * self.coupling * z2 - dc2 - self.c2 * z3)
-        u = act.command_for_flow(q_ld, p1, p2, kin.v1, kin.v2)
-
-        self.psi1[:] = (xr_dot, s, w, -1.0)
-        self.psi2[:] = (f_ld_dot, -f2, -f3)
-        return ControlOutput(u, z1, z2, z3, acc)
+        """:func:`backstepping_law` for reference ``ref`` at state ``x``."""
+        return ControlOutput(*backstepping_law(
+            self.act.constants, self._gains, ref.angle_rad, ref.velocity_rad_s,
+            ref.accel_rad_s2, ref.jerk_rad_s3, x.angle_rad, x.velocity_rad_s,
+            x.pressure_a_pa, x.pressure_b_pa, theta, dc1, dc2, self.act.supply_pressure_pa,
+            self._psi))
 
 
 class Diarc:

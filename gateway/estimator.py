@@ -49,11 +49,27 @@ import math
 import numpy as np
 from numba import njit
 
-from .actuator import Actuator
+from .actuator import EPS, Actuator, kinematics, load_flow
 from .config import EstimatorConfig
 
 # Indices of the filtered signal vector.
 _Q, _FL, _SGN, _LAM, _F2, _F3, _TAU1, _QL = range(8)
+
+# The estimator's whole state is one float64 vector, so that the compiled update takes
+# few arguments (numba's call overhead grows with each one); the attributes ``p1``,
+# ``theta`` ... are views of it. Slices: filter stages y1, y2 and the last input x (8
+# each), P1 (4x4), Q1, P2 (3x3), Q2, theta_hat (7), phi1, phi2, tau, and the last
+# sample's p1, p2 (Pa), V1, V2 (m^3), from which the held command's flow starts.
+_LAYOUT = {"y1": 8, "y2": 8, "x": 8, "p1": 16, "q1": 4, "p2": 9, "q2": 3, "theta": 7,
+           "phi1": 4, "phi2": 3, "tau": 2, "prev": 4}
+_SLICES: dict[str, slice] = {}
+_at = 0
+for _name, _n in _LAYOUT.items():
+    _SLICES[_name] = slice(_at, _at + _n)
+    _at += _n
+_STATE_SIZE = _at
+_Y1, _Y2, _X, _P1, _Q1, _P2, _Q2, _TH, _PHI1, _PHI2, _TAUS, _PREV = (
+    (sl.start, sl.stop) for sl in _SLICES.values())
 
 
 def regression_step_numpy(x0, x1, c, y1, y2, p1, q1, p2, q2, theta, g1, g2, tmin, tmax,
@@ -127,6 +143,44 @@ def _block_update(p, q, phi, tau, decay, gain, theta, offset, g):  # pragma: no 
         theta[offset + i] -= g[i] * w[i]
 
 
+@njit(cache=True)
+def update_step(st, c, act, q, w, p1, p2, u_held, supply_pa, first) -> None:  # pragma: no cover
+    """:meth:`Estimator.update` compiled: the signals, then :func:`regression_step`.
+
+    ``st`` is the state vector (see ``_LAYOUT``), ``c`` the filter constants then
+    ``Gamma1 T``, ``Gamma2 T``, ``theta_min``, ``theta_max``; ``act`` the actuator's
+    :attr:`~gateway.actuator.Actuator.constants`; the rest as :meth:`Estimator.update`
+    takes them, with the valve map's supply pressure (Pa).
+    """
+    jx, _, v1, v2, gravity_nm, _ = kinematics(act, q)
+    s1, s2 = act[0], act[1]
+    fl = p1 * s1 - p2 * s2
+    x1 = np.empty(8)
+    x1[_Q] = q
+    x1[_FL] = fl
+    x1[_SGN] = math.tanh(w / act[EPS])
+    x1[_LAM] = s1 * math.log(v1) - s2 * math.log(v2)
+    x1[_F2] = s1 / v1
+    x1[_F3] = s2 / v2
+    x1[_TAU1] = jx * fl - gravity_nm
+    x1[_QL] = load_flow(act, u_held, p1, p2, v1, v2, supply_pa)
+    x = st[_X[0]:_X[1]]
+    prev = st[_PREV[0]:_PREV[1]]
+    if first:  # Pitfall 1: start each filter at its signal's value, not at zero.
+        st[_Y1[0]:_Y1[1]] = x1
+        st[_Y2[0]:_Y2[1]] = x1
+    else:
+        x0 = x.copy()
+        x0[_QL] = load_flow(act, u_held, prev[0], prev[1], prev[2], prev[3], supply_pa)
+        regression_step(x0, x1, c[0:6], st[_Y1[0]:_Y1[1]], st[_Y2[0]:_Y2[1]],
+                        st[_P1[0]:_P1[1]].reshape((4, 4)), st[_Q1[0]:_Q1[1]],
+                        st[_P2[0]:_P2[1]].reshape((3, 3)), st[_Q2[0]:_Q2[1]],
+                        st[_TH[0]:_TH[1]], c[6:10], c[10:13], c[13:20], c[20:27],
+                        st[_PHI1[0]:_PHI1[1]], st[_PHI2[0]:_PHI2[1]], st[_TAUS[0]:_TAUS[1]])
+    x[:] = x1
+    prev[0], prev[1], prev[2], prev[3] = p1, p2, v1, v2
+
+
 class Estimator:
     """Indirect parameter estimator; ``update`` once per control period."""
 
@@ -135,42 +189,46 @@ class Estimator:
         self.cfg = cfg
         self.act = actuator
         self.period_s = period_s
+        self.compiled = compiled
         k = cfg.filter_time_constant_s
         self.k = k
         a = math.exp(-period_s / k)
         c = k * (1.0 - a) / period_s
-        self._decay = math.exp(-cfg.forgetting_1_s * period_s)
-        self._gain = (1.0 - self._decay) / cfg.forgetting_1_s
-        self.gamma1 = np.array(cfg.gamma1) * period_s
-        self.gamma2 = np.array(cfg.gamma2) * period_s
-        self.theta_min = np.array(cfg.theta_min)
-        self.theta_max = np.array(cfg.theta_max)
-        self.theta = np.array(cfg.theta_initial, dtype=float)
-        self._coef = np.array([a, c - a, 1.0 - c, k, self._decay, self._gain])
-        self._tau = np.zeros(2)
-        self._step = regression_step if compiled else regression_step_numpy
-        self.p1 = np.zeros((4, 4))
-        self.q1 = np.zeros(4)
-        self.p2 = np.zeros((3, 3))
-        self.q2 = np.zeros(3)
-        self._y1 = self._y2 = self._x = None  # filter states and last input
-        self._prev: tuple[float, float, float] | None = None  # q, p1, p2 of last sample
-        self._kin = None  # kinematics of the last sample
-        self.phi1 = np.zeros(4)
-        self.phi2 = np.zeros(3)
-        self.tau1 = 0.0
-        self.tau2 = 0.0
+        decay = math.exp(-cfg.forgetting_1_s * period_s)
+        gain = (1.0 - decay) / cfg.forgetting_1_s
+        self._c = np.concatenate([[a, c - a, 1.0 - c, k, decay, gain],
+                                  np.array(cfg.gamma1) * period_s,
+                                  np.array(cfg.gamma2) * period_s,
+                                  cfg.theta_min, cfg.theta_max]).astype(float)
+        self._coef, self.gamma1, self.gamma2, self.theta_min, self.theta_max = (
+            self._c[0:6], self._c[6:10], self._c[10:13], self._c[13:20], self._c[20:27])
+        self._st = np.zeros(_STATE_SIZE)
+        view = {name: self._st[sl] for name, sl in _SLICES.items()}
+        self._y1, self._y2, self._x, self._prev = view["y1"], view["y2"], view["x"], view["prev"]
+        self.p1, self.q1 = view["p1"].reshape(4, 4), view["q1"]
+        self.p2, self.q2 = view["p2"].reshape(3, 3), view["q2"]
+        self.theta = view["theta"]
+        self.theta[:] = cfg.theta_initial
+        self.phi1, self.phi2, self._tau = view["phi1"], view["phi2"], view["tau"]
+        self._first = True  # the next sample starts the filters
         if compiled:  # compile (or load from numba's cache) now, not in the first period
-            z = np.zeros(8)
-            regression_step(z, z, self._coef, z.copy(), z.copy(), self.p1.copy(),
-                            self.q1.copy(), self.p2.copy(), self.q2.copy(), self.theta.copy(),
-                            self.gamma1, self.gamma2, self.theta_min, self.theta_max,
-                            self.phi1.copy(), self.phi2.copy(), self._tau.copy())
+            scratch = self._st.copy()
+            for first in (True, False):
+                update_step(scratch, self._c, actuator.constants, 0.0, 0.0, 1.0, 1.0, 0.0,
+                            2.0, first)
 
-    def _signals(self, q: float, w: float, p1: float, p2: float, u: float) -> np.ndarray:
+    @property
+    def tau1(self) -> float:
+        """``tau1_f`` of the last update (N m)."""
+        return float(self._tau[0])
+
+    @property
+    def tau2(self) -> float:
+        """``tau2_f`` of the last update (m^2/s)."""
+        return float(self._tau[1])
+
+    def _signals(self, q: float, w: float, p1: float, p2: float, u: float, kin) -> np.ndarray:
         act = self.act
-        kin = act.kinematics(q)
-        self._kin = kin
         fl = p1 * act.s1 - p2 * act.s2
         return np.array([
             q, fl, math.tanh(w / act.cfg.friction_smoothing_rad_s), act.volume_potential(kin),
@@ -179,7 +237,7 @@ class Estimator:
         ])
 
     def update(self, q: float, w: float, p1: float, p2: float, u_held: float) -> np.ndarray:
-        """Advance one period and return ``theta_hat``.
+        """Advance one period and return ``theta_hat`` (a view: it changes in place).
 
         Parameters
         ----------
@@ -190,27 +248,33 @@ class Estimator:
         u_held : float
             Valve command (V) that was held over the period now ending.
         """
-        kin_prev = self._kin
-        x1 = self._signals(q, w, p1, p2, u_held)
-        if self._y1 is None:
-            # Pitfall 1: start each filter at its signal's value, not at zero.
-            self._y1, self._y2 = x1.copy(), x1.copy()
-            self._x, self._prev = x1, (q, p1, p2)
+        act = self.act
+        first, self._first = self._first, False
+        if self.compiled:
+            update_step(self._st, self._c, act.constants, q, w, p1, p2, u_held,
+                        act.supply_pressure_pa, first)
             return self.theta
-        x0 = self._x.copy()
-        _, p1p, p2p = self._prev
-        x0[_QL] = self.act.load_flow(u_held, p1p, p2p, kin_prev.v1, kin_prev.v2)
-        self._x, self._prev = x1, (q, p1, p2)
-        self._step(x0, x1, self._coef, self._y1, self._y2, self.p1, self.q1, self.p2, self.q2,
-                   self.theta, self.gamma1, self.gamma2, self.theta_min, self.theta_max,
-                   self.phi1, self.phi2, self._tau)
-        self.tau1, self.tau2 = float(self._tau[0]), float(self._tau[1])
+        kin = act.kinematics(q)
+        # The plain statement: the same steps in Python and numpy.
+        x1 = self._signals(q, w, p1, p2, u_held, kin)
+        if first:  # Pitfall 1: start each filter at its signal's value, not at zero.
+            self._y1[:] = x1
+            self._y2[:] = x1
+        else:
+            x0 = self._x.copy()
+            x0[_QL] = act.load_flow(u_held, *self._prev)
+            regression_step_numpy(x0, x1, self._coef, self._y1, self._y2, self.p1, self.q1,
+                                  self.p2, self.q2, self.theta, self.gamma1, self.gamma2,
+                                  self.theta_min, self.theta_max, self.phi1, self.phi2,
+                                  self._tau)
+        self._x[:] = x1
+        self._prev[:] = (p1, p2, kin.v1, kin.v2)
         return self.theta
 
     def restart_filters(self) -> None:
         """After a gap in the data: start the filters again at the next sample's values
         (as at start-up), keeping ``theta`` and what ``P`` and ``Q`` have learnt."""
-        self._y1 = self._y2 = self._x = None
+        self._first = True
 
     def residuals(self, theta: np.ndarray) -> tuple[float, float]:
         """``tau_if - phi_if^T theta`` of the last update: zero for the true ``theta``."""

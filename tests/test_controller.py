@@ -8,7 +8,7 @@ import pytest
 
 from gateway.actuator import Actuator
 from gateway.config import load_config
-from gateway.controller import Diarc, StateEstimate
+from gateway.controller import Diarc, StateEstimate, backstepping_law
 from gateway.estimator import Estimator
 from gateway.trajectory import Reference
 from plant_emulator.dynamics import Plant
@@ -119,6 +119,26 @@ def test_observer_velocity_noise_from_a_20_bit_encoder_is_small():
     assert np.std(errors[500:]) < 5e-4
     # A sensed velocity is passed through unchanged.
     assert obs.update(Measurement(5.0, 0.1, 0.25, 0.0, 0.0), 0.0).velocity_rad_s == 0.25
+
+
+def test_compiled_control_law_equals_its_plain_python():
+    """The law runs compiled; its source run as plain Python gives the same numbers."""
+    cfg = load_config()
+    ctrl = Diarc(cfg, Actuator(cfg.actuator))
+    law, act = ctrl.law, ctrl.law.act
+    rng = np.random.default_rng(3)
+    theta = np.array(cfg.estimator.theta_initial, dtype=float)
+    for _ in range(200):
+        args = (act.constants, law._gains, *rng.uniform(-1, 1, 4) + (0.8, 0, 0, 0),
+                0.8 + 0.3 * rng.uniform(-1, 1), 0.2 * rng.uniform(-1, 1),
+                *rng.uniform(0.5e6, 8e6, 2), theta * rng.uniform(0.5, 1.5, 7),
+                rng.uniform(-5, 5), rng.uniform(-1e-5, 1e-5), 10e6)
+        psi_c, psi_p = np.zeros(7), np.zeros(7)
+        fast = backstepping_law(*args, psi_c)
+        plain = backstepping_law.py_func(*args, psi_p)
+        np.testing.assert_allclose(fast, plain, rtol=1e-12, atol=1e-300)
+        np.testing.assert_allclose(psi_c, psi_p, rtol=1e-12)
+        assert -act.u_max <= fast[0] <= act.u_max
 
 
 def test_compiled_estimator_step_equals_the_numpy_statement():
