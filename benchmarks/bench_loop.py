@@ -76,6 +76,7 @@ def main() -> None:
         "period_us": loop["period_us"],
         "stale_events": loop["stale_events"], "safe_state_entries": loop["safe_state_entries"],
         "emulator_missed_periods": emulator.stats.missed_periods,
+        "round_trip_us": emulator.stats.round_trip(),
         "max_abs_error_rad": report["tracking"]["max_abs_error_rad"],
         "report": report,
         "simulate_max_abs_error_rad": sim["tracking"]["max_abs_error_rad"],
@@ -84,9 +85,11 @@ def main() -> None:
     print(f"cycles {doc['cycles']}, deadline misses {doc['deadline_misses']} "
           f"({doc['deadline_miss_percent']:.3f} %), safe-state entries "
           f"{doc['safe_state_entries']}")
-    for key in ("latency_us", "compute_us", "period_us"):
+    for key in ("latency_us", "compute_us", "period_us", "round_trip_us"):
         v = doc[key]
-        print(f"{key:12s} p50 {v['p50']:8.1f}  p99 {v['p99']:8.1f}  max {v['max']:9.1f}")
+        if v.get("p50") is None:
+            continue
+        print(f"{key:13s} p50 {v['p50']:8.1f}  p99 {v['p99']:8.1f}  max {v['max']:9.1f}")
     print(f"max |e| {doc['max_abs_error_rad']:.3e} rad over CAN, "
           f"{doc['simulate_max_abs_error_rad']:.3e} rad in simulate "
           f"(ratio {doc['error_ratio_to_simulate']:.2f})")

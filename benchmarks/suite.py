@@ -19,9 +19,14 @@ the ratio (peer / ours) holds on a noisy machine where the absolute figures do n
   frame encoding, against cantools' encode.
 - ``simulate``: a 20 s closed-loop simulation, wall time and real-time factor.
 - ``loop_virtual``: the realtime loop on the in-process virtual bus at 1 kHz and 2 kHz:
-  latency (sensor frame sent -> command received) and deadline misses.
+  latency as the valve sees it (its Encoder frame sent -> the command naming that
+  sample received, measured by the emulator) and deadline misses (answers later than a
+  period, or none), beside the gateway's own rx -> tx view.
 - ``loop_udp``: the same between two processes over python-can's udp_multicast, inside
-  a network namespace the benchmark makes (``unshare``), so no multicast leaves it.
+  a network namespace the benchmark makes (``unshare``), so no multicast leaves it;
+  once as ``gateway run`` does by default, once with ``--busy-poll``.
+- ``floor``: the loops' peer, the machine itself: a process doing nothing but wake at
+  absolute 1 ms deadlines, and how often it wakes more than 0.8 period late.
 - ``periodic``: the emulator's absolute-deadline sender against python-can's
   ``send_periodic`` (thread based): jitter of the frames' arrival.
 - ``analyze``: log analysis throughput (frames/s) on a recorded run.
@@ -247,14 +252,47 @@ def bench_analyze() -> dict:
     return {"frames": res.frames, "wall_s": wall, "frames_per_s": res.frames / wall}
 
 
-def _loop_figures(report: dict) -> dict:
+def _loop_figures(report: dict, round_trip: dict) -> dict:
+    """The loop's figures: ``latency_us`` and ``miss_percent`` as the valve sees them
+    (its Encoder frame sent -> the first command naming that sample received, from the
+    emulator's ``round_trip_us``; a miss is an answer later than one period or none),
+    beside the gateway's own view (sensor frame received -> command sent)."""
     loop = report["loop"]
-    cycles = loop["cycles"]
-    return {"cycles": cycles, "latency_us": loop["latency_us"], "compute_us": loop["compute_us"],
-            "period_us": loop["period_us"], "deadline_misses": loop["deadline_misses"],
-            "miss_percent": 100.0 * loop["deadline_misses"] / max(cycles, 1),
+    samples = round_trip["answered"] + round_trip["unanswered"]
+    missed = round_trip["late"] + round_trip["unanswered"]
+    return {"samples": samples, "latency_us": {k: round_trip[k] for k in ("p50", "p99", "max")},
+            "misses": missed, "miss_percent": 100.0 * missed / max(samples, 1),
+            "gateway": {"cycles": loop["cycles"], "latency_us": loop["latency_us"],
+                        "compute_us": loop["compute_us"], "period_us": loop["period_us"],
+                        "deadline_misses": loop["deadline_misses"]},
             "safe_state_entries": loop["safe_state_entries"],
             "max_abs_error_rad": report["tracking"]["max_abs_error_rad"]}
+
+
+def bench_floor(duration_s: float, period_s: float = 1e-3) -> dict:
+    """The machine's own floor, the loops' peer: a process that does nothing but wait for
+    absolute 1 ms deadlines (as the emulator's clock does). Its wake-up overshoot, and
+    the share of periods it woke more than 0.8 period late: a loop whose own work takes
+    the other 0.2 would miss its deadline in those."""
+    code = f"""
+import json, time
+T, n = {period_s!r}, int({duration_s!r} / {period_s!r})
+late = []
+t = time.perf_counter()
+for _ in range(n):
+    t += T
+    d = t - time.perf_counter()
+    if d > 0:
+        time.sleep(d)
+    late.append(time.perf_counter() - t)
+late.sort()
+print(json.dumps({{"periods": n, "p50_us": late[n // 2] * 1e6,
+                  "p99_us": late[int(n * 0.99)] * 1e6, "max_us": late[-1] * 1e6,
+                  "over_0.8_period_percent": 100.0 * sum(x > 0.8 * T for x in late) / n}}))
+"""
+    run = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                         timeout=duration_s * 3 + 60)
+    return json.loads(run.stdout) if run.returncode == 0 else {"error": run.stderr[-200:]}
 
 
 def bench_loop_virtual(duration_s: float, dbc: str | None) -> dict:
@@ -269,7 +307,8 @@ def bench_loop_virtual(duration_s: float, dbc: str | None) -> dict:
         run = subprocess.run(cmd, capture_output=True, text=True, timeout=duration_s * 5 + 120)
         if run.returncode:
             return {"error": (run.stderr.strip().splitlines() or ["failed"])[-1]}
-        return _loop_figures(json.loads(out.read_text())["report"])
+        doc = json.loads(out.read_text())
+        return _loop_figures(doc["report"], doc["round_trip_us"])
 
 
 def bench_periodic(duration_s: float) -> dict:
@@ -327,6 +366,11 @@ TARGETS = [
     ("udp 1 kHz latency p50 (us)", "loop_udp_1khz", ("latency_us", "p50"), 200.0),
     ("udp 1 kHz latency p99 (us)", "loop_udp_1khz", ("latency_us", "p99"), 600.0),
     ("udp 1 kHz misses (%)", "loop_udp_1khz", ("miss_percent",), 0.1),
+    ("udp 1 kHz --busy-poll latency p50 (us)", "loop_udp_1khz_busy_poll", ("latency_us", "p50"),
+     200.0),
+    ("udp 1 kHz --busy-poll latency p99 (us)", "loop_udp_1khz_busy_poll", ("latency_us", "p99"),
+     600.0),
+    ("udp 1 kHz --busy-poll misses (%)", "loop_udp_1khz_busy_poll", ("miss_percent",), 0.1),
 ]
 
 
@@ -373,14 +417,26 @@ def table(doc: dict) -> str:
         s = r["simulate"]
         rows.append(("20 s closed-loop simulation", f"{s['wall_s_median_of_3']:.2f} s wall, "
                      f"{s['real_time_factor']:.0f}x real time", "", ""))
-    for key in ("loop_virtual_1khz", "loop_virtual_2khz", "loop_udp_1khz"):
+    floor = r.get("floor_1khz", {})
+    for key in ("loop_virtual_1khz", "loop_virtual_2khz", "loop_udp_1khz",
+                "loop_udp_1khz_busy_poll"):
         if key in r and "latency_us" in r[key]:
-            lp = r[key]
+            lp, gw = r[key], r[key]["gateway"]
+            peer = ratio = ""
+            if "over_0.8_period_percent" in floor and "1khz" in key:
+                f = floor["over_0.8_period_percent"]
+                peer = f"{f:.3f} % idle loop woke > 0.8 period late"
+                ratio = f"{f / lp['miss_percent']:.1f}x" if lp["miss_percent"] else "inf"
             rows.append((key.replace("_", " "), f"latency {lp['latency_us']['p50']:.0f} / "
                          f"{lp['latency_us']['p99']:.0f} us, misses {lp['miss_percent']:.3f} %"
-                         f" of {lp['cycles']}", "", ""))
+                         f" of {lp['samples']} (gateway rx->tx {gw['latency_us']['p50']:.0f} / "
+                         f"{gw['latency_us']['p99']:.0f} us)", peer, ratio))
         elif key in r:
             rows.append((key.replace("_", " "), r[key].get("error", "?"), "", ""))
+    if "p50_us" in floor:
+        rows.append(("machine floor: idle 1 ms sleeper overshoot (p50 / p99 / max)",
+                     f"{floor['p50_us']:.0f} / {floor['p99_us']:.0f} / {floor['max_us']:.0f} us",
+                     "", ""))
     if "periodic" in r:
         p = r["periodic"]
         rows.append(("1 ms sender jitter (p50 / p99)",
@@ -415,6 +471,8 @@ def main() -> None:
         "loop_virtual_2khz": lambda: bench_loop_virtual(
             loop_s, str(ROOT / "dbc" / "hydraulic_hil_2khz.dbc")),
         "loop_udp_1khz": lambda: bench_loop_udp(loop_s),
+        "loop_udp_1khz_busy_poll": lambda: bench_loop_udp(loop_s, "--busy-poll"),
+        "floor_1khz": lambda: bench_floor(loop_s),
     }
     doc = {"machine": machine(), "when": time.strftime("%Y-%m-%d %H:%M:%S"), "results": {}}
     for name, fn in plan.items():
@@ -435,18 +493,20 @@ def main() -> None:
         print(text)
 
 
-def bench_loop_udp(duration_s: float) -> dict:
+def bench_loop_udp(duration_s: float, *gateway_args: str) -> dict:
     """Two processes over udp_multicast, realtime, in a network namespace of their own
-    (``tests/netns/udp_loop.sh``)."""
+    (``tests/netns/udp_loop.sh``); ``gateway_args`` go to ``gateway run``."""
     with tempfile.TemporaryDirectory() as d:
         run = subprocess.run(["bash", str(ROOT / "tests" / "netns" / "udp_loop.sh"), d,
-                              str(duration_s), "realtime"], capture_output=True, text=True,
+                              str(duration_s), "realtime", *gateway_args],
+                             capture_output=True, text=True,
                              timeout=duration_s * 5 + 180, env={**os.environ, "HIL_LOGS": "0"})
         report = Path(d) / "report.json"
         if not report.exists():
             tail = (run.stderr or run.stdout).strip().splitlines()
             return {"error": tail[-1] if tail else "failed"}
-        return _loop_figures(json.loads(report.read_text()))
+        plant = json.loads((Path(d) / "plant.json").read_text())
+        return _loop_figures(json.loads(report.read_text()), plant["round_trip_us"])
 
 
 if __name__ == "__main__":

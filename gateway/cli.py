@@ -164,7 +164,8 @@ def _run_gateway(args: argparse.Namespace, bus: can.BusABC, stop: threading.Even
         cfg = replace(cfg, supervision=replace(cfg.supervision, give_up_s=args.give_up))
     codec = GatewayCodec(load_dbc(args.dbc))
     options = GatewayOptions(controller=args.controller, duration_s=args.duration,
-                             timeout_cycles=args.timeout_cycles)
+                             timeout_cycles=args.timeout_cycles,
+                             busy_poll=getattr(args, "busy_poll", False))
     traffic = open_traffic_log(args.log)
     node = GatewayNode(bus, codec, cfg, options, traffic)
     if start_peer is not None:  # start the plant only now that the gateway is ready
@@ -363,6 +364,10 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--log", help="traffic log; format by suffix (.blf .asc .log .csv ...)")
     r.add_argument("--report", help="write the run report (JSON) to this file")
     r.add_argument("--plot", help="write a figure of tracking and estimates")
+    r.add_argument("--busy-poll", action="store_true",
+                   help="poll the bus instead of sleeping between frames: lowest latency "
+                        "and fewest deadline misses, for one CPU core (a machine with a "
+                        "core to spare; with chrt/taskset for a real-time setup)")
     r.set_defaults(func=_cmd_run)
 
     d = sub.add_parser("demo", help="gateway and plant emulator together, in one command",

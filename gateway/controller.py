@@ -148,6 +148,11 @@ class BacksteppingLaw:
         # Regressors of the last call, for direct adaptation (DARC): views of one array.
         self._psi = np.zeros(7)
         self.psi1, self.psi2 = self._psi[:4], self._psi[4:]
+        # Compile (or load from numba's cache) now, not in the first period.
+        self.compute(Reference(0.0, 0.0, 0.0, 0.0), StateEstimate(0.0, 0.0, 1.0, 1.0),
+                     np.array(cfg.estimator.theta_initial, dtype=float), 0.0, 0.0)
+        self.model_accel(StateEstimate(0.0, 0.0, 1.0, 1.0),
+                         np.array(cfg.estimator.theta_initial, dtype=float))
 
     def tare_static_load(self, x: StateEstimate, theta: np.ndarray) -> None:
         """Start ``d1n_hat`` at the load that the measured force holds (boom at rest).

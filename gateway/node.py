@@ -29,13 +29,14 @@ from dataclasses import dataclass, replace
 from typing import Any, Callable
 
 import can
+from can.interfaces.virtual import VirtualBus
 import numpy as np
 
 from .actuator import Actuator
 from .codec import (COMMAND_CONTROL, COMMAND_NULL, COMMAND_STOP, VALVE_FOLLOWING, CrcError,
                     EncoderFrame, FrameError, GatewayCodec, PressureFrame, TruthFrame,
                     ValveStatusFrame)
-from .config import THETA_NAMES, GatewayConfig
+from .config import THETA_NAMES, ConfigError, GatewayConfig
 from .controller import CONTROLLERS
 from .measurement import Measurement, SampleFeed, StateObserver
 from .simulate import RunResult, Trace
@@ -53,6 +54,8 @@ FLUSH_EVERY_S = 0.2  # the traffic log reaches the OS at least this often
 PAIR_WAIT_PERIODS = 0.45  # an Encoder frame waits this long for its Pressures frame: they
 # are sent back to back; in-process threads (the virtual bus) can part them by 0.3 T
 FRAME_LOG_LEVEL = 5  # below DEBUG, as python-can does for per-frame messages
+GC_YOUNG_EVERY = 16  # cycles between collections of the collector's youngest generation
+GC_MIDDLE_EVERY = 16  # young collections between collections of the middle generation
 
 
 class BackgroundLogger(can.Listener):
@@ -108,6 +111,11 @@ class GatewayOptions:
     lockstep_timeout_s: float = 0.5  # ... or this much wall time with a lockstep plant
     recover_cycles: int = 20  # healthy samples in a row before leaving the safe state
     send_retries: int = 2  # extra tries when the tx queue is full (ENOBUFS)
+    # Wait for frames by polling the bus, never sleeping in the kernel: the lowest
+    # latency (no wake-up of a sleeping process, or of an idle virtual CPU), for one CPU
+    # core's time. For a machine with a core to spare; not on python-can's in-process
+    # virtual bus, whose other thread would then wait for the interpreter.
+    busy_poll: bool = False
 
 
 class GatewayNode:
@@ -117,6 +125,9 @@ class GatewayNode:
                  options: GatewayOptions, traffic_log: can.Listener | None = None,
                  clock: Callable[[], float] = time.time) -> None:
         self.bus, self.codec, self.cfg, self.opt = bus, codec, cfg, options
+        if options.busy_poll and isinstance(bus, VirtualBus):
+            raise ConfigError("busy polling needs the plant in another process: the "
+                              "in-process virtual bus shares one interpreter with it")
         self.traffic_log = traffic_log
         self.clock = clock
         self.period_s = codec.cycle_s(codec.encoder.frame_id)
@@ -149,6 +160,7 @@ class GatewayNode:
         self._pending_prs: tuple[PressureFrame, float] | None = None
         self._last_prs: PressureFrame | None = None  # the last good pressures
         self._pair_wait_s = PAIR_WAIT_PERIODS * self.period_s
+        self._pair_ids = (codec.encoder.frame_id, codec.pressures.frame_id)
         self._k = -1  # sample index
         self._last_sample_counter: int | None = None
         self._last_sample_t = 0.0  # receive time of the last complete sample
@@ -466,12 +478,37 @@ class GatewayNode:
                     self._send_status()
 
     # -- the loop ----------------------------------------------------------------------
+    def _first_half(self, msg: can.Message) -> bool:
+        """Whether ``msg`` is a sensor frame now waiting for the other of its sample."""
+        pending = self._pending_enc or self._pending_prs
+        return pending is not None and msg.arbitration_id in self._pair_ids
+
+    def _discard_backlog(self) -> None:
+        """Frames that arrived before the loop started (while the process started up)
+        are logged and counted, never acted on: answering them would only be late."""
+        while True:
+            try:
+                msg = self.bus.recv(timeout=0.0)
+            except can.CanOperationError:
+                return
+            if msg is None:
+                return
+            self.counts["frames_before_start"] += 1
+            if self.traffic_log is not None:
+                self.traffic_log.on_message_received(msg)
+
     def _recv(self) -> can.Message | None:
         timeout = self.period_s
         if self._pending_enc is not None:  # wake up when its pressures are due
             timeout = max(0.0, self._pending_enc[1] + self._pair_wait_s - self.clock())
         try:
-            return self.bus.recv(timeout=timeout)
+            if not self.opt.busy_poll:
+                return self.bus.recv(timeout=timeout)
+            deadline = time.perf_counter() + timeout
+            while True:
+                msg = self.bus.recv(timeout=0.0)
+                if msg is not None or time.perf_counter() >= deadline:
+                    return msg
         except can.CanOperationError as exc:
             self.counts["rx_errors"] += 1
             self._events |= FLAG_BUS
@@ -484,15 +521,36 @@ class GatewayNode:
         error stops the loop (the report's ``error`` says which)."""
         start = time.perf_counter()
         n_samples = int(round(self.opt.duration_s / self.period_s))
-        while not stop.is_set() and self._k < n_samples - 1 and self.error is None:
-            msg = self._recv()
-            if msg is not None:
-                self.on_message(msg)
-                # Judged at the frame's time, not now: a backlog read after a stall is
-                # not stale data while fresher frames wait behind it.
-                self.check_health(msg.timestamp or self.clock())
-            else:
-                self.idle(self.clock())
+        # Python's cyclic collector at the loop's pace, not at its own: automatic
+        # collection is off for the run (a full collection took 50 ms on the build
+        # machine, a middle one 1 ms: deadline misses); the young generations are
+        # collected right after a command went out, the oldest not until the run ends
+        # (what exists now is frozen).
+        automatic = gc.isenabled()
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+        collected = young = 0
+        self._discard_backlog()
+        try:
+            while not stop.is_set() and self._k < n_samples - 1 and self.error is None:
+                msg = self._recv()
+                if msg is not None:
+                    self.on_message(msg)
+                    # Judged at the frame's time, not now: a backlog read after a stall
+                    # is not stale data while fresher frames wait behind it. Not right
+                    # after the first half of a sample: its other half is due now.
+                    if not self._first_half(msg):
+                        self.check_health(msg.timestamp or self.clock())
+                else:
+                    self.idle(self.clock())
+                if self.stats.cycles - collected >= GC_YOUNG_EVERY:
+                    collected = self.stats.cycles
+                    young += 1
+                    gc.collect(1 if young % GC_MIDDLE_EVERY == 0 else 0)
+        finally:
+            if automatic:
+                gc.enable()
         self.supervisor.stop()
         self._send_command(COMMAND_STOP, 0.0, self._last_sample_counter or 0)
         self._send_status()
@@ -565,6 +623,7 @@ class GatewayNode:
                 "error_frames": c["error_frames"],
                 "tx_errors": c["tx_errors"],
                 "rx_errors": c["rx_errors"],
+                "frames_before_start": c["frames_before_start"],
             },
             "frames": monitor,
         }

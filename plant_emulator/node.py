@@ -21,14 +21,17 @@ a valid command. Bad frames are counted by kind, never raised.
 from __future__ import annotations
 
 import errno
+import gc
 import logging
 import threading
 import time
+from array import array
 from collections import Counter
 from dataclasses import asdict, dataclass, field
 from typing import Callable
 
 import can
+import numpy as np
 
 from .codec import (MODE_CONTROL, MODE_STOP, STATE_FOLLOWING, STATE_NULL, TRUTH_NAMES, CommandError,
                     PlantCodec, protect)
@@ -40,6 +43,8 @@ log = logging.getLogger(__name__)
 #: errno values of a send or receive on an interface that is down or gone.
 BUS_DOWN_ERRNOS = (errno.ENETDOWN, errno.ENODEV, errno.ENXIO)
 FRAME_LOG_LEVEL = 5  # below DEBUG, as python-can does for per-frame messages
+GC_YOUNG_EVERY = 16  # periods between collections of the collector's youngest generation
+GC_MIDDLE_EVERY = 16  # young collections between collections of the middle generation
 
 
 class BusDown(PlantEmulatorError):
@@ -69,9 +74,28 @@ class EmulatorStats:
     final_state: str = "null"
     fault_events: list = field(default_factory=list)
     faults_injected: dict = field(default_factory=dict)
+    #: Per answered sample: its Encoder frame sent -> the first command naming it (its
+    #: SourceCounter) received, in s (the bus's receive time stamp).
+    round_trip_s: array = field(default_factory=lambda: array("d"))
+    unanswered: int = 0
+    period_s: float = 0.0
+
+    def round_trip(self) -> dict:
+        """The loop's latency as the valve sees it: p50, p99, max (us) and the samples
+        whose first answer came later than one period (``late``) or never (``unanswered``,
+        counted from the first answer on)."""
+        rt = np.asarray(self.round_trip_s) * 1e6
+        if not len(rt):
+            return {"answered": 0, "p50": None, "p99": None, "max": None, "late": 0,
+                    "unanswered": self.unanswered}
+        p50, p99 = np.percentile(rt, [50, 99])
+        return {"answered": len(rt), "p50": float(p50), "p99": float(p99),
+                "max": float(rt.max()), "late": int((rt > self.period_s * 1e6).sum()),
+                "unanswered": self.unanswered}
 
     def as_dict(self) -> dict:
         return {"periods": self.periods, "commands": self.commands,
+                "round_trip_us": self.round_trip(),
                 "final_state": self.final_state,
                 "missed_periods": self.missed_periods, "late_commands": self.late_commands,
                 "null_entries": self.null_entries, "bad_frames": dict(self.bad_frames),
@@ -86,8 +110,12 @@ class Emulator:
 
     def __init__(self, bus: can.BusABC, codec: PlantCodec, plant: SensedPlant,
                  options: EmulatorOptions, clock: Callable[[], float] = time.monotonic,
-                 faults: Scenario | None = None) -> None:
+                 faults: Scenario | None = None,
+                 stamp_clock: Callable[[], float] = time.time) -> None:
+        """``clock`` paces the periods; ``stamp_clock`` is the clock of the bus's receive
+        time stamps (``time.time`` for python-can's interfaces), for the round trip."""
         self.bus = bus
+        self.stamp_clock = stamp_clock
         self.codec = codec
         self.plant = plant
         self.opt = options
@@ -105,6 +133,12 @@ class Emulator:
         self._truth_counter = 0
         self._got_command_for_k = False
         self._sent_counter = -1  # alive counter of this sample's Encoder frame
+        self.stats.period_s = self.period_s
+        # When each of the last 16 samples' Encoder frame went out (on stamp_clock) and
+        # whether a command has answered it yet.
+        self._sent_t = [0.0] * 16
+        self._answered = [True] * 16
+        self._any_answer = False
         self._ps_nominal = plant.params.supply.supply_pressure_pa
         ids = {m.name: m.frame_id for m in (codec.encoder, codec.pressures, codec.valve_status,
                                              codec.truth)}
@@ -135,10 +169,15 @@ class Emulator:
             self.stats.bad_frames[exc.kind] += 1
             return
         self.stats.commands += 1
+        sc = cmd.source_counter
+        if not self._answered[sc]:
+            self._answered[sc] = self._any_answer = True
+            self.stats.round_trip_s.append(msg.timestamp - self._sent_t[sc])
         if self.faults.commands_ignored():
             self.stats.commands_ignored += 1
             return
         if cmd.mode == MODE_STOP:  # the gateway is leaving: null now, whatever the sample
+            self._any_answer = False  # later samples are not its to answer
             self._u, self._state = 0.0, STATE_NULL
             self._since_command = 0
             self._got_command_for_k = True
@@ -192,7 +231,13 @@ class Emulator:
             frames.append((self.codec.truth.frame_id,
                            self.codec.encode_truth(self._truth_counter, i, self._truth[i])))
             self._truth_counter += 1
+        enc_id = self.codec.encoder.frame_id
         for fid, data in self.faults.frames(frames):  # all built first: sent back to back
+            if fid == enc_id:
+                c = data[1] & 0x0F
+                if self._any_answer and not self._answered[c]:
+                    self.stats.unanswered += 1  # 16 samples ago: never answered
+                self._sent_t[c], self._answered[c] = self.stamp_clock(), False
             self._send(fid, data)
         self._sent_counter = self.faults.counters[self.codec.encoder.frame_id]
 
@@ -268,10 +313,31 @@ class Emulator:
         return self.stats
 
     def _run(self, stop: threading.Event, start: float) -> None:
+        # Python's cyclic collector at the emulator's pace: automatic collection off for
+        # the run (a full collection stalls the process for tens of ms), the youngest
+        # generations collected every GC_YOUNG_EVERY periods right after the sensor
+        # frames went out; what exists at the start is frozen, never scanned again.
+        automatic = gc.isenabled()
+        gc.collect()
+        gc.freeze()
+        gc.disable()
+        try:
+            self._periods(stop, start)
+        finally:
+            if automatic:
+                gc.enable()
+
+    def _send_samples(self) -> None:
+        self.send_samples()
+        n = self.stats.periods
+        if n % GC_YOUNG_EVERY == 0:
+            gc.collect(1 if n % (GC_YOUNG_EVERY * GC_MIDDLE_EVERY) == 0 else 0)
+
+    def _periods(self, stop: threading.Event, start: float) -> None:
         if self.opt.mode == "lockstep":
             self._wait_for_gateway(stop)
             while not self._done(stop):
-                self.send_samples()
+                self._send_samples()
                 self._drain_until(self.clock() + self.opt.lockstep_timeout_s, stop,
                                   until_command=True)
                 if stop.is_set():
@@ -280,7 +346,7 @@ class Emulator:
         else:
             next_t = start
             while not self._done(stop):
-                self.send_samples()
+                self._send_samples()
                 next_t += self.period_s
                 self._drain_until(next_t, stop)
                 if stop.is_set():

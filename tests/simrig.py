@@ -59,7 +59,7 @@ class SimRig:
         self.emulator = Emulator(self.plant_bus, PlantCodec(load_plant_dbc(dbc)),
                                  make_plant(sensing, seed, params),
                                  EmulatorOptions(mode="realtime"), clock=self.clock,
-                                 faults=Scenario(tuple(faults), seed))
+                                 faults=Scenario(tuple(faults), seed), stamp_clock=self.clock)
         opts = options or GatewayOptions(controller=controller, duration_s=1e9)
         self.node = GatewayNode(self.gateway_bus, GatewayCodec(load_dbc(dbc)), load_config(config),
                                 opts, traffic_log=traffic_log, clock=self.clock)
@@ -72,14 +72,17 @@ class SimRig:
         t0 = k * self.period_s
         self.clock.t = t0
         self.emulator.send_samples()
+        answers: list[can.Message] = []
         while (msg := self.gateway_bus.recv(timeout=0)) is not None:
             msg.timestamp = t0 + RX_DELAY_S
             self.clock.t = msg.timestamp + COMPUTE_S  # what the gateway sends comes later
             self.node.on_message(msg)
+            self._collect(answers)
         self.clock.t = t0 + HEALTH_AT_PERIODS * self.period_s
         self.node.idle(self.clock.t)
+        self._collect(answers)
         period = Period(k, MODE_NAMES[self.node.supervisor.mode])
-        while (msg := self.plant_bus.recv(timeout=0)) is not None:
+        for msg in answers:
             if msg.arbitration_id == self.codec.command.frame_id:
                 c = self.codec.command.decode(bytes(msg.data), decode_choices=False)
                 period.commands.append((c["Mode"], c["Command"], c["SourceCounter"]))
@@ -90,6 +93,12 @@ class SimRig:
         self.emulator.advance()
         self.periods.append(period)
         return period
+
+    def _collect(self, into: list) -> None:
+        """The gateway's frames sent just now, time-stamped on the simulated clock."""
+        while (msg := self.plant_bus.recv(timeout=0)) is not None:
+            msg.timestamp = self.clock.t
+            into.append(msg)
 
     def run(self, duration_s: float) -> "SimRig":
         for _ in range(int(round(duration_s / self.period_s))):

@@ -271,3 +271,94 @@ def test_the_2khz_contract_runs_the_loop_at_half_the_period():
     assert report["loop"]["cycles"] == 12000 and report["loop"]["safe_state_entries"] == 0
     # As good as at 1 kHz (1.30e-5 rad over 20 s there).
     assert report["tracking"]["max_abs_error_rad"] < 2.6e-5
+
+
+def test_emulator_measures_the_round_trip_of_each_sample():
+    """Sensor frame sent -> the command naming its sample received, as the valve sees
+    it: in simulated time exactly the rig's receive delay plus the gateway's compute."""
+    from simrig import COMPUTE_S, RX_DELAY_S, SimRig
+
+    rig = SimRig().run(1.0)
+    rig.close()
+    rt = rig.emulator.stats.round_trip()
+    assert rt["answered"] == 1000 and rt["late"] == 0 and rt["unanswered"] == 0
+    assert rt["p50"] == pytest.approx((RX_DELAY_S + COMPUTE_S) * 1e6, abs=1e-3)
+    assert rt["max"] == pytest.approx(rt["p50"], abs=1e-3)
+
+
+def test_emulator_books_late_and_unanswered_samples():
+    t = [0.0]
+    bus = can.Bus(interface="virtual", channel="emu-rt")
+    emulator = Emulator(bus, PlantCodec(load_plant_dbc()), make_plant("dbc", 0),
+                        EmulatorOptions(mode="realtime"), clock=lambda: t[0],
+                        stamp_clock=lambda: t[0])
+    codec = GatewayCodec(load_dbc())
+
+    def answer(source_counter, at_s):
+        data = codec.encode_command(0, 1, 0.5, source_counter)
+        emulator.on_message(can.Message(arbitration_id=codec.command.frame_id, data=data,
+                                        is_extended_id=False, timestamp=at_s))
+
+    for k in range(40):
+        t[0] = k * 1e-3
+        emulator.send_samples()
+        if k == 0:
+            answer(0, t[0] + 2e-4)  # in time
+        elif k == 2:
+            answer(1, t[0] + 3e-4)  # sample 1's answer, a period and more after it
+            answer(1, t[0] + 4e-4)  # a second answer to the same sample is not booked
+        emulator.advance()
+    rt = emulator.stats.round_trip()
+    assert rt["answered"] == 2 and rt["late"] == 1
+    assert rt["max"] == pytest.approx(1300.0)
+    # Samples 2..23 went unanswered; counted when their counter came round again.
+    assert rt["unanswered"] == 22
+    bus.shutdown()
+
+
+def test_busy_polling_is_refused_on_the_in_process_virtual_bus():
+    from gateway.config import ConfigError
+
+    bus = can.Bus(interface="virtual", channel="busy")
+    with pytest.raises(ConfigError, match="another process"):
+        GatewayNode(bus, GatewayCodec(load_dbc()), load_config(),
+                    GatewayOptions(busy_poll=True))
+    bus.shutdown()
+
+
+def test_frames_from_before_the_loop_are_logged_not_answered():
+    """A backlog queued while the process started is stale: counted and logged, never
+    answered; the collector is back on after the run."""
+    import gc
+
+    channel = "backlog"
+    plant_bus = can.Bus(interface="virtual", channel=channel)
+    bus = can.Bus(interface="virtual", channel=channel)
+    emulator = Emulator(plant_bus, PlantCodec(load_plant_dbc()), make_plant("dbc", 0),
+                        EmulatorOptions(mode="realtime"))
+    for _ in range(5):
+        emulator.send_samples()
+        emulator.advance()
+    kept = []
+
+    class Keep(can.Listener):
+        def on_message_received(self, msg):
+            kept.append(msg)
+
+    node = GatewayNode(bus, GatewayCodec(load_dbc()), load_config(),
+                       GatewayOptions(duration_s=0.05, timeout_cycles=1e6), Keep())
+    stop = threading.Event()
+    threading.Timer(0.2, stop.set).start()
+    report = node.run(stop)
+    # 5 x (Encoder, Pressures), and sample 0's ValveStatus and PlantTruth
+    assert report["loop"]["frames_before_start"] == 12
+    assert report["loop"]["cycles"] == 0
+    assert len([m for m in kept if m.is_rx]) == 12
+    codec = GatewayCodec(load_dbc())
+    sent = iter(lambda: plant_bus.recv(timeout=0), None)
+    modes = [codec.command.decode(bytes(m.data))["Mode"] for m in sent
+             if m.arbitration_id == codec.command.frame_id]
+    assert modes == ["Stop"]  # the stop at the end: nothing answered the backlog
+    assert gc.isenabled()
+    bus.shutdown()
+    plant_bus.shutdown()
