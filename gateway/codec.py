@@ -61,9 +61,12 @@ class CrcError(FrameError):
     kind = "crc"
 
 
+_BYTES = [bytes((b,)) for b in range(256)]
+
+
 def e2e_crc(frame_id: int, data: bytes | bytearray) -> int:
     """CRC-8/AUTOSAR (0x2F, the CRC of E2E profile 2) over bytes 1..7 and the data ID."""
-    return crc8.autosar(bytes(data[1:8]) + bytes((data_id(frame_id, data[1] & 0x0F),)))
+    return crc8.autosar(bytes(data[1:8]) + _BYTES[(frame_id + 16 * (data[1] & 0x0F)) & 0xFF])
 
 
 def data_id(frame_id: int, counter: int) -> int:
@@ -184,7 +187,11 @@ class FrameLayout:
 
     def decoder(self, *names: str) -> Callable[[bytes], list[float]]:
         """A function from a payload to the physical values of ``names``, in order."""
-        spec = [self.fields[n] for n in names]
+        spec = []
+        for name in names:
+            shift, mask, n, kind, is_big, scale, offset = self.fields[name]
+            sign = 1 << (n - 1) if kind == 1 else 0  # two's complement: subtract mask + 1
+            spec.append((shift, mask, sign, n if kind == 2 else 0, is_big, scale, offset))
         any_big = any(f[4] for f in spec)
         unpack = {32: struct.Struct("<f").unpack, 64: struct.Struct("<d").unpack}
 
@@ -192,13 +199,12 @@ class FrameLayout:
             little = int.from_bytes(data, "little")
             big = int.from_bytes(data, "big") if any_big else 0
             out = []
-            for shift, mask, n, kind, is_big, scale, offset in spec:
+            for shift, mask, sign, float_bits, is_big, scale, offset in spec:
                 raw = ((big if is_big else little) >> shift) & mask
-                if kind == 1:
-                    if raw >> (n - 1):
-                        raw -= 1 << n
-                elif kind == 2:
-                    raw = unpack[n](raw.to_bytes(n // 8, "little"))[0]
+                if raw & sign:
+                    raw -= mask + 1
+                elif float_bits:
+                    raw = unpack[float_bits](raw.to_bytes(float_bits // 8, "little"))[0]
                 out.append(raw * scale + offset)
             return out
 
@@ -312,10 +318,11 @@ class GatewayCodec:
             self.command, self.encoder, self.pressures, self.valve_status, self.status,
             self.estimate, self.truth)}
         lay = self._layouts
-        self._dec_encoder = lay[self.encoder.frame_id].decoder(
-            "E2E_Counter", "VelocityValid", "Angle", "Velocity")
-        self._dec_pressures = lay[self.pressures.frame_id].decoder(
-            "E2E_Counter", "PressureA", "PressureB", "PressureSupply")
+        # The alive counter is byte 1's low nibble, where protect() puts it.
+        self._dec_encoder = lay[self.encoder.frame_id].decoder("VelocityValid", "Angle",
+                                                               "Velocity")
+        self._dec_pressures = lay[self.pressures.frame_id].decoder("PressureA", "PressureB",
+                                                                   "PressureSupply")
         self._dec_valve_status = lay[self.valve_status.frame_id].decoder(
             "E2E_Counter", "State", "Lockstep", "SpoolPosition", "CommandsMissed",
             "CommandsInvalid")
@@ -346,17 +353,18 @@ class GatewayCodec:
             raise UnknownFrameError(f"frame 0x{frame_id:03X} is not one the gateway reads")
         if len(data) != 8:
             raise LengthError(f"frame 0x{frame_id:03X} has {len(data)} bytes, expected 8")
-        if not crc_ok(frame_id, data):
+        # crc_ok, inline: this is the per-frame path
+        if crc8.autosar(data[1:] + _BYTES[(frame_id + 16 * (data[1] & 0x0F)) & 0xFF]) != data[0]:
             raise CrcError(f"frame 0x{frame_id:03X} fails its E2E CRC")
         return fn(data)
 
     def _encoder(self, data: bytes) -> EncoderFrame:
-        c, valid, angle, vel = self._dec_encoder(data)
-        return EncoderFrame(int(c), angle, vel if valid else None)
+        valid, angle, vel = self._dec_encoder(data)
+        return EncoderFrame(data[1] & 0x0F, angle, vel if valid else None)
 
     def _pressures(self, data: bytes) -> PressureFrame:
-        c, pa, pb, ps = self._dec_pressures(data)
-        return PressureFrame(int(c), pa, pb, ps)
+        pa, pb, ps = self._dec_pressures(data)
+        return PressureFrame(data[1] & 0x0F, pa, pb, ps)
 
     def _valve_status(self, data: bytes) -> ValveStatusFrame:
         c, state, lockstep, spool, missed, invalid = self._dec_valve_status(data)
