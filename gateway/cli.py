@@ -1,5 +1,5 @@
-"""``gateway`` command line: ``simulate`` (no CAN), ``run`` (on a CAN bus), ``demo``,
-``analyze`` (offline estimation from CAN logs).
+"""``gateway`` command line: ``simulate`` (no CAN), ``check`` (pre-flight check of a bus),
+``run`` (on a CAN bus), ``demo``, ``analyze`` (offline estimation from CAN logs).
 
 Errors the user can fix print one line, ``error: ...``, and exit with code 2; ``--debug``
 shows the traceback instead.
@@ -269,6 +269,34 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     return 1 if report["error"] else 0
 
 
+def _cmd_check(args: argparse.Namespace) -> int:
+    from .check import check_frames, link_info, listen, table
+    from .codec import GatewayCodec, load_dbc
+
+    if not (math.isfinite(args.duration) and args.duration > 0):
+        raise GatewayError(f"--duration must be a positive number of seconds, got {args.duration}")
+    codec = GatewayCodec(load_dbc(args.dbc))
+    needed = {codec.encoder.name, codec.pressures.name, codec.valve_status.name}
+    link = None
+    frames: list[can.Message] = []
+    if getattr(args, "interface", None) == "socketcan" and getattr(args, "channel", None):
+        link = link_info(args.channel)
+        if link is None:
+            raise BusError(f"cannot open CAN bus: no such CAN interface {args.channel!r}")
+    if link is None or link.up:
+        bus = open_bus(args)
+        try:
+            frames = listen(bus, args.duration)
+        finally:
+            bus.shutdown()
+    result = check_frames(frames, codec.db, needed, args.duration, link)
+    print(table(result))
+    if args.json:
+        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
+        Path(args.json).write_text(json.dumps(result.as_dict(), indent=2) + "\n")
+    return 0 if result.ok else 1
+
+
 def _output_per_run(path: str, source: str, several: bool) -> Path:
     """``out.png`` for one run; ``out_<log>[_<run>].png`` beside it for several."""
     p = Path(path)
@@ -369,6 +397,20 @@ def build_parser() -> argparse.ArgumentParser:
                         "and fewest deadline misses, for one CPU core (a machine with a "
                         "core to spare; with chrt/taskset for a real-time setup)")
     r.set_defaults(func=_cmd_run)
+
+    c = sub.add_parser("check", help="pre-flight check of a bus before arming",
+                       description="Listen to the bus (sending nothing) and judge it "
+                                   "against the DBC: the interface's state and bitrate "
+                                   "(SocketCAN), bus load, each message's cycle time and "
+                                   "jitter, length, counter and CRC, unknown frames. Exit "
+                                   "0 when all the gateway needs is there and healthy, 1 "
+                                   "when not, 2 on a usage or bus error.")
+    can.cli.add_bus_arguments(c)
+    c.add_argument("--dbc", default=None, help="DBC file (default: the project's)")
+    c.add_argument("--duration", type=float, default=2.0,
+                   help="seconds to listen (default 2)")
+    c.add_argument("--json", help="write the result as JSON to this file")
+    c.set_defaults(func=_cmd_check)
 
     d = sub.add_parser("demo", help="gateway and plant emulator together, in one command",
                        description="Start the plant emulator on vcan0 as a separate process "

@@ -326,3 +326,56 @@ def test_a_down_or_missing_interface_at_start_is_one_line_and_exit_2():
             assert r.returncode == 2 and "no such CAN interface 'vcan7'" in r.stderr
     finally:
         subprocess.run(["ip", "link", "del", "dev", "vcan1"], check=True)
+
+
+# -- the pre-flight check on real SocketCAN ----------------------------------------------
+
+def _first_encoder_frame(timeout_s=300.0):
+    with can.Bus(interface="socketcan", channel="vcan0") as bus:
+        end = time.monotonic() + timeout_s
+        while time.monotonic() < end:
+            msg = bus.recv(timeout=1.0)
+            if msg is not None and msg.arbitration_id == 0x101:
+                return
+    raise AssertionError("the emulator sent no Encoder frame")
+
+
+@pytest.mark.parametrize("fault, rc, why", [
+    (None, 0, None),
+    ("silence:Pressures@0", 1, "missing"),
+    ("bad_crc:Encoder@0", 1, "CRC errors"),
+])
+def test_check_against_the_realtime_emulator(tmp_path, fault, rc, why):
+    plant = _start("plant_emulator", "run", "-i", "socketcan", "-c", "vcan0", "--mode",
+                   "realtime", "--duration", "1000", *(("--fault", fault) if fault else ()))
+    _first_encoder_frame()
+    out = tmp_path / "check.json"
+    r = subprocess.run([sys.executable, "-m", "gateway", "check", "-i", "socketcan", "-c",
+                        "vcan0", "--duration", "3", "--json", str(out)],
+                       capture_output=True, text=True, timeout=300)
+    stop(plant)
+    print(r.stdout)
+    assert r.returncode == rc, r.stdout + r.stderr
+    doc = json.loads(out.read_text())
+    assert doc["link"]["kind"] == "vcan" and doc["link"]["up"] is True
+    needed = {m["name"]: m for m in doc["messages"] if m["needed"]}
+    assert set(needed) == {"Encoder", "Pressures", "ValveStatus"}
+    if why is None:
+        for m in needed.values():
+            assert abs(m["cycle_ms"] - m["dbc_cycle_ms"]) <= 0.10 * m["dbc_cycle_ms"], m
+    else:
+        assert any(why in p for m in needed.values() for p in m["problems"]), doc
+
+
+def test_check_of_a_down_interface_fails_and_of_a_missing_one_is_exit_2():
+    subprocess.run(["ip", "link", "add", "dev", "vcan1", "type", "vcan"], check=True)
+    try:
+        r = subprocess.run([sys.executable, "-m", "gateway", "check", "-i", "socketcan", "-c",
+                            "vcan1", "--duration", "0.5"], capture_output=True, text=True,
+                           timeout=300)
+        assert r.returncode == 1 and "DOWN" in r.stdout and "FAIL" in r.stdout
+        r = subprocess.run([sys.executable, "-m", "gateway", "check", "-i", "socketcan", "-c",
+                            "vcan7"], capture_output=True, text=True, timeout=300)
+        assert r.returncode == 2 and "no such CAN interface 'vcan7'" in r.stderr
+    finally:
+        subprocess.run(["ip", "link", "del", "dev", "vcan1"], check=True)

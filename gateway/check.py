@@ -1,0 +1,221 @@
+"""Pre-flight check of a CAN bus before the gateway sends anything: ``gateway check``.
+
+Listens for a while, then judges what it heard against the DBC: which of its messages
+are on the bus, their cycle times and jitter against the DBC's ``GenMsgCycleTime``,
+their length, alive counters and E2E CRCs, frames the DBC does not define, and the bus
+load; and, for SocketCAN, what the kernel says of the interface (``ip -details -json
+link``: up or down, bitrate, CAN controller state, error counters).
+
+:func:`check_frames` is pure (frames in, verdicts out); :func:`link_info` asks iproute2;
+:func:`listen` reads the bus.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import time
+from dataclasses import asdict, dataclass, field
+
+import can
+import cantools
+import numpy as np
+
+from .codec import crc_ok
+
+CYCLE_TOLERANCE = 0.10  # a message's mean cycle within 10 % of the DBC's
+# Bits on the wire of a data frame without its payload (SOF, ID, control, CRC, ACK,
+# EOF and the 3-bit interframe space), before bit stuffing: 47 for an 11-bit ID,
+# 67 for a 29-bit one; each payload byte adds 8.
+FRAME_BITS = {False: 47, True: 67}
+
+
+@dataclass(frozen=True)
+class LinkInfo:
+    """A network interface as the kernel reports it (``ip -details -json link``)."""
+
+    name: str
+    up: bool
+    kind: str | None  # "can", "vcan", ...
+    bitrate_bps: int | None
+    controller_state: str | None  # "ERROR-ACTIVE", "ERROR-PASSIVE", "BUS-OFF", ...
+    tx_errors: int | None
+    rx_errors: int | None
+
+    @property
+    def healthy(self) -> bool:
+        return self.up and self.controller_state in (None, "ERROR-ACTIVE")
+
+
+@dataclass(frozen=True)
+class MessageCheck:
+    """One DBC message as heard on the bus. Times in ms."""
+
+    name: str
+    frame_id: int
+    needed: bool  # the gateway cannot run without it
+    dbc_cycle_ms: float | None
+    frames: int = 0
+    cycle_ms: float | None = None  # mean time between frames
+    jitter_ms: float | None = None  # p99 of |period - DBC cycle|
+    wrong_length: int = 0
+    counter_errors: int = 0  # alive counter not +1 (mod 16) from the frame before
+    crc_errors: int = 0
+    problems: tuple[str, ...] = ()
+
+    @property
+    def ok(self) -> bool:
+        return not self.problems
+
+
+@dataclass(frozen=True)
+class CheckResult:
+    duration_s: float
+    frames: int
+    link: LinkInfo | None
+    bus_load_percent: float | None
+    bits_per_s: float
+    messages: tuple[MessageCheck, ...]
+    unknown_ids: dict[int, int] = field(default_factory=dict)  # frame ID -> count
+
+    @property
+    def ok(self) -> bool:
+        """Everything the gateway needs is present and healthy."""
+        return (self.link is None or self.link.healthy) and \
+            all(m.ok for m in self.messages if m.needed)
+
+    def as_dict(self) -> dict:
+        return {"ok": self.ok, "duration_s": self.duration_s, "frames": self.frames,
+                "link": None if self.link is None else asdict(self.link),
+                "bus_load_percent": self.bus_load_percent, "bits_per_s": self.bits_per_s,
+                "messages": [{**asdict(m), "ok": m.ok, "frame_id": f"0x{m.frame_id:03X}"}
+                             for m in self.messages],
+                "unknown_ids": {f"0x{k:X}": v for k, v in sorted(self.unknown_ids.items())}}
+
+
+def link_info(channel: str) -> LinkInfo | None:
+    """What ``ip -details -json link show dev CHANNEL`` says, or None if there is no
+    such interface. Raises OSError when iproute2 is missing."""
+    run = subprocess.run(["ip", "-details", "-json", "link", "show", "dev", channel],
+                         capture_output=True, text=True, timeout=10)
+    if run.returncode != 0:
+        return None
+    dev = json.loads(run.stdout)[0]
+    info = dev.get("linkinfo", {})
+    data = info.get("info_data", {})
+    berr = data.get("berr_counter", {})
+    return LinkInfo(name=dev.get("ifname", channel), up="UP" in dev.get("flags", ()),
+                    kind=info.get("info_kind"),
+                    bitrate_bps=data.get("bittiming", {}).get("bitrate"),
+                    controller_state=data.get("state"), tx_errors=berr.get("tx"),
+                    rx_errors=berr.get("rx"))
+
+
+def listen(bus: can.BusABC, duration_s: float,
+           clock=time.monotonic) -> list[can.Message]:
+    """Every frame received on ``bus`` for ``duration_s`` seconds (sends nothing)."""
+    frames = []
+    end = clock() + duration_s
+    while (left := end - clock()) > 0:
+        msg = bus.recv(timeout=left)
+        if msg is not None:
+            frames.append(msg)
+    return frames
+
+
+def check_frames(frames: list[can.Message], db: cantools.database.can.Database,
+                 needed: set[str], duration_s: float, link: LinkInfo | None = None
+                 ) -> CheckResult:
+    """Judge ``frames`` (received over ``duration_s`` s, time-stamped) against ``db``.
+
+    A needed message fails when it is missing, its mean cycle is off the DBC's by more
+    than :data:`CYCLE_TOLERANCE`, or any of its frames has the wrong length, a counter
+    that does not advance by one, or a bad E2E CRC (the last two for messages that have
+    ``E2E_Counter`` / ``E2E_CRC`` signals).
+    """
+    by_id: dict[int, list[can.Message]] = {}
+    unknown: dict[int, int] = {}
+    bits = 0
+    known = {m.frame_id for m in db.messages}
+    for msg in frames:
+        if msg.is_error_frame:
+            continue
+        bits += FRAME_BITS[msg.is_extended_id] + 8 * (0 if msg.is_remote_frame else msg.dlc)
+        if msg.is_extended_id or msg.is_remote_frame or msg.arbitration_id not in known:
+            unknown[msg.arbitration_id] = unknown.get(msg.arbitration_id, 0) + 1
+            continue
+        by_id.setdefault(msg.arbitration_id, []).append(msg)
+    checks = [_check_message(m, by_id.get(m.frame_id, []), m.name in needed)
+              for m in sorted(db.messages, key=lambda m: m.frame_id)]
+    bits_per_s = bits / duration_s if duration_s > 0 else 0.0
+    load = None
+    if link is not None and link.bitrate_bps:
+        load = 100.0 * bits_per_s / link.bitrate_bps
+    return CheckResult(duration_s, len(frames), link, load, bits_per_s, tuple(checks),
+                       unknown)
+
+
+def _check_message(message: cantools.database.can.Message, msgs: list[can.Message],
+                   needed: bool) -> MessageCheck:
+    dbc_ms = float(message.cycle_time) if message.cycle_time else None
+    if not msgs:
+        return MessageCheck(message.name, message.frame_id, needed, dbc_ms,
+                            problems=("missing",) if needed else ())
+    names = {s.name for s in message.signals}
+    wrong = [m for m in msgs if m.dlc != message.length]
+    good = [bytes(m.data) for m in msgs if m.dlc == message.length]
+    counter_errors = crc_errors = 0
+    if "E2E_Counter" in names and len(good) > 1:
+        c = np.array([d[1] & 0x0F for d in good])
+        counter_errors = int(np.count_nonzero((np.diff(c) % 16) != 1))
+    if "E2E_CRC" in names:
+        crc_errors = sum(not crc_ok(message.frame_id, d) for d in good)
+    cycle = jitter = None
+    problems = []
+    if len(msgs) > 1:
+        t = np.array([m.timestamp for m in msgs])
+        periods = np.diff(t) * 1e3
+        cycle = float((t[-1] - t[0]) * 1e3 / (len(t) - 1))  # mean: jitter does not move it
+        if dbc_ms:
+            jitter = float(np.percentile(np.abs(periods - dbc_ms), 99))
+            if abs(cycle - dbc_ms) > CYCLE_TOLERANCE * dbc_ms:
+                problems.append(f"cycle {cycle:.3g} ms, DBC {dbc_ms:g} ms")
+    elif dbc_ms:
+        problems.append("too few frames to time")
+    if wrong:
+        problems.append(f"{len(wrong)} frames with the wrong length")
+    if counter_errors:
+        problems.append(f"{counter_errors} counter errors")
+    if crc_errors:
+        problems.append(f"{crc_errors} CRC errors")
+    return MessageCheck(message.name, message.frame_id, needed, dbc_ms, len(msgs), cycle,
+                        jitter, len(wrong), counter_errors, crc_errors,
+                        tuple(problems) if needed else ())
+
+
+def table(result: CheckResult) -> str:
+    """The check as a table for the terminal."""
+    lines = []
+    link = result.link
+    if link is not None:
+        rate = f"{link.bitrate_bps} bit/s" if link.bitrate_bps else "no bitrate (virtual)"
+        errs = "" if link.tx_errors is None else f", errors tx {link.tx_errors} rx {link.rx_errors}"
+        lines.append(f"interface {link.name} ({link.kind or '?'}): {'up' if link.up else 'DOWN'}, "
+                     f"{rate}, state {link.controller_state or '-'}{errs}")
+    load = "n/a" if result.bus_load_percent is None else f"{result.bus_load_percent:.1f} %"
+    lines.append(f"{result.frames} frames in {result.duration_s:g} s, "
+                 f"{result.bits_per_s / 1e3:.1f} kbit/s, bus load {load}")
+    lines.append(f"{'message':18s} {'id':>6s} {'need':>4s} {'frames':>7s} {'cycle ms':>9s} "
+                 f"{'DBC ms':>7s} {'jitter':>7s} {'cnt':>4s} {'crc':>4s}  verdict")
+    for m in result.messages:
+        f = (lambda v: "-" if v is None else f"{v:.3f}")
+        verdict = "ok" if m.ok and m.frames else ("; ".join(m.problems) or "absent")
+        lines.append(f"{m.name:18s} 0x{m.frame_id:03X} {'yes' if m.needed else '':>4s} "
+                     f"{m.frames:7d} {f(m.cycle_ms):>9s} {f(m.dbc_cycle_ms):>7s} "
+                     f"{f(m.jitter_ms):>7s} {m.counter_errors:4d} {m.crc_errors:4d}  {verdict}")
+    if result.unknown_ids:
+        lines.append("unknown frames: " + ", ".join(
+            f"0x{k:X} x{v}" for k, v in sorted(result.unknown_ids.items())))
+    lines.append("PASS: the gateway may be armed" if result.ok else
+                 "FAIL: do not arm the gateway")
+    return "\n".join(lines)

@@ -1,0 +1,124 @@
+"""``gateway check``: the pre-flight verdicts on synthetic traffic, and the command on
+the in-process virtual bus with the emulator (on vcan0 in tests/test_vcan.py)."""
+
+import json
+
+import can
+import pytest
+
+from gateway.check import LinkInfo, check_frames, table
+from gateway.cli import main
+from gateway.codec import load_dbc, protect
+from plant_emulator.faults import Fault, Scenario
+from plant_emulator.node import start_in_thread
+
+NEEDED = {"Encoder", "Pressures", "ValveStatus"}
+
+
+def frames(db, seconds=1.0, skip=(), corrupt=None, jitter_s=0.0):
+    """The plant's periodic frames as a bus would carry them, protected and time-stamped."""
+    out = []
+    for name in ("Encoder", "Pressures", "ValveStatus"):
+        if name in skip:
+            continue
+        msg = db.get_message_by_name(name)
+        period = msg.cycle_time / 1000.0
+        values = {s.name: 0 for s in msg.signals}
+        for k in range(int(seconds / period)):
+            payload = bytearray(msg.encode(values, strict=False))
+            data = bytearray(protect(msg.frame_id, payload, k))
+            if corrupt == (name, k):
+                data[0] ^= 0xFF
+            t = k * period + (jitter_s if k % 2 else 0.0)
+            out.append(can.Message(timestamp=t, arbitration_id=msg.frame_id, data=data,
+                                   is_extended_id=False))
+    return sorted(out, key=lambda m: m.timestamp)
+
+
+def by_name(result):
+    return {m.name: m for m in result.messages}
+
+
+def test_healthy_traffic_passes_with_cycle_times_and_load():
+    db = load_dbc()
+    traffic = frames(db) + [can.Message(timestamp=0.5, arbitration_id=0x7FF, data=b"\x01",
+                                        is_extended_id=False)]
+    link = LinkInfo("can0", True, "can", 500_000, "ERROR-ACTIVE", 0, 0)
+    result = check_frames(traffic, db, NEEDED, 1.0, link)
+    assert result.ok, table(result)
+    m = by_name(result)
+    assert m["Encoder"].frames == 1000 and m["Encoder"].cycle_ms == pytest.approx(1.0)
+    assert m["ValveStatus"].cycle_ms == pytest.approx(10.0)
+    assert m["ValveCommand"].frames == 0 and m["ValveCommand"].ok  # not needed to arm
+    assert result.unknown_ids == {0x7FF: 1}
+    # 2000 8-byte frames of 111 bits, 100 of ValveStatus, one 1-byte unknown frame.
+    bits = 2100 * (47 + 64) + 47 + 8
+    assert result.bus_load_percent == pytest.approx(100 * bits / 500_000)
+    assert "PASS" in table(result)
+
+
+@pytest.mark.parametrize("case, problem", [
+    (dict(skip=("Pressures",)), "missing"),
+    (dict(corrupt=("Encoder", 10)), "1 CRC errors"),
+    (dict(jitter_s=0.0004), None),  # jitter alone: the mean cycle holds, it passes
+])
+def test_a_missing_or_broken_message_fails(case, problem):
+    db = load_dbc()
+    result = check_frames(frames(db, **case), db, NEEDED, 1.0)
+    problems = [p for m in result.messages for p in m.problems]
+    if problem is None:
+        assert result.ok and by_name(result)["Encoder"].jitter_ms == pytest.approx(0.4)
+    else:
+        assert not result.ok and any(problem in p for p in problems), problems
+        assert "FAIL" in table(result)
+
+
+def test_counter_jumps_and_slow_cycle_fail():
+    db = load_dbc()
+    traffic = [m for m in frames(db) if not (m.arbitration_id == 0x101 and 100 <= m.timestamp * 1e3 < 103)]
+    slow = [m for m in frames(db, seconds=2.0) if m.arbitration_id == 0x102]
+    for i, m in enumerate(slow):
+        m.timestamp = i * 1.2e-3  # 20 % slow
+    traffic = [m for m in traffic if m.arbitration_id != 0x102] + slow
+    result = check_frames(traffic, db, NEEDED, 1.0)
+    m = by_name(result)
+    assert m["Encoder"].counter_errors == 1 and not m["Encoder"].ok
+    assert any("cycle 1.2 ms" in p for p in m["Pressures"].problems)
+
+
+def test_a_down_or_error_passive_link_fails():
+    db = load_dbc()
+    for link in (LinkInfo("can0", False, "can", 500_000, "STOPPED", 0, 0),
+                 LinkInfo("can0", True, "can", 500_000, "ERROR-PASSIVE", 130, 0)):
+        assert not check_frames(frames(db), db, NEEDED, 1.0, link).ok
+
+
+@pytest.mark.parametrize("fault, rc", [(None, 0),
+                                       (Fault("silence", "Pressures", 0.0), 1),
+                                       (Fault("bad_crc", "Encoder", 0.0), 1)])
+def test_check_command_against_the_emulator(tmp_path, fault, rc):
+    channel = f"check-{rc}-{fault is None}"
+    plant_bus = can.Bus(interface="virtual", channel=channel)
+    scenario = Scenario((fault,)) if fault else None
+    thread, stop, _ = start_in_thread(plant_bus, mode="realtime", duration_s=3.0,
+                                      faults=scenario)
+    out = tmp_path / "check.json"
+    try:
+        code = main(["check", "-i", "virtual", "-c", channel, "--duration", "1",
+                     "--json", str(out)])
+    finally:
+        stop.set()
+        thread.join(timeout=5)
+        plant_bus.shutdown()
+    doc = json.loads(out.read_text())
+    assert code == rc and doc["ok"] is (rc == 0)
+    enc = next(m for m in doc["messages"] if m["name"] == "Encoder")
+    if rc == 0:
+        assert enc["cycle_ms"] == pytest.approx(1.0, rel=0.10)
+
+
+def test_check_refuses_a_missing_interface(capsys):
+    assert main(["check", "-i", "socketcan", "-c", "nosuchcan0", "--duration", "0.1"]) == 2
+    assert "no such CAN interface" in capsys.readouterr().err
+
+
