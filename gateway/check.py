@@ -16,6 +16,8 @@ import json
 import subprocess
 import time
 from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Callable
 
 import can
 import cantools
@@ -95,9 +97,16 @@ class CheckResult:
 
 def link_info(channel: str) -> LinkInfo | None:
     """What ``ip -details -json link show dev CHANNEL`` says, or None if there is no
-    such interface. Raises OSError when iproute2 is missing."""
-    run = subprocess.run(["ip", "-details", "-json", "link", "show", "dev", channel],
-                         capture_output=True, text=True, timeout=10)
+    such interface. Without iproute2, what sysfs says (up or down only)."""
+    try:
+        run = subprocess.run(["ip", "-details", "-json", "link", "show", "dev", channel],
+                             capture_output=True, text=True, timeout=10)
+    except FileNotFoundError:
+        try:
+            flags = int(Path(f"/sys/class/net/{channel}/flags").read_text(), 16)
+        except (OSError, ValueError):
+            return None
+        return LinkInfo(channel, bool(flags & 0x1), None, None, None, None, None)
     if run.returncode != 0:
         return None
     dev = json.loads(run.stdout)[0]
@@ -112,7 +121,7 @@ def link_info(channel: str) -> LinkInfo | None:
 
 
 def listen(bus: can.BusABC, duration_s: float,
-           clock=time.monotonic) -> list[can.Message]:
+           clock: Callable[[], float] = time.monotonic) -> list[can.Message]:
     """Every frame received on ``bus`` for ``duration_s`` seconds (sends nothing)."""
     frames = []
     end = clock() + duration_s
@@ -207,8 +216,10 @@ def table(result: CheckResult) -> str:
                  f"{result.bits_per_s / 1e3:.1f} kbit/s, bus load {load}")
     lines.append(f"{'message':18s} {'id':>6s} {'need':>4s} {'frames':>7s} {'cycle ms':>9s} "
                  f"{'DBC ms':>7s} {'jitter':>7s} {'cnt':>4s} {'crc':>4s}  verdict")
+    def f(v: float | None) -> str:
+        return "-" if v is None else f"{v:.3f}"
+
     for m in result.messages:
-        f = (lambda v: "-" if v is None else f"{v:.3f}")
         verdict = "ok" if m.ok and m.frames else ("; ".join(m.problems) or "absent")
         lines.append(f"{m.name:18s} 0x{m.frame_id:03X} {'yes' if m.needed else '':>4s} "
                      f"{m.frames:7d} {f(m.cycle_ms):>9s} {f(m.dbc_cycle_ms):>7s} "

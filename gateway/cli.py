@@ -1,5 +1,6 @@
 """``gateway`` command line: ``simulate`` (no CAN), ``check`` (pre-flight check of a bus),
-``run`` (on a CAN bus), ``demo``, ``analyze`` (offline estimation from CAN logs).
+``run`` (on a CAN bus), ``stop`` (ask a running gateway to stop), ``demo``, ``analyze``
+(offline estimation from CAN logs).
 
 Errors the user can fix print one line, ``error: ...``, and exit with code 2; ``--debug``
 shows the traceback instead.
@@ -165,7 +166,8 @@ def _run_gateway(args: argparse.Namespace, bus: can.BusABC, stop: threading.Even
     codec = GatewayCodec(load_dbc(args.dbc))
     options = GatewayOptions(controller=args.controller, duration_s=args.duration,
                              timeout_cycles=args.timeout_cycles,
-                             busy_poll=getattr(args, "busy_poll", False))
+                             busy_poll=getattr(args, "busy_poll", False),
+                             dry_run=not getattr(args, "arm", True))
     traffic = open_traffic_log(args.log)
     node = GatewayNode(bus, codec, cfg, options, traffic)
     if start_peer is not None:  # start the plant only now that the gateway is ready
@@ -207,11 +209,37 @@ def _stop_on_signals() -> threading.Event:
     return stop
 
 
+def _preflight(args: argparse.Namespace, bus: can.BusABC) -> bool:
+    """``gateway check`` on the open bus before arming; prints its table."""
+    from .check import check_frames, link_info, listen, table
+    from .codec import GatewayCodec, load_dbc
+
+    codec = GatewayCodec(load_dbc(args.dbc))
+    needed = {codec.encoder.name, codec.pressures.name, codec.valve_status.name}
+    link = None
+    if getattr(args, "interface", None) == "socketcan" and getattr(args, "channel", None):
+        link = link_info(args.channel)
+    result = check_frames(listen(bus, args.preflight_s), codec.db, needed, args.preflight_s,
+                          link)
+    print(table(result))
+    return result.ok
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     _check_run_args(args)
+    if args.arm and args.dry_run:
+        raise GatewayError("--arm and --dry-run exclude each other")
+    if args.arm and not (math.isfinite(args.preflight_s) and args.preflight_s >= 0):
+        raise GatewayError(f"--preflight must be >= 0 seconds, got {args.preflight_s}")
     stop = _stop_on_signals()
     bus = open_bus(args)
     try:
+        if not args.arm:
+            print("not armed: a dry run, nothing is sent (--arm to send valve commands)")
+        elif args.preflight_s > 0 and not _preflight(args, bus):
+            print("error: the pre-flight check failed: not armed, nothing was sent",
+                  file=sys.stderr)
+            return 1
         report = _run_gateway(args, bus, stop)
     finally:
         bus.shutdown()
@@ -295,6 +323,25 @@ def _cmd_check(args: argparse.Namespace) -> int:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(result.as_dict(), indent=2) + "\n")
     return 0 if result.ok else 1
+
+
+def _cmd_stop(args: argparse.Namespace) -> int:
+    from .codec import GatewayCodec, load_dbc
+
+    if not 0 <= args.reason <= 255:
+        raise GatewayError(f"--reason must be 0..255, got {args.reason}")
+    codec = GatewayCodec(load_dbc(args.dbc))
+    data = codec.encode_stop_request(0, args.reason)
+    bus = open_bus(args)
+    try:
+        bus.send(can.Message(arbitration_id=codec.stop_request.frame_id, data=data,
+                             is_extended_id=False), timeout=1.0)
+    except can.CanError as exc:
+        raise BusError(f"cannot send the stop request: {exc}") from exc
+    finally:
+        bus.shutdown()
+    print(f"sent StopRequest (0x{codec.stop_request.frame_id:03X}), reason {args.reason}")
+    return 0
 
 
 def _output_per_run(path: str, source: str, several: bool) -> Path:
@@ -392,6 +439,15 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--log", help="traffic log; format by suffix (.blf .asc .log .csv ...)")
     r.add_argument("--report", help="write the run report (JSON) to this file")
     r.add_argument("--plot", help="write a figure of tracking and estimates")
+    r.add_argument("--arm", action="store_true",
+                   help="send valve commands, after a passing pre-flight check (without "
+                        "it the gateway runs dry: it computes and logs, and sends nothing)")
+    r.add_argument("--dry-run", action="store_true",
+                   help="compute, check and log the commands, send nothing (the default "
+                        "until --arm)")
+    r.add_argument("--preflight", dest="preflight_s", type=float, default=1.0, metavar="S",
+                   help="seconds of pre-flight check before arming (default 1; 0 skips "
+                        "it, for a lockstep emulator, which waits for the gateway)")
     r.add_argument("--busy-poll", action="store_true",
                    help="poll the bus instead of sleeping between frames: lowest latency "
                         "and fewest deadline misses, for one CPU core (a machine with a "
@@ -411,6 +467,15 @@ def build_parser() -> argparse.ArgumentParser:
                    help="seconds to listen (default 2)")
     c.add_argument("--json", help="write the result as JSON to this file")
     c.set_defaults(func=_cmd_check)
+
+    st = sub.add_parser("stop", help="ask a running gateway to stop (a StopRequest frame)",
+                        description="Send the DBC's StopRequest once: a gateway on the bus "
+                                    "sends the stop command (valve to null) and ends.")
+    can.cli.add_bus_arguments(st)
+    st.add_argument("--dbc", default=None, help="DBC file (default: the project's)")
+    st.add_argument("--reason", type=int, default=0,
+                    help="0 operator (default), 1 emergency stop, 2 supervisor")
+    st.set_defaults(func=_cmd_stop)
 
     d = sub.add_parser("demo", help="gateway and plant emulator together, in one command",
                        description="Start the plant emulator on vcan0 as a separate process "

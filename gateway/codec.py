@@ -291,7 +291,15 @@ class TruthFrame:
     value: float
 
 
-Decoded = EncoderFrame | PressureFrame | ValveStatusFrame | TruthFrame
+@dataclass(frozen=True)
+class StopRequestFrame:
+    """An operator's or supervisor's request to stop (the DBC's optional StopRequest)."""
+
+    counter: int
+    reason: int
+
+
+Decoded = EncoderFrame | PressureFrame | ValveStatusFrame | TruthFrame | StopRequestFrame
 
 
 class GatewayCodec:
@@ -329,6 +337,13 @@ class GatewayCodec:
         self._dec_truth = lay[self.truth.frame_id].decoder("E2E_Counter", "Index")
         self._dec_truth_value = [lay[self.truth.frame_id].decoder(f"True_{n}")
                                  for n in THETA_NAMES]
+        names = {msg.name for msg in db.messages}
+        #: The optional StopRequest message (None when the DBC has none).
+        self.stop_request = m("StopRequest") if "StopRequest" in names else None
+        if self.stop_request is not None:
+            self._layouts[self.stop_request.frame_id] = FrameLayout(self.stop_request)
+            self._dec_stop = self._layouts[self.stop_request.frame_id].decoder("Reason")
+            self._decoders[self.stop_request.frame_id] = self._stop
         self._cmd_signal = self.command.get_signal_by_name("Command")
         self._cmd_limit = self._cmd_signal.maximum or 10.0
         self._cmd_scale = (float(self._cmd_signal.scale), float(self._cmd_signal.offset))
@@ -371,6 +386,9 @@ class GatewayCodec:
         return ValveStatusFrame(int(c), int(state), bool(lockstep), spool, int(missed),
                                 int(invalid))
 
+    def _stop(self, data: bytes) -> StopRequestFrame:
+        return StopRequestFrame(data[1] & 0x0F, int(self._dec_stop(data)[0]))
+
     def _truth(self, data: bytes) -> TruthFrame:
         c, index = self._dec_truth(data)
         index = int(index)
@@ -406,6 +424,12 @@ class GatewayCodec:
             "SafeStateEntries": min(safe_entries, 255),
             "DeadlineMisses": min(deadline_misses, 65535),
             "ComputeTimeMax": min(max(compute_time_max_s, 0.0), 0.00255)})
+
+    def encode_stop_request(self, counter: int, reason: int) -> bytes:
+        """StopRequest, for ``gateway stop`` (an operator's panel sends the same)."""
+        if self.stop_request is None:
+            raise ConfigError("the DBC has no StopRequest message")
+        return self._build(self.stop_request, counter, {"Reason": reason & 0xFF})
 
     def encode_estimate(self, counter: int, index: int, value: float) -> bytes:
         return self._build(self.estimate, counter, {

@@ -131,6 +131,16 @@ class SupervisionConfig:
 
 
 @dataclass(frozen=True)
+class SafetyConfig:
+    """Soft limits for a real machine: what the gateway will command at most."""
+
+    command_limit_v: float = _key()  # |u| at most this (V)
+    angle_min_rad: float = _key("finite")  # no command driving the boom below this ...
+    angle_max_rad: float = _key("finite")  # ... or above this
+    ramp_in_s: float = _key(">= 0")  # after arming the command rises from 0 over this
+
+
+@dataclass(frozen=True)
 class GatewayConfig:
     loop: LoopConfig
     actuator: ActuatorConfig
@@ -140,6 +150,7 @@ class GatewayConfig:
     estimator: EstimatorConfig
     observer: ObserverConfig
     supervision: SupervisionConfig
+    safety: SafetyConfig
 
 
 _CHECKS = {
@@ -232,6 +243,13 @@ def _check_consistency(cfg: GatewayConfig, source: str) -> None:
         fail("[supervision] need 0 < supply_min_fraction < supply_low_fraction <= 1")
     if sup.pressure_max_pa < act.supply_pressure_pa:
         fail("[supervision] pressure_max_pa must be at least the supply pressure")
+    saf = cfg.safety
+    if saf.command_limit_v > act.command_limit_v:
+        fail("[safety] command_limit_v must not exceed [actuator] command_limit_v")
+    if not sup.angle_min_rad <= saf.angle_min_rad <= cfg.trajectory.low_rad < \
+            cfg.trajectory.high_rad <= saf.angle_max_rad <= sup.angle_max_rad:
+        fail("[safety] angle_min_rad .. angle_max_rad must hold the trajectory and lie "
+             "inside [supervision]'s range")
 
 
 def load_config(path_or_preset: str | Path = "default") -> GatewayConfig:

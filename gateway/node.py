@@ -34,8 +34,8 @@ import numpy as np
 
 from .actuator import Actuator
 from .codec import (COMMAND_CONTROL, COMMAND_NULL, COMMAND_STOP, VALVE_FOLLOWING, CrcError,
-                    EncoderFrame, FrameError, GatewayCodec, PressureFrame, TruthFrame,
-                    ValveStatusFrame)
+                    EncoderFrame, FrameError, GatewayCodec, PressureFrame, StopRequestFrame,
+                    TruthFrame, ValveStatusFrame)
 from .config import THETA_NAMES, ConfigError, GatewayConfig
 from .controller import CONTROLLERS
 from .measurement import Measurement, SampleFeed, StateObserver
@@ -43,8 +43,8 @@ from .simulate import RunResult, Trace
 from .timing import (FLAG_BUS, FLAG_COUNTER, FLAG_CRC, FLAG_DEADLINE, FLAG_ENCODER_STALE,
                      FLAG_INCOMPLETE, FLAG_PRESSURE_STALE, FLAG_SENSOR, FLAG_SUPPLY_LOW,
                      FLAG_VALVE, FLAG_VALVE_STATUS_STALE, FRAME_OK, FRAME_OLD, FRAME_REPEAT,
-                     MAX_DELTA_COUNTER, MODE_NAMES, MODE_RUN, MODE_SAFE, FrameMonitor, LoopStats,
-                     SampleChecks, Supervisor, percentiles_us)
+                     MAX_DELTA_COUNTER, MODE_NAMES, MODE_RUN, MODE_SAFE, CommandLimits, FrameMonitor,
+                     LoopStats, SampleChecks, Supervisor, percentiles_us)
 from .trajectory import PointToPoint, resume
 
 log = logging.getLogger(__name__)
@@ -116,6 +116,9 @@ class GatewayOptions:
     # core's time. For a machine with a core to spare; not on python-can's in-process
     # virtual bus, whose other thread would then wait for the interpreter.
     busy_poll: bool = False
+    # Compute, check and log every frame the gateway would send, and send none of them
+    # (an unarmed gateway): the traffic log shows them as sent, the bus never sees them.
+    dry_run: bool = False
 
 
 class GatewayNode:
@@ -147,6 +150,8 @@ class GatewayNode:
         self.monitor = FrameMonitor(watched, options.timeout_cycles)
         self.stats = LoopStats(self.period_s)
         self.supervisor = Supervisor(options.recover_cycles)
+        self.limits = CommandLimits(cfg.safety)
+        self._armed_t: float | None = None  # sample time of the first cycle in control
         self.counts: Counter = Counter()
         self.lockstep = False
         self.truth: list[float | None] = [None] * len(THETA_NAMES)
@@ -156,6 +161,7 @@ class GatewayNode:
         self.checks = SampleChecks(cfg.supervision, cfg.actuator.supply_pressure_pa,
                                    cfg.actuator.tank_pressure_pa, self.period_s)
         self.error: str | None = None  # set when the loop stops on an error
+        self.stop_request: int | None = None  # a StopRequest's reason, once one came
         self._pending_enc: tuple[EncoderFrame, float] | None = None
         self._pending_prs: tuple[PressureFrame, float] | None = None
         self._last_prs: PressureFrame | None = None  # the last good pressures
@@ -186,26 +192,33 @@ class GatewayNode:
 
     # -- I/O wrappers ----------------------------------------------------------------
     def _send(self, frame_id: int, data: bytes) -> float | None:
+        """Send one frame (not in a dry run) and log it; its time, or None if not sent."""
         msg = can.Message(arbitration_id=frame_id, data=data, is_extended_id=False,
                           is_rx=False, channel=self._channel)
-        for attempt in range(1 + self.opt.send_retries):
-            try:
-                self.bus.send(msg, timeout=self.period_s)
-                break
-            except can.CanError as exc:  # ENOBUFS and friends: retry with a bound, count
-                self.counts["tx_errors"] += 1
-                self._events |= FLAG_BUS
-                log.debug("send of 0x%03X failed (try %d): %s", frame_id, attempt + 1, exc)
-                if getattr(exc, "error_code", None) in BUS_DOWN_ERRNOS:
-                    self._fail(f"CAN bus went down: {exc}")
-                    return None
-        else:
+        if self.opt.dry_run:
+            self.counts["frames_not_sent"] += 1
+        elif not self._transmit(msg):
             return None
         t = self.clock()
         msg.timestamp = t
         if self.traffic_log is not None:
             self.traffic_log.on_message_received(msg)
         return t
+
+    def _transmit(self, msg: can.Message) -> bool:
+        for attempt in range(1 + self.opt.send_retries):
+            try:
+                self.bus.send(msg, timeout=self.period_s)
+                return True
+            except can.CanError as exc:  # ENOBUFS and friends: retry with a bound, count
+                self.counts["tx_errors"] += 1
+                self._events |= FLAG_BUS
+                log.debug("send of 0x%03X failed (try %d): %s", msg.arbitration_id,
+                          attempt + 1, exc)
+                if getattr(exc, "error_code", None) in BUS_DOWN_ERRNOS:
+                    self._fail(f"CAN bus went down: {exc}")
+                    return False
+        return False
 
     def _next_counter(self, frame_id: int) -> int:
         c = self._tx_counter[frame_id]
@@ -273,6 +286,10 @@ class GatewayNode:
             self._on_valve_status(frame)
         elif isinstance(frame, TruthFrame):
             self.truth[frame.index] = frame.value
+        elif isinstance(frame, StopRequestFrame) and self.stop_request is None:
+            self.stop_request = frame.reason
+            log.warning("stop requested over the bus (reason %d): valve to null, stopping",
+                        frame.reason)
 
     def _on_sensor_frame(self, frame: EncoderFrame | PressureFrame, t: float) -> None:
         """Pair the Encoder and Pressures frames of one sample by counter, in either order.
@@ -330,7 +347,7 @@ class GatewayNode:
                 self.monitor.set_timeout(fid, self.opt.lockstep_timeout_s)
             self._sample_timeout_s = self.opt.lockstep_timeout_s
             self._pair_wait_s = 0.5 * self.opt.lockstep_timeout_s  # the plant waits for us
-        if self._k < 0:
+        if self._k < 0 or self.opt.dry_run:  # a valve not commanded need not follow
             return
         fault = self.checks.valve(frame.state == VALVE_FOLLOWING, frame.spool_position_v,
                                   self.supervisor.mode == MODE_RUN)
@@ -411,13 +428,19 @@ class GatewayNode:
         if mode == MODE_RUN:
             out = self.controller.step(ref, x, step if step <= MAX_DELTA_COUNTER else 1)
             self._accel = out.model_accel_rad_s2
-            u, cmd_mode = self.codec.command_as_sent(out.command_v), COMMAND_CONTROL
+            if self._armed_t is None:
+                self._armed_t = t_s  # the first sample in control: the ramp-in starts
+            u, limited = self.limits.apply(out.command_v, enc.angle_rad, t_s - self._armed_t)
+            if limited is not None:
+                self.counts[f"limited_{limited}"] += 1
+            u, cmd_mode = self.codec.command_as_sent(u), COMMAND_CONTROL
         else:  # valve at null; the estimator keeps watching (plausible samples only)
             if why is None:
                 self.controller.observe(x)
             self._accel = 0.0
             u, cmd_mode = 0.0, COMMAND_NULL
-        self.controller.applied(u)
+        # What the valve holds: ours, or (dry run) whatever it held, nothing of ours.
+        self.controller.applied(0.0 if self.opt.dry_run else u)
         compute = time.perf_counter() - t0
         self._compute_max_s = max(self._compute_max_s, compute)
         tx_t = self._send_command(cmd_mode, u, enc.counter)
@@ -533,7 +556,8 @@ class GatewayNode:
         collected = young = 0
         self._discard_backlog()
         try:
-            while not stop.is_set() and self._k < n_samples - 1 and self.error is None:
+            while not stop.is_set() and self._k < n_samples - 1 and self.error is None \
+                    and self.stop_request is None:
                 msg = self._recv()
                 if msg is not None:
                     self.on_message(msg)
@@ -577,10 +601,12 @@ class GatewayNode:
         c = self.counts
         return {
             "controller": self.opt.controller,
+            "dry_run": self.opt.dry_run,
             "plant_clock": "lockstep" if self.lockstep else "realtime",
             "duration_s": self.opt.duration_s,
             "wall_time_s": wall_s,
             "error": self.error,
+            "stop_request": self.stop_request,
             "tracking": {
                 "max_abs_error_rad": float(np.max(np.abs(e))) if len(e) else None,
                 "rms_error_rad": float(np.sqrt(np.mean(e * e))) if len(e) else None,
@@ -624,6 +650,8 @@ class GatewayNode:
                 "tx_errors": c["tx_errors"],
                 "rx_errors": c["rx_errors"],
                 "frames_before_start": c["frames_before_start"],
+                "frames_not_sent": c["frames_not_sent"],
+                "commands_limited": {k: c[f"limited_{k}"] for k in ("command", "angle", "ramp")},
             },
             "frames": monitor,
         }

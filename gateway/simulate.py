@@ -27,6 +27,7 @@ from .actuator import Actuator
 from .config import THETA_NAMES, ConfigError, GatewayConfig
 from .controller import CONTROLLERS
 from .measurement import Measurement, StateObserver
+from .timing import CommandLimits
 from .trajectory import PointToPoint
 
 DEFAULT_PLANT = "plant_emulator.sensors:make_plant"
@@ -132,6 +133,7 @@ def simulate(cfg: GatewayConfig, controller: str, plant: SimulatedPlant, duratio
     ctrl = CONTROLLERS[controller](cfg, actuator)
     observer = StateObserver(cfg.observer.bandwidth_hz, period)
     trajectory = PointToPoint(cfg.trajectory)
+    limits = CommandLimits(cfg.safety)  # as the gateway applies them, from t = 0
     n = int(round(duration_s / period))
     t = np.arange(n) * period
     ref = np.empty(n)
@@ -151,10 +153,10 @@ def simulate(cfg: GatewayConfig, controller: str, plant: SimulatedPlant, duratio
         ref[k] = reference.angle_rad
         angle[k] = plant.true_angle_rad
         theta[k] = ctrl.theta
-        applied = plant.advance(out.command_v, period)
-        if applied is not None:  # the valve's resolution: learn from what it got
-            ctrl.applied(applied)
-        command[k] = out.command_v if applied is None else applied
+        u, _ = limits.apply(out.command_v, x.angle_rad, t[k])
+        applied = plant.advance(u, period)
+        ctrl.applied(u if applied is None else applied)  # learn from what the valve got
+        command[k] = u if applied is None else applied
         if progress is not None and k % step_every == 0:
             progress(k / n)
     wall = time.perf_counter() - start

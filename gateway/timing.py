@@ -20,7 +20,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from .config import SupervisionConfig
+from .config import SafetyConfig, SupervisionConfig
 
 MODE_INIT, MODE_RUN, MODE_SAFE, MODE_STOPPED = 0, 1, 2, 3
 MODE_NAMES = {MODE_INIT: "init", MODE_RUN: "run", MODE_SAFE: "safe", MODE_STOPPED: "stopped"}
@@ -170,6 +170,34 @@ class LoopStats:
         if missed:
             self.deadline_misses += 1
         return missed
+
+
+class CommandLimits:
+    """The soft limits of ``[safety]`` on each command the controller computes. Pure.
+
+    In order: ``|u| <= command_limit_v`` (V); no command driving the boom further out
+    of ``[angle_min_rad, angle_max_rad]`` (a positive command extends the rod, which
+    raises the angle; the other sign still brings the boom back); and over the first
+    ``ramp_in_s`` after arming the command scaled from 0 to 1 in proportion to the
+    time, so the valve never jumps to what a just-started controller asks.
+    """
+
+    def __init__(self, cfg: SafetyConfig) -> None:
+        self.cfg = cfg
+
+    def apply(self, command_v: float, angle_rad: float, armed_s: float) -> tuple[float, str | None]:
+        """``(command, why)``: the limited command (V) and which limit acted (``command``,
+        ``angle`` or ``ramp``), or None. ``armed_s`` is the time since arming (s)."""
+        c = self.cfg
+        why = None
+        u = min(max(command_v, -c.command_limit_v), c.command_limit_v)
+        if u != command_v:
+            why = "command"
+        if (u > 0.0 and angle_rad >= c.angle_max_rad) or (u < 0.0 and angle_rad <= c.angle_min_rad):
+            u, why = 0.0, "angle"
+        if armed_s < c.ramp_in_s:
+            u, why = u * max(armed_s, 0.0) / c.ramp_in_s, why or "ramp"
+        return u, why
 
 
 class Supervisor:

@@ -2,6 +2,7 @@
 the in-process virtual bus with the emulator (on vcan0 in tests/test_vcan.py)."""
 
 import json
+import threading
 
 import can
 import pytest
@@ -122,3 +123,111 @@ def test_check_refuses_a_missing_interface(capsys):
     assert "no such CAN interface" in capsys.readouterr().err
 
 
+
+
+GATEWAY_IDS = {0x080, 0x202, 0x301}  # ValveCommand, GatewayStatus, ParameterEstimate
+
+
+def run_gateway(tmp_path, channel, *args, plant=True):
+    """``gateway run`` in this process on the virtual bus, the emulator in a thread, and
+    a capture of the bus beside them."""
+    capture = can.Bus(interface="virtual", channel=channel)
+    plant_bus = can.Bus(interface="virtual", channel=channel)
+    peer = start_in_thread(plant_bus, mode="realtime", duration_s=5.0) if plant else None
+    log = tmp_path / "traffic.log"
+    try:
+        code = main(["run", "-i", "virtual", "-c", channel, "--duration", "0.5", "--log",
+                     str(log), "--report", str(tmp_path / "report.json"), *args])
+    finally:
+        if peer:
+            peer[1].set()
+            peer[0].join(timeout=5)
+        plant_bus.shutdown()
+    seen = list(iter(lambda: capture.recv(timeout=0), None))
+    capture.shutdown()
+    return code, seen, list(can.LogReader(str(log))) if log.exists() else []
+
+
+@pytest.mark.parametrize("args", [(), ("--dry-run",)])
+def test_an_unarmed_or_dry_gateway_sends_nothing_and_logs_what_it_would(tmp_path, args):
+    code, seen, logged = run_gateway(tmp_path, f"dry-{len(args)}", *args)
+    assert code == 0
+    assert not [m for m in seen if m.arbitration_id in GATEWAY_IDS]  # the bus saw none
+    assert any(m.arbitration_id == 0x101 for m in seen)  # while the plant talked
+    commands = [m for m in logged if m.arbitration_id == 0x080]
+    assert len(commands) >= 400 and not any(m.is_rx for m in commands)  # computed, logged
+    report = json.loads((tmp_path / "report.json").read_text())
+    assert report["dry_run"] is True and report["loop"]["frames_not_sent"] >= 400
+
+
+def test_arming_needs_a_passing_preflight_check(tmp_path, capsys):
+    code, seen, _ = run_gateway(tmp_path, "arm-noplant", "--arm", plant=False)
+    assert code == 1 and "pre-flight check failed" in capsys.readouterr().err
+    assert not seen  # nothing sent
+    code, seen, _ = run_gateway(tmp_path, "arm-plant", "--arm")
+    assert code == 0
+    assert len([m for m in seen if m.arbitration_id == 0x080]) >= 400
+    assert main(["run", "-i", "virtual", "-c", "x", "--arm", "--dry-run"]) == 2
+
+
+def test_soft_limits_clamp_hold_and_ramp():
+    from gateway.config import SafetyConfig
+    from gateway.timing import CommandLimits
+
+    lim = CommandLimits(SafetyConfig(command_limit_v=6.0, angle_min_rad=0.1,
+                                     angle_max_rad=1.5, ramp_in_s=0.5))
+    assert lim.apply(3.0, 0.8, 2.0) == (3.0, None)
+    assert lim.apply(-9.0, 0.8, 2.0) == (-6.0, "command")
+    assert lim.apply(2.0, 1.6, 2.0) == (0.0, "angle")  # would lift it further out
+    assert lim.apply(-2.0, 1.6, 2.0) == (-2.0, None)  # brings it back: allowed
+    assert lim.apply(-2.0, 0.05, 2.0) == (0.0, "angle")
+    assert lim.apply(4.0, 0.8, 0.125) == (1.0, "ramp")
+    assert lim.apply(4.0, 0.8, 0.0) == (0.0, "ramp")
+
+
+def test_the_gateway_ramps_in_after_arming_and_simulate_does_the_same():
+    from simrig import SimRig
+
+    from gateway.config import load_config
+    from gateway.simulate import simulate
+    from plant_emulator.sensors import make_plant
+
+    rig = SimRig().run(1.0)
+    rig.close()
+    limited = rig.report()["loop"]["commands_limited"]
+    assert limited == {"command": 0, "angle": 0, "ramp": 500}
+    sim = simulate(load_config(), "diarc", make_plant("dbc", 0), 1.0, "dbc")
+    sent = [p.commands[0][1] for p in rig.periods]
+    assert sent[0] == 0.0 and sim.trace.command_v[0] == 0.0
+    assert max(abs(a - b) for a, b in zip(sent, sim.trace.command_v)) < 1e-3  # 1 mV
+
+
+def test_a_stop_request_on_the_bus_stops_the_gateway_with_the_stop_command():
+    from gateway.codec import GatewayCodec
+    from gateway.config import load_config
+    from gateway.node import GatewayNode, GatewayOptions
+
+    channel = "stop-request"
+    plant_bus = can.Bus(interface="virtual", channel=channel)
+    bus = can.Bus(interface="virtual", channel=channel)
+    panel = can.Bus(interface="virtual", channel=channel)
+    thread, plant_stop, _ = start_in_thread(plant_bus, mode="realtime", duration_s=10.0)
+    codec = GatewayCodec(load_dbc())
+    node = GatewayNode(bus, codec, load_config(), GatewayOptions(duration_s=10.0))
+    request = can.Message(arbitration_id=codec.stop_request.frame_id, is_extended_id=False,
+                          data=codec.encode_stop_request(0, 1))
+    timer = threading.Timer(0.5, panel.send, args=(request,))
+    timer.start()
+    try:
+        report = node.run(threading.Event())
+    finally:
+        plant_stop.set()
+        thread.join(timeout=5)
+    seen = list(iter(lambda: panel.recv(timeout=0), None))
+    for b in (plant_bus, bus, panel):
+        b.shutdown()
+    assert report["stop_request"] == 1 and report["error"] is None
+    assert 300 < report["loop"]["cycles"] < 2000
+    modes = [codec.command.decode(bytes(m.data))["Mode"] for m in seen
+             if m.arbitration_id == codec.command.frame_id]
+    assert modes[-1] == "Stop" and "Control" in modes

@@ -6,6 +6,7 @@ whatever the speed of the emulated CPU.
 """
 
 import json
+import re
 import signal
 import subprocess
 import sys
@@ -52,8 +53,11 @@ def emulator(*args):
                   "lockstep", *args)
 
 
+ARMED = ("--arm", "--preflight", "0")  # a lockstep plant waits for the gateway: no check
+
+
 def gateway(*args):
-    return _start("gateway", "run", "-i", "socketcan", "-c", "vcan0", *args)
+    return _start("gateway", "run", "-i", "socketcan", "-c", "vcan0", *ARMED, *args)
 
 
 def stop(proc, sig=signal.SIGINT, timeout=60):
@@ -82,7 +86,8 @@ def test_two_processes_lockstep_match_simulate_and_candump(tmp_path):
     plant = emulator("--sensing", "dbc", "--duration", str(duration + 1))
     log, report = tmp_path / "traffic.blf", tmp_path / "report.json"
     gw = subprocess.run([sys.executable, "-m", "gateway", "run", "-i", "socketcan", "-c", "vcan0",
-                         "--duration", str(duration), "--log", str(log), "--report", str(report)],
+                         *ARMED, "--duration", str(duration), "--log", str(log), "--report",
+                         str(report)],
                         capture_output=True, text=True, timeout=1800)
     assert gw.returncode == 0, gw.stderr
     stop(plant)
@@ -137,7 +142,7 @@ def test_traffic_log_formats_from_a_vcan_run(tmp_path, suffix):
     plant = emulator("--sensing", "dbc", "--duration", "3")
     log = tmp_path / f"traffic{suffix}"
     gw = subprocess.run([sys.executable, "-m", "gateway", "run", "-i", "socketcan", "-c", "vcan0",
-                         "--duration", "2", "--log", str(log)],
+                         *ARMED, "--duration", "2", "--log", str(log)],
                         capture_output=True, text=True, timeout=900)
     assert gw.returncode == 0, gw.stderr
     stop(plant)
@@ -340,18 +345,33 @@ def _first_encoder_frame(timeout_s=300.0):
     raise AssertionError("the emulator sent no Encoder frame")
 
 
+def slow_contract(tmp_path, factor):
+    """The project's DBC with every cycle time ``factor`` times longer."""
+    text = DEFAULT_DBC.read_text()
+    lines = [re.sub(r"^(BA_ \"GenMsgCycleTime\" BO_ \d+ )(\d+);",
+                    lambda m: f"{m.group(1)}{int(m.group(2)) * factor};", line)
+             for line in text.splitlines()]
+    path = tmp_path / f"contract_x{factor}.dbc"
+    path.write_text("\n".join(lines) + "\n")
+    return path
+
+
+# Under QEMU's TCG the realtime emulator cannot hold 1 kHz (it ran 1.74 ms periods,
+# which the check rightly failed), so the check is run on the contract at 200 Hz.
 @pytest.mark.parametrize("fault, rc, why", [
     (None, 0, None),
     ("silence:Pressures@0", 1, "missing"),
     ("bad_crc:Encoder@0", 1, "CRC errors"),
 ])
 def test_check_against_the_realtime_emulator(tmp_path, fault, rc, why):
+    dbc = slow_contract(tmp_path, 5)
     plant = _start("plant_emulator", "run", "-i", "socketcan", "-c", "vcan0", "--mode",
-                   "realtime", "--duration", "1000", *(("--fault", fault) if fault else ()))
+                   "realtime", "--dbc", str(dbc), "--duration", "1000",
+                   *(("--fault", fault) if fault else ()))
     _first_encoder_frame()
     out = tmp_path / "check.json"
     r = subprocess.run([sys.executable, "-m", "gateway", "check", "-i", "socketcan", "-c",
-                        "vcan0", "--duration", "3", "--json", str(out)],
+                        "vcan0", "--dbc", str(dbc), "--duration", "5", "--json", str(out)],
                        capture_output=True, text=True, timeout=300)
     stop(plant)
     print(r.stdout)
@@ -379,3 +399,29 @@ def test_check_of_a_down_interface_fails_and_of_a_missing_one_is_exit_2():
         assert r.returncode == 2 and "no such CAN interface 'vcan7'" in r.stderr
     finally:
         subprocess.run(["ip", "link", "del", "dev", "vcan1"], check=True)
+
+
+@pytest.mark.parametrize("mode", [(), ("--dry-run",)])
+def test_an_unarmed_or_dry_gateway_puts_nothing_on_the_bus(tmp_path, mode):
+    dbc = slow_contract(tmp_path, 5)
+    capture = tmp_path / "candump.log"
+    dump = subprocess.Popen(["candump", "-L", "vcan0"], stdout=open(capture, "w"))
+    plant = _start("plant_emulator", "run", "-i", "socketcan", "-c", "vcan0", "--mode",
+                   "realtime", "--dbc", str(dbc), "--duration", "1000")
+    _first_encoder_frame()
+    log, report = tmp_path / "traffic.log", tmp_path / "report.json"
+    r = subprocess.run([sys.executable, "-m", "gateway", "run", "-i", "socketcan", "-c",
+                        "vcan0", "--dbc", str(dbc), "--duration", "3", "--log", str(log),
+                        "--report", str(report), *mode],
+                       capture_output=True, text=True, timeout=600)
+    stop(plant)
+    dump.send_signal(signal.SIGINT)
+    dump.wait(timeout=30)
+    assert r.returncode == 0, r.stderr
+    assert "dry run" in r.stdout or mode
+    ids = [line.split()[2].split("#")[0] for line in capture.read_text().splitlines()]
+    assert ids.count("101") > 300  # the plant talked all along
+    assert not {"080", "202", "301"} & set(ids)  # the gateway said nothing
+    logged = [m for m in can.LogReader(str(log)) if m.arbitration_id == 0x080]
+    assert len(logged) > 300  # it computed and logged every command
+    assert json.loads(report.read_text())["dry_run"] is True

@@ -34,8 +34,10 @@ fi
 "$PY" -m plant_emulator run -i udp_multicast -c "$group" --mode "$mode" --sensing dbc \
   --duration "$plant_s" --stats-json "$out/plant.json" > "$out/plant.log" 2>&1 &
 plant=$!
+arm=(--arm)
+[ "$mode" = lockstep ] && arm+=(--preflight 0)  # a lockstep plant waits for the gateway
 rc=0
-"$PY" -m gateway run -i udp_multicast -c "$group" --duration "$duration" \
+"$PY" -m gateway run -i udp_multicast -c "$group" --duration "$duration" "${arm[@]}" \
   "${gateway_log[@]}" --report "$out/report.json" "$@" > "$out/gateway.log" 2>&1 || rc=$?
 kill -INT "$plant" 2>/dev/null || true
 wait "$plant" || true
