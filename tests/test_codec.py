@@ -21,12 +21,14 @@ def test_dbc_loads_strict_with_cycle_times_and_resolutions():
     db = cantools.database.load_file(str(DEFAULT_DBC), strict=True)
     cycles = {m.name: m.cycle_time for m in db.messages}
     assert cycles == {"ValveCommand": 1, "Encoder": 1, "Pressures": 1, "ValveStatus": 10,
-                      "GatewayStatus": 10, "ParameterEstimate": 10, "PlantTruth": 100}
+                      "GatewayStatus": 10, "ParameterEstimate": 10, "PlantTruth": 100,
+                      "StopRequest": None}  # an event: sent when an operator asks
+    assert db.get_message_by_name("StopRequest").send_type == "event"
     sig = {(m.name, s.name): s for m in db.messages for s in m.signals}
     assert sig["Encoder", "Angle"].scale <= 1e-6
     assert sig["Pressures", "PressureA"].scale <= 1000
     assert sig["ValveCommand", "Command"].scale <= 1e-3
-    for m in db.messages:  # every cyclic frame carries an alive counter and a CRC
+    for m in db.messages:  # every frame carries an alive counter and a CRC
         names = {s.name for s in m.signals}
         assert {"E2E_CRC", "E2E_Counter"} <= names
         assert sig[m.name, "E2E_CRC"].start == 0 and sig[m.name, "E2E_Counter"].start == 8
