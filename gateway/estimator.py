@@ -153,7 +153,7 @@ def update_step(st, c, act, q, w, p1, p2, u_held, supply_pa, first) -> None:  # 
     takes them, with the valve map's supply pressure (Pa).
     """
     jx, _, v1, v2, gravity_nm, _ = kinematics(act, q)
-    s1, s2 = act[0], act[1]
+    s1, s2 = act[0], act[1]  # areas S1, S2 (m^2)
     fl = p1 * s1 - p2 * s2
     x1 = np.empty(8)
     x1[_Q] = q
