@@ -18,13 +18,16 @@ import sys
 import threading
 from dataclasses import replace
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import TYPE_CHECKING, Callable, Sequence
 
 import can
 import can.cli
 
 from .config import GatewayError, load_config
 from .simulate import DEFAULT_PLANT, load_plant_factory, make_plant, simulate
+
+if TYPE_CHECKING:
+    from .check import CheckResult
 
 
 def _progress(label: str) -> Callable[[float], None] | None:
@@ -209,8 +212,11 @@ def _stop_on_signals() -> threading.Event:
     return stop
 
 
-def _preflight(args: argparse.Namespace, bus: can.BusABC) -> bool:
-    """``gateway check`` on the open bus before arming; prints its table."""
+def _check_bus(args: argparse.Namespace, duration_s: float,
+               bus: can.BusABC | None = None) -> CheckResult:
+    """``gateway check``'s verdict on ``duration_s`` s of the bus (opened here unless
+    ``bus`` is given); prints its table. A SocketCAN interface that is down is judged
+    without listening; one that does not exist is a :class:`BusError`."""
     from .check import check_frames, link_info, listen, table
     from .codec import GatewayCodec, load_dbc
 
@@ -219,10 +225,20 @@ def _preflight(args: argparse.Namespace, bus: can.BusABC) -> bool:
     link = None
     if getattr(args, "interface", None) == "socketcan" and getattr(args, "channel", None):
         link = link_info(args.channel)
-    result = check_frames(listen(bus, args.preflight_s), codec.db, needed, args.preflight_s,
-                          link)
+        if link is None:
+            raise BusError(f"cannot open CAN bus: no such CAN interface {args.channel!r}")
+    frames: list[can.Message] = []
+    if bus is not None:
+        frames = listen(bus, duration_s)
+    elif link is None or link.up:
+        bus = open_bus(args)
+        try:
+            frames = listen(bus, duration_s)
+        finally:
+            bus.shutdown()
+    result = check_frames(frames, codec.db, needed, duration_s, link)
     print(table(result))
-    return result.ok
+    return result
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
@@ -236,7 +252,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     try:
         if not args.arm:
             print("not armed: a dry run, nothing is sent (--arm to send valve commands)")
-        elif args.preflight_s > 0 and not _preflight(args, bus):
+        elif args.preflight_s > 0 and not _check_bus(args, args.preflight_s, bus).ok:
             print("error: the pre-flight check failed: not armed, nothing was sent",
                   file=sys.stderr)
             return 1
@@ -298,27 +314,9 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 def _cmd_check(args: argparse.Namespace) -> int:
-    from .check import check_frames, link_info, listen, table
-    from .codec import GatewayCodec, load_dbc
-
     if not (math.isfinite(args.duration) and args.duration > 0):
         raise GatewayError(f"--duration must be a positive number of seconds, got {args.duration}")
-    codec = GatewayCodec(load_dbc(args.dbc))
-    needed = {codec.encoder.name, codec.pressures.name, codec.valve_status.name}
-    link = None
-    frames: list[can.Message] = []
-    if getattr(args, "interface", None) == "socketcan" and getattr(args, "channel", None):
-        link = link_info(args.channel)
-        if link is None:
-            raise BusError(f"cannot open CAN bus: no such CAN interface {args.channel!r}")
-    if link is None or link.up:
-        bus = open_bus(args)
-        try:
-            frames = listen(bus, args.duration)
-        finally:
-            bus.shutdown()
-    result = check_frames(frames, codec.db, needed, args.duration, link)
-    print(table(result))
+    result = _check_bus(args, args.duration)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
         Path(args.json).write_text(json.dumps(result.as_dict(), indent=2) + "\n")

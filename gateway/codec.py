@@ -322,9 +322,7 @@ class GatewayCodec:
             self.truth.frame_id: self._truth,
         }
         self._own = {self.command.frame_id, self.status.frame_id, self.estimate.frame_id}
-        self._layouts = {msg.frame_id: FrameLayout(msg) for msg in (
-            self.command, self.encoder, self.pressures, self.valve_status, self.status,
-            self.estimate, self.truth)}
+        self._layouts = {msg.frame_id: FrameLayout(msg) for msg in db.messages}
         lay = self._layouts
         # The alive counter is byte 1's low nibble, where protect() puts it.
         self._dec_encoder = lay[self.encoder.frame_id].decoder("VelocityValid", "Angle",
@@ -332,16 +330,14 @@ class GatewayCodec:
         self._dec_pressures = lay[self.pressures.frame_id].decoder("PressureA", "PressureB",
                                                                    "PressureSupply")
         self._dec_valve_status = lay[self.valve_status.frame_id].decoder(
-            "E2E_Counter", "State", "Lockstep", "SpoolPosition", "CommandsMissed",
-            "CommandsInvalid")
-        self._dec_truth = lay[self.truth.frame_id].decoder("E2E_Counter", "Index")
+            "State", "Lockstep", "SpoolPosition", "CommandsMissed", "CommandsInvalid")
+        self._dec_truth = lay[self.truth.frame_id].decoder("Index")
         self._dec_truth_value = [lay[self.truth.frame_id].decoder(f"True_{n}")
                                  for n in THETA_NAMES]
         names = {msg.name for msg in db.messages}
         #: The optional StopRequest message (None when the DBC has none).
         self.stop_request = m("StopRequest") if "StopRequest" in names else None
         if self.stop_request is not None:
-            self._layouts[self.stop_request.frame_id] = FrameLayout(self.stop_request)
             self._dec_stop = self._layouts[self.stop_request.frame_id].decoder("Reason")
             self._decoders[self.stop_request.frame_id] = self._stop
         self._cmd_signal = self.command.get_signal_by_name("Command")
@@ -368,8 +364,7 @@ class GatewayCodec:
             raise UnknownFrameError(f"frame 0x{frame_id:03X} is not one the gateway reads")
         if len(data) != 8:
             raise LengthError(f"frame 0x{frame_id:03X} has {len(data)} bytes, expected 8")
-        # crc_ok, inline: this is the per-frame path
-        if crc8.autosar(data[1:] + _BYTES[(frame_id + 16 * (data[1] & 0x0F)) & 0xFF]) != data[0]:
+        if not crc_ok(frame_id, data):
             raise CrcError(f"frame 0x{frame_id:03X} fails its E2E CRC")
         return fn(data)
 
@@ -382,19 +377,18 @@ class GatewayCodec:
         return PressureFrame(data[1] & 0x0F, pa, pb, ps)
 
     def _valve_status(self, data: bytes) -> ValveStatusFrame:
-        c, state, lockstep, spool, missed, invalid = self._dec_valve_status(data)
-        return ValveStatusFrame(int(c), int(state), bool(lockstep), spool, int(missed),
-                                int(invalid))
+        state, lockstep, spool, missed, invalid = self._dec_valve_status(data)
+        return ValveStatusFrame(data[1] & 0x0F, int(state), bool(lockstep), spool,
+                                int(missed), int(invalid))
 
     def _stop(self, data: bytes) -> StopRequestFrame:
         return StopRequestFrame(data[1] & 0x0F, int(self._dec_stop(data)[0]))
 
     def _truth(self, data: bytes) -> TruthFrame:
-        c, index = self._dec_truth(data)
-        index = int(index)
+        index = int(self._dec_truth(data)[0])
         if not 0 <= index < len(THETA_NAMES):
             raise FrameError(f"PlantTruth index {index} out of range")
-        return TruthFrame(int(c), index, self._dec_truth_value[index](data)[0])
+        return TruthFrame(data[1] & 0x0F, index, self._dec_truth_value[index](data)[0])
 
     # -- frames the gateway sends ------------------------------------------------------
     def _build(self, msg, counter: int, values: dict) -> bytes:
