@@ -79,6 +79,7 @@ class CheckResult:
     bits_per_s: float
     messages: tuple[MessageCheck, ...]
     unknown_ids: dict[int, int] = field(default_factory=dict)  # frame ID -> count
+    cycle_tolerance: float = CYCLE_TOLERANCE  # the fraction a mean cycle may be off
 
     @property
     def ok(self) -> bool:
@@ -88,6 +89,7 @@ class CheckResult:
 
     def as_dict(self) -> dict:
         return {"ok": self.ok, "duration_s": self.duration_s, "frames": self.frames,
+                "cycle_tolerance": self.cycle_tolerance,
                 "link": None if self.link is None else asdict(self.link),
                 "bus_load_percent": self.bus_load_percent, "bits_per_s": self.bits_per_s,
                 "messages": [{**asdict(m), "ok": m.ok, "frame_id": f"0x{m.frame_id:03X}"}
@@ -133,14 +135,14 @@ def listen(bus: can.BusABC, duration_s: float,
 
 
 def check_frames(frames: list[can.Message], db: cantools.database.can.Database,
-                 needed: set[str], duration_s: float, link: LinkInfo | None = None
-                 ) -> CheckResult:
+                 needed: set[str], duration_s: float, link: LinkInfo | None = None,
+                 cycle_tolerance: float = CYCLE_TOLERANCE) -> CheckResult:
     """Judge ``frames`` (received over ``duration_s`` s, time-stamped) against ``db``.
 
     A needed message fails when it is missing, its mean cycle is off the DBC's by more
-    than :data:`CYCLE_TOLERANCE`, or any of its frames has the wrong length, a counter
-    that does not advance by one, or a bad E2E CRC (the last two for messages that have
-    ``E2E_Counter`` / ``E2E_CRC`` signals).
+    than ``cycle_tolerance`` (a fraction of the DBC's cycle), or any of its frames has
+    the wrong length, a counter that does not advance by one, or a bad E2E CRC (the last
+    two for messages that have ``E2E_Counter`` / ``E2E_CRC`` signals).
     """
     by_id: dict[int, list[can.Message]] = {}
     unknown: dict[int, int] = {}
@@ -154,18 +156,18 @@ def check_frames(frames: list[can.Message], db: cantools.database.can.Database,
             unknown[msg.arbitration_id] = unknown.get(msg.arbitration_id, 0) + 1
             continue
         by_id.setdefault(msg.arbitration_id, []).append(msg)
-    checks = [_check_message(m, by_id.get(m.frame_id, []), m.name in needed)
+    checks = [_check_message(m, by_id.get(m.frame_id, []), m.name in needed, cycle_tolerance)
               for m in sorted(db.messages, key=lambda m: m.frame_id)]
     bits_per_s = bits / duration_s if duration_s > 0 else 0.0
     load = None
     if link is not None and link.bitrate_bps:
         load = 100.0 * bits_per_s / link.bitrate_bps
     return CheckResult(duration_s, len(frames), link, load, bits_per_s, tuple(checks),
-                       unknown)
+                       unknown, cycle_tolerance)
 
 
 def _check_message(message: cantools.database.can.Message, msgs: list[can.Message],
-                   needed: bool) -> MessageCheck:
+                   needed: bool, cycle_tolerance: float) -> MessageCheck:
     dbc_ms = float(message.cycle_time) if message.cycle_time else None
     if not msgs:
         return MessageCheck(message.name, message.frame_id, needed, dbc_ms,
@@ -187,7 +189,7 @@ def _check_message(message: cantools.database.can.Message, msgs: list[can.Messag
         cycle = float((t[-1] - t[0]) * 1e3 / (len(t) - 1))  # mean: jitter does not move it
         if dbc_ms:
             jitter = float(np.percentile(np.abs(periods - dbc_ms), 99))
-            if abs(cycle - dbc_ms) > CYCLE_TOLERANCE * dbc_ms:
+            if abs(cycle - dbc_ms) > cycle_tolerance * dbc_ms:
                 problems.append(f"cycle {cycle:.3g} ms, DBC {dbc_ms:g} ms")
     elif dbc_ms:
         problems.append("too few frames to time")

@@ -236,13 +236,28 @@ def _check_bus(args: argparse.Namespace, duration_s: float,
             frames = listen(bus, duration_s)
         finally:
             bus.shutdown()
-    result = check_frames(frames, codec.db, needed, duration_s, link)
+    result = check_frames(frames, codec.db, needed, duration_s, link, args.cycle_tolerance)
     print(table(result))
     return result
 
 
+def _check_tolerance(args: argparse.Namespace) -> None:
+    if not (math.isfinite(args.cycle_tolerance) and 0 < args.cycle_tolerance < 1):
+        raise GatewayError("--cycle-tolerance must be a fraction between 0 and 1, got "
+                           f"{args.cycle_tolerance}")
+
+
+def _add_tolerance_argument(p: argparse.ArgumentParser) -> None:
+    from .check import CYCLE_TOLERANCE
+
+    p.add_argument("--cycle-tolerance", type=float, default=CYCLE_TOLERANCE, metavar="F",
+                   help="a needed message's mean cycle may be off the DBC's by this "
+                        f"fraction (default {CYCLE_TOLERANCE:g})")
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     _check_run_args(args)
+    _check_tolerance(args)
     if args.arm and args.dry_run:
         raise GatewayError("--arm and --dry-run exclude each other")
     if args.arm and not (math.isfinite(args.preflight_s) and args.preflight_s >= 0):
@@ -316,6 +331,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 def _cmd_check(args: argparse.Namespace) -> int:
     if not (math.isfinite(args.duration) and args.duration > 0):
         raise GatewayError(f"--duration must be a positive number of seconds, got {args.duration}")
+    _check_tolerance(args)
     result = _check_bus(args, args.duration)
     if args.json:
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
@@ -446,6 +462,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--preflight", dest="preflight_s", type=float, default=1.0, metavar="S",
                    help="seconds of pre-flight check before arming (default 1; 0 skips "
                         "it, for a lockstep emulator, which waits for the gateway)")
+    _add_tolerance_argument(r)
     r.add_argument("--busy-poll", action="store_true",
                    help="poll the bus instead of sleeping between frames: lowest latency "
                         "and fewest deadline misses, for one CPU core (a machine with a "
@@ -463,6 +480,7 @@ def build_parser() -> argparse.ArgumentParser:
     c.add_argument("--dbc", default=None, help="DBC file (default: the project's)")
     c.add_argument("--duration", type=float, default=2.0,
                    help="seconds to listen (default 2)")
+    _add_tolerance_argument(c)
     c.add_argument("--json", help="write the result as JSON to this file")
     c.set_defaults(func=_cmd_check)
 

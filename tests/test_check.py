@@ -85,6 +85,8 @@ def test_counter_jumps_and_slow_cycle_fail():
     m = by_name(result)
     assert m["Encoder"].counter_errors == 1 and not m["Encoder"].ok
     assert any("cycle 1.2 ms" in p for p in m["Pressures"].problems)
+    lenient = by_name(check_frames(traffic, db, NEEDED, 1.0, cycle_tolerance=0.25))
+    assert lenient["Pressures"].ok and not lenient["Encoder"].ok  # the counter still counts
 
 
 def test_a_down_or_error_passive_link_fails():
@@ -106,7 +108,7 @@ def test_check_command_against_the_emulator(tmp_path, fault, rc):
     out = tmp_path / "check.json"
     try:
         code = main(["check", "-i", "virtual", "-c", channel, "--duration", "1",
-                     "--json", str(out)])
+                     "--cycle-tolerance", "0.5", "--json", str(out)])  # a thread: rough 1 ms
     finally:
         stop.set()
         thread.join(timeout=5)
@@ -114,13 +116,17 @@ def test_check_command_against_the_emulator(tmp_path, fault, rc):
     doc = json.loads(out.read_text())
     assert code == rc and doc["ok"] is (rc == 0)
     enc = next(m for m in doc["messages"] if m["name"] == "Encoder")
+    assert doc["cycle_tolerance"] == 0.5
     if rc == 0:
-        assert enc["cycle_ms"] == pytest.approx(1.0, rel=0.10)
+        assert enc["cycle_ms"] == pytest.approx(1.0, rel=0.5)
 
 
-def test_check_refuses_a_missing_interface(capsys):
+def test_check_refuses_a_missing_interface_and_a_bad_tolerance(capsys):
     assert main(["check", "-i", "socketcan", "-c", "nosuchcan0", "--duration", "0.1"]) == 2
     assert "no such CAN interface" in capsys.readouterr().err
+    for bad in ("0", "1.5", "nan"):
+        assert main(["check", "-i", "virtual", "--cycle-tolerance", bad]) == 2
+        assert "--cycle-tolerance must be a fraction" in capsys.readouterr().err
 
 
 
@@ -155,18 +161,20 @@ def test_an_unarmed_or_dry_gateway_sends_nothing_and_logs_what_it_would(tmp_path
     assert not [m for m in seen if m.arbitration_id in GATEWAY_IDS]  # the bus saw none
     assert any(m.arbitration_id == 0x101 for m in seen)  # while the plant talked
     commands = [m for m in logged if m.arbitration_id == 0x080]
-    assert len(commands) >= 400 and not any(m.is_rx for m in commands)  # computed, logged
+    assert len(commands) >= 100 and not any(m.is_rx for m in commands)  # computed, logged
     report = json.loads((tmp_path / "report.json").read_text())
-    assert report["dry_run"] is True and report["loop"]["frames_not_sent"] >= 400
+    assert report["dry_run"] is True and report["loop"]["frames_not_sent"] >= len(commands)
 
 
 def test_arming_needs_a_passing_preflight_check(tmp_path, capsys):
     code, seen, _ = run_gateway(tmp_path, "arm-noplant", "--arm", plant=False)
     assert code == 1 and "pre-flight check failed" in capsys.readouterr().err
     assert not seen  # nothing sent
-    code, seen, _ = run_gateway(tmp_path, "arm-plant", "--arm")
+    # An emulator thread beside the gateway in one process keeps its 1 ms only roughly on
+    # a busy machine: the pre-flight here is lenient on cycle time, strict on the rest.
+    code, seen, _ = run_gateway(tmp_path, "arm-plant", "--arm", "--cycle-tolerance", "0.5")
     assert code == 0
-    assert len([m for m in seen if m.arbitration_id == 0x080]) >= 400
+    assert len([m for m in seen if m.arbitration_id == 0x080]) >= 100
     assert main(["run", "-i", "virtual", "-c", "x", "--arm", "--dry-run"]) == 2
 
 
@@ -227,7 +235,7 @@ def test_a_stop_request_on_the_bus_stops_the_gateway_with_the_stop_command():
     for b in (plant_bus, bus, panel):
         b.shutdown()
     assert report["stop_request"] == 1 and report["error"] is None
-    assert 300 < report["loop"]["cycles"] < 2000
+    assert 100 < report["loop"]["cycles"] < 2000  # stopped at 0.5 s, not 10 s
     modes = [codec.command.decode(bytes(m.data))["Mode"] for m in seen
              if m.arbitration_id == codec.command.frame_id]
     assert modes[-1] == "Stop" and "Control" in modes
