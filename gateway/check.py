@@ -23,7 +23,7 @@ import can
 import cantools
 import numpy as np
 
-from .codec import crc_ok
+from .codec import crc_ok, decode_columns
 
 CYCLE_TOLERANCE = 0.10  # a message's mean cycle within 10 % of the DBC's
 # Bits on the wire of a data frame without its payload (SOF, ID, control, CRC, ACK,
@@ -136,13 +136,18 @@ def listen(bus: can.BusABC, duration_s: float,
 
 def check_frames(frames: list[can.Message], db: cantools.database.can.Database,
                  needed: set[str], duration_s: float, link: LinkInfo | None = None,
-                 cycle_tolerance: float = CYCLE_TOLERANCE) -> CheckResult:
+                 cycle_tolerance: float = CYCLE_TOLERANCE,
+                 integrity: dict[str, tuple[str, str | None]] | None = None,
+                 cycles_ms: dict[str, float] | None = None) -> CheckResult:
     """Judge ``frames`` (received over ``duration_s`` s, time-stamped) against ``db``.
 
     A needed message fails when it is missing, its mean cycle is off the DBC's by more
     than ``cycle_tolerance`` (a fraction of the DBC's cycle), or any of its frames has
     the wrong length, a counter that does not advance by one, or a bad E2E CRC (the last
-    two for messages that have ``E2E_Counter`` / ``E2E_CRC`` signals).
+    two as ``integrity`` says: message name -> (``"e2e"``, ``"counter"`` or ``"none"``,
+    the counter signal), a device profile's; a message it does not name is checked
+    for the project's E2E protection when it has ``E2E_Counter`` / ``E2E_CRC`` signals).
+    ``cycles_ms`` (message name -> ms) overrides the DBC's cycle times.
     """
     by_id: dict[int, list[can.Message]] = {}
     unknown: dict[int, int] = {}
@@ -156,7 +161,9 @@ def check_frames(frames: list[can.Message], db: cantools.database.can.Database,
             unknown[msg.arbitration_id] = unknown.get(msg.arbitration_id, 0) + 1
             continue
         by_id.setdefault(msg.arbitration_id, []).append(msg)
-    checks = [_check_message(m, by_id.get(m.frame_id, []), m.name in needed, cycle_tolerance)
+    integrity, cycles_ms = integrity or {}, cycles_ms or {}
+    checks = [_check_message(m, by_id.get(m.frame_id, []), m.name in needed, cycle_tolerance,
+                             integrity.get(m.name), cycles_ms.get(m.name))
               for m in sorted(db.messages, key=lambda m: m.frame_id)]
     bits_per_s = bits / duration_s if duration_s > 0 else 0.0
     load = None
@@ -167,19 +174,30 @@ def check_frames(frames: list[can.Message], db: cantools.database.can.Database,
 
 
 def _check_message(message: cantools.database.can.Message, msgs: list[can.Message],
-                   needed: bool, cycle_tolerance: float) -> MessageCheck:
-    dbc_ms = float(message.cycle_time) if message.cycle_time else None
+                   needed: bool, cycle_tolerance: float,
+                   integrity: tuple[str, str | None] | None,
+                   cycle_ms: float | None) -> MessageCheck:
+    dbc_ms = cycle_ms or (float(message.cycle_time) if message.cycle_time else None)
     if not msgs:
         return MessageCheck(message.name, message.frame_id, needed, dbc_ms,
                             problems=("missing",) if needed else ())
     names = {s.name for s in message.signals}
+    if integrity is None:
+        e2e = "E2E_Counter" in names and "E2E_CRC" in names
+        integrity = ("e2e", None) if e2e else ("none", None)
+    kind, counter = integrity
     wrong = [m for m in msgs if m.dlc != message.length]
     good = [bytes(m.data) for m in msgs if m.dlc == message.length]
     counter_errors = crc_errors = 0
-    if "E2E_Counter" in names and len(good) > 1:
-        c = np.array([d[1] & 0x0F for d in good])
-        counter_errors = int(np.count_nonzero((np.diff(c) % 16) != 1))
-    if "E2E_CRC" in names:
+    if kind != "none" and len(good) > 1:
+        if kind == "e2e":
+            c, modulus = np.array([d[1] & 0x0F for d in good]), 16
+        else:
+            rows = np.array([d.ljust(8, b"\0") for d in good], dtype="S8").view(np.uint8)
+            c = decode_columns(message, rows.reshape(-1, 8), (counter,))[counter]
+            modulus = 1 << message.get_signal_by_name(counter).length
+        counter_errors = int(np.count_nonzero((np.diff(c.astype(np.int64)) % modulus) != 1))
+    if kind == "e2e":
         crc_errors = sum(not crc_ok(message.frame_id, d) for d in good)
     cycle = jitter = None
     problems = []

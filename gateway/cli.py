@@ -28,6 +28,7 @@ from .simulate import DEFAULT_PLANT, load_plant_factory, make_plant, simulate
 
 if TYPE_CHECKING:
     from .check import CheckResult
+    from .codec import GatewayCodec
 
 
 def _progress(label: str) -> Callable[[float], None] | None:
@@ -160,13 +161,12 @@ def _summary_table(report: dict) -> str:
 
 def _run_gateway(args: argparse.Namespace, bus: can.BusABC, stop: threading.Event,
                  start_peer: Callable[[], None] | None = None) -> dict:
-    from .codec import GatewayCodec, load_dbc
     from .node import GatewayNode, GatewayOptions
 
     cfg = load_config(args.config)
     if args.give_up is not None:
         cfg = replace(cfg, supervision=replace(cfg.supervision, give_up_s=args.give_up))
-    codec = GatewayCodec(load_dbc(args.dbc))
+    codec = _codec(args)
     options = GatewayOptions(controller=args.controller, duration_s=args.duration,
                              timeout_cycles=args.timeout_cycles,
                              busy_poll=getattr(args, "busy_poll", False),
@@ -212,16 +212,27 @@ def _stop_on_signals() -> threading.Event:
     return stop
 
 
+def _codec(args: argparse.Namespace) -> "GatewayCodec":
+    """The codec of ``--profile`` (its DBC, or ``--dbc``), else the project's profile
+    on ``--dbc``."""
+    from .codec import GatewayCodec, load_dbc
+    from .profile import load_profile
+
+    if getattr(args, "profile", None):
+        profile = load_profile(args.profile, args.dbc)
+        return GatewayCodec(profile.db, profile)
+    return GatewayCodec(load_dbc(args.dbc))
+
+
 def _check_bus(args: argparse.Namespace, duration_s: float,
                bus: can.BusABC | None = None) -> CheckResult:
     """``gateway check``'s verdict on ``duration_s`` s of the bus (opened here unless
     ``bus`` is given); prints its table. A SocketCAN interface that is down is judged
     without listening; one that does not exist is a :class:`BusError`."""
     from .check import check_frames, link_info, listen, table
-    from .codec import GatewayCodec, load_dbc
 
-    codec = GatewayCodec(load_dbc(args.dbc))
-    needed = {codec.encoder.name, codec.pressures.name, codec.valve_status.name}
+    codec = _codec(args)
+    needed = {m.name for m in (codec.encoder, codec.pressures, codec.valve_status) if m}
     link = None
     if getattr(args, "interface", None) == "socketcan" and getattr(args, "channel", None):
         link = link_info(args.channel)
@@ -236,7 +247,10 @@ def _check_bus(args: argparse.Namespace, duration_s: float,
             frames = listen(bus, duration_s)
         finally:
             bus.shutdown()
-    result = check_frames(frames, codec.db, needed, duration_s, link, args.cycle_tolerance)
+    result = check_frames(frames, codec.db, needed, duration_s, link, args.cycle_tolerance,
+                          integrity=codec.integrity(),
+                          cycles_ms={m.name: 1e3 * codec.cycle_s(m.frame_id)
+                                     for m in codec.db.messages if codec.has_cycle(m.frame_id)})
     print(table(result))
     return result
 
@@ -406,6 +420,13 @@ def _cmd_analyze(args: argparse.Namespace) -> int:
     return 1 if failed else 0
 
 
+def _add_profile_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--profile", default=None, metavar="TOML",
+                   help="device profile: which messages and signals of which DBC carry "
+                        "the angle, pressures and valve command (default: the project's "
+                        "emulator, dbc/hydraulic_hil.profile.toml)")
+
+
 def _add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--controller", default="diarc", help="diarc or darc (default: diarc)")
     p.add_argument("--duration", type=float, default=20.0,
@@ -450,6 +471,7 @@ def build_parser() -> argparse.ArgumentParser:
     can.cli.add_bus_arguments(r)
     _add_run_arguments(r)
     r.add_argument("--dbc", default=None, help="DBC file (default: the project's)")
+    _add_profile_argument(r)
     r.add_argument("--log", help="traffic log; format by suffix (.blf .asc .log .csv ...)")
     r.add_argument("--report", help="write the run report (JSON) to this file")
     r.add_argument("--plot", help="write a figure of tracking and estimates")
@@ -478,6 +500,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "when not, 2 on a usage or bus error.")
     can.cli.add_bus_arguments(c)
     c.add_argument("--dbc", default=None, help="DBC file (default: the project's)")
+    _add_profile_argument(c)
     c.add_argument("--duration", type=float, default=2.0,
                    help="seconds to listen (default 2)")
     _add_tolerance_argument(c)

@@ -15,13 +15,16 @@ import os
 import struct
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import TYPE_CHECKING, Callable
 
 import cantools
 import numpy as np
 from fastcrc import crc8
 
 from .config import THETA_NAMES, ConfigError, GatewayError
+
+if TYPE_CHECKING:
+    from .profile import DeviceProfile
 
 #: The project's DBC; ``HIL_DBC`` in the environment or ``--dbc`` overrides it.
 DEFAULT_DBC = Path(__file__).resolve().parents[1] / "dbc" / "hydraulic_hil.dbc"
@@ -59,6 +62,12 @@ class LengthError(FrameError):
 
 class CrcError(FrameError):
     kind = "crc"
+
+
+class CounterError(FrameError):
+    """A device's alive counter did not move: the frame is a repeat."""
+
+    kind = "counter"
 
 
 _BYTES = [bytes((b,)) for b in range(256)]
@@ -228,8 +237,14 @@ class FrameLayout:
         return bytearray(little.to_bytes(self.length, "little"))
 
 
-def load_dbc(path: str | Path | None = None) -> cantools.database.can.Database:
+def load_dbc(path: str | Path | None = None,
+             device_messages: bool = True) -> cantools.database.can.Database:
     """Load the DBC in strict mode and check it has every message and signal we use.
+
+    With ``device_messages`` (the project's own profile) the DBC must have every message
+    of the project's; without (a device profile maps the devices' messages and checks
+    them itself) each of them is optional, and checked when present: the gateway's own
+    diagnostics (GatewayStatus, ParameterEstimate) go out when the DBC has them.
 
     Raises
     ------
@@ -243,11 +258,13 @@ def load_dbc(path: str | Path | None = None) -> cantools.database.can.Database:
         raise ConfigError(f"cannot read DBC {path}: {exc.strerror}") from exc
     except Exception as exc:  # cantools raises several parser errors
         raise ConfigError(f"{path}: invalid DBC: {exc}") from exc
+    present = {m.name for m in db.messages}
     for name, signals in _NEEDED.items():
-        try:
-            msg = db.get_message_by_name(name)
-        except KeyError:
-            raise ConfigError(f"{path}: DBC has no message {name!r}") from None
+        if name not in present:
+            if device_messages:
+                raise ConfigError(f"{path}: DBC has no message {name!r}")
+            continue
+        msg = db.get_message_by_name(name)
         have = {s.name for s in msg.signals}
         for sig in signals:
             if sig not in have:
@@ -271,7 +288,7 @@ class PressureFrame:
     counter: int
     pressure_a_pa: float
     pressure_b_pa: float
-    pressure_supply_pa: float
+    pressure_supply_pa: float | None  # None: the profile maps no supply transmitter
 
 
 @dataclass(frozen=True)
@@ -280,8 +297,6 @@ class ValveStatusFrame:
     state: int
     lockstep: bool
     spool_position_v: float
-    commands_missed: int
-    commands_invalid: int
 
 
 @dataclass(frozen=True)
@@ -303,57 +318,150 @@ Decoded = EncoderFrame | PressureFrame | ValveStatusFrame | TruthFrame | StopReq
 
 
 class GatewayCodec:
-    """Decode what the plant sends; encode what the gateway sends (dispatch by CAN ID)."""
+    """Decode what the devices send; encode what the gateway sends (dispatch by CAN ID).
 
-    def __init__(self, db: cantools.database.can.Database) -> None:
+    ``profile`` (a :class:`~gateway.profile.DeviceProfile`) says which messages and
+    signals carry the angle, the pressures, the valve's status and command, in which
+    units and with which integrity check; the default is the project's own profile on
+    ``db``. The records are in SI units whatever the profile.
+    """
+
+    def __init__(self, db: cantools.database.can.Database,
+                 profile: "DeviceProfile | None" = None) -> None:
+        from .profile import default_profile
+
         self.db = db
-        m = db.get_message_by_name
-        self.command = m("ValveCommand")
-        self.encoder = m("Encoder")
-        self.pressures = m("Pressures")
-        self.valve_status = m("ValveStatus")
-        self.status = m("GatewayStatus")
-        self.estimate = m("ParameterEstimate")
-        self.truth = m("PlantTruth")
-        self._decoders = {
-            self.encoder.frame_id: self._encoder,
-            self.pressures.frame_id: self._pressures,
-            self.valve_status.frame_id: self._valve_status,
-            self.truth.frame_id: self._truth,
-        }
-        self._own = {self.command.frame_id, self.status.frame_id, self.estimate.frame_id}
-        self._layouts = {msg.frame_id: FrameLayout(msg) for msg in db.messages}
-        lay = self._layouts
-        # The alive counter is byte 1's low nibble, where protect() puts it.
-        self._dec_encoder = lay[self.encoder.frame_id].decoder("VelocityValid", "Angle",
-                                                               "Velocity")
-        self._dec_pressures = lay[self.pressures.frame_id].decoder("PressureA", "PressureB",
-                                                                   "PressureSupply")
-        self._dec_valve_status = lay[self.valve_status.frame_id].decoder(
-            "State", "Lockstep", "SpoolPosition", "CommandsMissed", "CommandsInvalid")
-        self._dec_truth = lay[self.truth.frame_id].decoder("Index")
-        self._dec_truth_value = [lay[self.truth.frame_id].decoder(f"True_{n}")
-                                 for n in THETA_NAMES]
+        self.profile = p = profile if profile is not None else default_profile(db)
         names = {msg.name for msg in db.messages}
+        m = db.get_message_by_name
+        opt = lambda name: m(name) if name in names else None  # noqa: E731
+        inp, out = p.inputs, p.outputs
+        self.command = m(out["valve_command"].message)
+        self.encoder = m(inp["angle"].message)
+        self.pressures = m(inp["pressure_a"].message)
+        self.valve_status = m(inp["spool_position"].message) if "spool_position" in inp else None
+        #: The gateway's own diagnostics and the emulator's truth, when the DBC has them.
+        self.status = opt("GatewayStatus")
+        self.estimate = opt("ParameterEstimate")
+        self.truth = opt("PlantTruth")
         #: The optional StopRequest message (None when the DBC has none).
-        self.stop_request = m("StopRequest") if "StopRequest" in names else None
+        self.stop_request = opt("StopRequest")
+        self.sync = opt(p.sync) if p.sync else None
+        self._sync_count = 0
+        self._layouts = {msg.frame_id: FrameLayout(msg) for msg in db.messages}
+        self._cycles = {msg.frame_id: msg.cycle_time / 1000.0 for msg in db.messages
+                        if msg.cycle_time}
+        for spec in p.messages.values():
+            if spec.cycle_ms is not None:
+                self._cycles[m(spec.name).frame_id] = spec.cycle_ms / 1000.0
+        self._decoders: dict[int, Callable[[bytes], Decoded]] = {
+            self.encoder.frame_id: self._sensor_decoder(
+                self.encoder, [inp["angle"], inp.get("velocity")], self._encoder),
+            self.pressures.frame_id: self._sensor_decoder(
+                self.pressures, [inp["pressure_a"], inp["pressure_b"],
+                                 inp.get("pressure_supply")], self._pressures),
+        }
+        if self.valve_status is not None:
+            state = inp.get("valve_state")
+            self._following = state.following if state else VALVE_FOLLOWING
+            self._decoders[self.valve_status.frame_id] = self._sensor_decoder(
+                self.valve_status, [inp["spool_position"], state,
+                                    inp.get("valve_lockstep")], self._valve_status)
+        if self.truth is not None and self.truth.frame_id not in self._decoders:
+            lay = self._layouts[self.truth.frame_id]
+            self._dec_truth = lay.decoder("Index")
+            self._dec_truth_value = [lay.decoder(f"True_{n}") for n in THETA_NAMES]
+            self._decoders[self.truth.frame_id] = self._truth
         if self.stop_request is not None:
             self._dec_stop = self._layouts[self.stop_request.frame_id].decoder("Reason")
             self._decoders[self.stop_request.frame_id] = self._stop
-        self._cmd_signal = self.command.get_signal_by_name("Command")
-        self._cmd_limit = self._cmd_signal.maximum or 10.0
-        self._cmd_scale = (float(self._cmd_signal.scale), float(self._cmd_signal.offset))
+        if self.sync is not None:
+            self._decoders[self.sync.frame_id] = self._on_sync
+        self._own = {msg.frame_id for msg in (self.command, self.status, self.estimate)
+                     if msg is not None}
+        self._cmd = cmd = out["valve_command"]
+        sig = self.command.get_signal_by_name(cmd.signal)
+        # The command's range in volts: the DBC signal's, mapped through the profile.
+        ends = [cmd.to_si(v) for v in (sig.minimum, sig.maximum) if v is not None]
+        self._cmd_limit = min(abs(v) for v in ends) if ends else p.command_full_scale_v
+        self._cmd_scale = (float(sig.scale), float(sig.offset))
+        self._cmd_mode = out["mode"].signal if "mode" in out else None
+        self._cmd_source = out["source_counter"].signal if "source_counter" in out else None
+        self._cmd_counter = self._counter_signal(self.command)
+        if self._cmd_counter and self._cmd_counter != "E2E_Counter":
+            self._cmd_count = 0  # a counter signal of its own width: it counts alone
+            self._cmd_modulus = 1 << self.command.get_signal_by_name(self._cmd_counter).length
+
+    def _counter_signal(self, msg) -> str | None:
+        spec = self.profile.messages.get(msg.name)
+        if spec is None or spec.integrity == "none":
+            return None
+        return "E2E_Counter" if spec.integrity == "e2e" else spec.counter_signal
+
+    def _sensor_decoder(self, msg, maps: list, build: Callable) -> Callable[[bytes], Decoded]:
+        """A decoder of ``msg`` (length and integrity checked) to the SI values of
+        ``maps`` (None where a quantity is not mapped): ``build(slots)`` makes the
+        function of the counter and the decoded signals that makes the record."""
+        fid, integrity = msg.frame_id, self.profile.integrity(msg.name)
+        mapped = [sm for sm in maps if sm is not None]
+        valid = next((sm.valid for sm in mapped if sm.valid), None)
+        counter = self._counter_signal(msg) if integrity == "counter" else None
+        decode = self._layouts[fid].decoder(*(sm.signal for sm in mapped),
+                                            *([valid] if valid else []),
+                                            *([counter] if counter else []))
+        build = build(self._slots(maps, valid))
+        length, e2e = msg.length, integrity == "e2e"
+        # With a SYNC, the two sample messages are numbered by it (devices with counters
+        # of their own cannot be paired by those); an alive counter then only shows a
+        # device repeating itself.
+        by_sync = self.sync is not None and msg.name in (self.encoder.name,
+                                                         self.pressures.name)
+        own = [0, None]  # frames numbered as received; the last alive counter
+
+        def run(data: bytes) -> Decoded:
+            if len(data) != length:
+                raise LengthError(f"frame 0x{fid:03X} has {len(data)} bytes, expected {length}")
+            if e2e and not crc_ok(fid, data):
+                raise CrcError(f"frame 0x{fid:03X} fails its E2E CRC")
+            raw = decode(data)
+            if e2e:
+                c = data[1] & 0x0F
+            elif counter is not None:
+                c = int(raw[-1])
+                if by_sync:
+                    if c == own[1]:
+                        raise CounterError(f"frame 0x{fid:03X} repeats alive counter {c}")
+                    own[1], c = c, self._sync_count
+                c &= 0x0F
+            elif by_sync:
+                c = self._sync_count
+            else:  # the valve's status without a counter: numbered as received
+                c = own[0] = (own[0] + 1) & 0x0F
+            return build(c, raw)
+
+        return run
+
+    def integrity(self) -> dict[str, tuple[str, str | None]]:
+        """Message name -> (its integrity check, its counter signal) for every message
+        the profile maps."""
+        return {name: (spec.integrity, spec.counter_signal)
+                for name, spec in self.profile.messages.items()}
 
     def cycle_s(self, frame_id: int) -> float:
-        """The DBC cycle time (GenMsgCycleTime) of a message, in seconds."""
-        return self.db.get_message_by_frame_id(frame_id).cycle_time / 1000.0
+        """The cycle time of a message, in seconds: the profile's, else the DBC's
+        GenMsgCycleTime."""
+        return self._cycles[frame_id]
+
+    def has_cycle(self, frame_id: int) -> bool:
+        """Whether the message is cyclic (the DBC or the profile gives its cycle time)."""
+        return frame_id in self._cycles
 
     def is_own(self, frame_id: int) -> bool:
         """Frames this gateway sends itself (echoes on the bus are not foreign)."""
         return frame_id in self._own
 
-    def decode(self, frame_id: int, data: bytes) -> Decoded:
-        """Check and decode a received frame.
+    def decode(self, frame_id: int, data: bytes) -> Decoded | None:
+        """Check and decode a received frame (a SYNC frame gives None).
 
         Raises
         ------
@@ -362,29 +470,68 @@ class GatewayCodec:
         fn = self._decoders.get(frame_id)
         if fn is None:
             raise UnknownFrameError(f"frame 0x{frame_id:03X} is not one the gateway reads")
+        return fn(data)
+
+    @staticmethod
+    def _slots(maps: list, valid: str | None) -> list[tuple[int | None, float, float]]:
+        """For each map: (its index among the decoded signals or None, gain, bias); last,
+        (the index of the validity flag or None, 1, 0)."""
+        out, j = [], 0
+        for sm in maps:
+            out.append((None, 0.0, 0.0) if sm is None else (j, sm.gain, sm.bias))
+            j += sm is not None
+        return out + [(j if valid else None, 1.0, 0.0)]
+
+    @staticmethod
+    def _encoder(slots: list) -> Callable[[int, list], EncoderFrame]:
+        (_, ga, ba), (iv, gv, bv), (iok, _, _) = slots
+
+        def build(c: int, r: list) -> EncoderFrame:
+            vel = None if iv is None or (iok is not None and not r[iok]) else gv * r[iv] + bv
+            return EncoderFrame(c, ga * r[0] + ba, vel)
+
+        return build
+
+    @staticmethod
+    def _pressures(slots: list) -> Callable[[int, list], PressureFrame]:
+        (_, ga, ba), (_, gb, bb), (js, gs, bs), _ = slots
+
+        def build(c: int, r: list) -> PressureFrame:
+            return PressureFrame(c, ga * r[0] + ba, gb * r[1] + bb,
+                                 None if js is None else gs * r[js] + bs)
+
+        return build
+
+    def _valve_status(self, slots: list) -> Callable[[int, list], ValveStatusFrame]:
+        (_, g, b), (jst, _, _), (jl, _, _), _ = slots
+        following = self._following
+
+        def build(c: int, r: list) -> ValveStatusFrame:
+            if jst is None or round(r[jst]) == following:
+                state = VALVE_FOLLOWING
+            else:
+                state = VALVE_NULL if round(r[jst]) == VALVE_NULL else VALVE_FAULT
+            return ValveStatusFrame(c, state, jl is not None and bool(r[jl]), g * r[0] + b)
+
+        return build
+
+    def _on_sync(self, data: bytes) -> None:
+        """A SYNC: the next sample. Its counter byte (CiA 301) numbers it when present."""
+        self._sync_count = (data[0] if data else self._sync_count + 1) & 0x0F
+        return None
+
+    def _checked(self, frame_id: int, data: bytes) -> None:
         if len(data) != 8:
             raise LengthError(f"frame 0x{frame_id:03X} has {len(data)} bytes, expected 8")
         if not crc_ok(frame_id, data):
             raise CrcError(f"frame 0x{frame_id:03X} fails its E2E CRC")
-        return fn(data)
-
-    def _encoder(self, data: bytes) -> EncoderFrame:
-        valid, angle, vel = self._dec_encoder(data)
-        return EncoderFrame(data[1] & 0x0F, angle, vel if valid else None)
-
-    def _pressures(self, data: bytes) -> PressureFrame:
-        pa, pb, ps = self._dec_pressures(data)
-        return PressureFrame(data[1] & 0x0F, pa, pb, ps)
-
-    def _valve_status(self, data: bytes) -> ValveStatusFrame:
-        state, lockstep, spool, missed, invalid = self._dec_valve_status(data)
-        return ValveStatusFrame(data[1] & 0x0F, int(state), bool(lockstep), spool,
-                                int(missed), int(invalid))
 
     def _stop(self, data: bytes) -> StopRequestFrame:
+        self._checked(self.stop_request.frame_id, data)
         return StopRequestFrame(data[1] & 0x0F, int(self._dec_stop(data)[0]))
 
     def _truth(self, data: bytes) -> TruthFrame:
+        self._checked(self.truth.frame_id, data)
         index = int(self._dec_truth(data)[0])
         if not 0 <= index < len(THETA_NAMES):
             raise FrameError(f"PlantTruth index {index} out of range")
@@ -396,20 +543,30 @@ class GatewayCodec:
         return protect(msg.frame_id, self._layouts[msg.frame_id].encode(values), counter)
 
     def command_as_sent(self, command_v: float) -> float:
-        """The command (V) a ValveCommand frame carries for ``command_v``: saturated to
-        the DBC's range (+-10 V) and rounded to the signal's resolution as cantools
-        encodes it; what the valve gets, hence what the estimator must learn from."""
+        """The command (V) the valve command frame carries for ``command_v``: saturated
+        to the signal's range (the DBC's, through the profile: +-10 V on the project's
+        bus) and rounded to its resolution as cantools encodes it; what the valve gets,
+        hence what the estimator must learn from."""
         lim = self._cmd_limit
         u = min(max(command_v, -lim), lim) if math.isfinite(command_v) else 0.0
         scale, offset = self._cmd_scale
-        return round((u - offset) / scale) * scale + offset
+        return self._cmd.to_si(round((self._cmd.from_si(u) - offset) / scale) * scale + offset)
 
     def encode_command(self, counter: int, mode: int, command_v: float,
                        source_counter: int) -> bytes:
-        """ValveCommand, carrying :meth:`command_as_sent` of ``command_v``."""
-        return self._build(self.command, counter, {"Mode": mode,
-                                                   "Command": self.command_as_sent(command_v),
-                                                   "SourceCounter": source_counter & 0x0F})
+        """The valve command, carrying :meth:`command_as_sent` of ``command_v``; the
+        mode and the sample's counter where the profile maps them."""
+        values = {self._cmd.signal: self._cmd.from_si(self.command_as_sent(command_v))}
+        if self._cmd_mode:
+            values[self._cmd_mode] = mode
+        if self._cmd_source:
+            values[self._cmd_source] = source_counter & 0x0F
+        if self._cmd_counter == "E2E_Counter":
+            return self._build(self.command, counter, values)
+        if self._cmd_counter:
+            values[self._cmd_counter] = self._cmd_count
+            self._cmd_count = (self._cmd_count + 1) % self._cmd_modulus
+        return bytes(self._layouts[self.command.frame_id].encode(values))
 
     def encode_status(self, counter: int, mode: int, fault_flags: int, safe_entries: int,
                       deadline_misses: int, compute_time_max_s: float) -> bytes:

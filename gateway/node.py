@@ -20,6 +20,7 @@ from __future__ import annotations
 import errno
 import gc
 import logging
+import math
 import queue
 import threading
 import time
@@ -145,8 +146,9 @@ class GatewayNode:
         self.observer = StateObserver(cfg.observer.bandwidth_hz, self.period_s)
         self.feed = SampleFeed(self.observer, self.controller, MAX_DELTA_COUNTER)
         self.trajectory = PointToPoint(cfg.trajectory)
-        watched = {m.frame_id: (m.name, m.cycle_time / 1000.0)
-                   for m in (codec.encoder, codec.pressures, codec.valve_status)}
+        watched = {m.frame_id: (m.name, codec.cycle_s(m.frame_id))
+                   for m in (codec.encoder, codec.pressures, codec.valve_status)
+                   if m is not None}
         self.monitor = FrameMonitor(watched, options.timeout_cycles)
         self.stats = LoopStats(self.period_s)
         self.supervisor = Supervisor(options.recover_cycles)
@@ -155,9 +157,12 @@ class GatewayNode:
         self.counts: Counter = Counter()
         self.lockstep = False
         self.truth: list[float | None] = [None] * len(THETA_NAMES)
-        self.status_every = max(1, round(codec.cycle_s(codec.status.frame_id) / self.period_s))
-        self.estimate_every = max(
-            1, round(codec.cycle_s(codec.estimate.frame_id) / self.period_s))
+        # The gateway's own diagnostics, when the DBC has them (0: never sent).
+        self._status_cycle_s = codec.cycle_s(codec.status.frame_id) if codec.status else math.inf
+        self.status_every = max(1, round(self._status_cycle_s / self.period_s)) \
+            if codec.status else 0
+        self.estimate_every = max(1, round(codec.cycle_s(codec.estimate.frame_id) /
+                                           self.period_s)) if codec.estimate else 0
         self.checks = SampleChecks(cfg.supervision, cfg.actuator.supply_pressure_pa,
                                    cfg.actuator.tank_pressure_pa, self.period_s)
         self.error: str | None = None  # set when the loop stops on an error
@@ -233,6 +238,8 @@ class GatewayNode:
                                                          source_counter))
 
     def _send_status(self) -> None:
+        if self.codec.status is None:
+            return
         fid = self.codec.status.frame_id
         self._send(fid, self.codec.encode_status(
             self._next_counter(fid), self.supervisor.mode, self._events | self._conditions,
@@ -266,7 +273,8 @@ class GatewayNode:
             frame = self.codec.decode(fid, bytes(msg.data))
         except FrameError as exc:
             key = {"unknown_id": "unknown_frames", "wrong_dlc": "wrong_dlc",
-                   "crc": "crc_errors"}.get(exc.kind, "malformed_frames")
+                   "crc": "crc_errors", "counter": "alive_counter_repeats"}.get(
+                       exc.kind, "malformed_frames")
             self.counts[key] += 1
             if isinstance(exc, CrcError):
                 self._events |= FLAG_CRC
@@ -392,17 +400,18 @@ class GatewayNode:
         if step > 1:
             self.counts["samples_lost"] += step - 1
         t_s = self._k * self.period_s
+        ps = prs.pressure_supply_pa  # None: no supply transmitter, the nominal holds
+        nominal = self.cfg.actuator.supply_pressure_pa
         why = self.checks.sample(enc.angle_rad, prs.pressure_a_pa, prs.pressure_b_pa,
-                                 prs.pressure_supply_pa, step, self._last_u)
+                                 nominal if ps is None else ps, step, self._last_u)
         if why is not None:
             self.counts[f"implausible_{why}"] += 1
         self._set(FLAG_SENSOR, why is not None)
-        low, too_low = self.checks.supply(prs.pressure_supply_pa)
+        low, too_low = (False, False) if ps is None else self.checks.supply(ps)
         if low and not self._conditions & FLAG_SUPPLY_LOW:
             self.counts["supply_low_events"] += 1
         self._set(FLAG_SUPPLY_LOW, low)
-        self.actuator.supply_pressure_pa = (
-            prs.pressure_supply_pa if low else self.cfg.actuator.supply_pressure_pa)
+        self.actuator.supply_pressure_pa = ps if low else nominal
         healthy = not (self._conditions & (FLAG_SENSOR | FLAG_VALVE)) and not too_low
         was_run = self.supervisor.mode == MODE_RUN
         mode = self.supervisor.update(healthy)
@@ -453,9 +462,11 @@ class GatewayNode:
         tr["q"].append(enc.angle_rad if mode == MODE_RUN else float("nan"))
         tr["u"].append(u)
         self._theta_trace.append(np.array(self.controller.theta))
-        if self._k // self.status_every != (self._k - step) // self.status_every:
+        n = self.status_every
+        if n and self._k // n != (self._k - step) // n:
             self._send_status()
-        if self._k // self.estimate_every != (self._k - step) // self.estimate_every:
+        n = self.estimate_every
+        if n and self._k // n != (self._k - step) // n:
             self._send_estimate()
 
     def idle(self, now: float) -> None:
@@ -467,12 +478,13 @@ class GatewayNode:
 
     def check_health(self, now: float) -> None:
         """Staleness at ``now``, the safe command while stale, giving up."""
-        status_cycle = self.codec.cycle_s(self.codec.status.frame_id)
+        status_cycle = self._status_cycle_s
         if self._k < 0 and now - self._last_status_t >= status_cycle:
             self._send_status()  # announce the gateway (mode init) before the first sample
         stale = self.monitor.check(now)
+        vs = self.codec.valve_status
         enc, prs, vs = (self.codec.encoder.frame_id, self.codec.pressures.frame_id,
-                        self.codec.valve_status.frame_id)
+                        None if vs is None else vs.frame_id)
         self._set(FLAG_ENCODER_STALE, enc in stale)
         self._set(FLAG_PRESSURE_STALE, prs in stale)
         self._set(FLAG_VALVE_STATUS_STALE, vs in stale)
@@ -601,6 +613,7 @@ class GatewayNode:
         c = self.counts
         return {
             "controller": self.opt.controller,
+            "profile": self.codec.profile.name,
             "dry_run": self.opt.dry_run,
             "plant_clock": "lockstep" if self.lockstep else "realtime",
             "duration_s": self.opt.duration_s,
@@ -632,6 +645,7 @@ class GatewayNode:
                                       f["out_of_order"] for f in sensors),
                 "counter_jumps": sum(f["counter_jumps"] for f in sensors),
                 "counter_repeats": sum(f["counter_repeats"] for f in sensors),
+                "alive_counter_repeats": c["alive_counter_repeats"],  # SYNC-numbered devices
                 "out_of_order": sum(f["out_of_order"] for f in sensors),
                 "frames_lost": sum(f["frames_lost"] for f in sensors),
                 "samples_lost": c["samples_lost"],

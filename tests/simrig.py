@@ -51,7 +51,11 @@ class SimRig:
     def __init__(self, faults: tuple[Fault, ...] = (), sensing: str = "dbc", seed: int = 0,
                  controller: str = "diarc", params: str | None = None,
                  options: GatewayOptions | None = None, config: str = "default",
-                 traffic_log: can.Listener | None = None, dbc: str | None = None) -> None:
+                 traffic_log: can.Listener | None = None, dbc: str | None = None,
+                 profile=None, bridge=None) -> None:
+        """``profile`` (a DeviceProfile) is the gateway's; ``bridge`` translates between
+        it and the emulator's frames: ``to_gateway(msg)`` and ``to_plant(msg)``, each a
+        list of frames for one frame."""
         channel = f"simrig-{next(_channels)}"
         self.clock = SimClock()
         self.plant_bus = can.Bus(interface="virtual", channel=channel)
@@ -61,8 +65,10 @@ class SimRig:
                                  EmulatorOptions(mode="realtime"), clock=self.clock,
                                  faults=Scenario(tuple(faults), seed), stamp_clock=self.clock)
         opts = options or GatewayOptions(controller=controller, duration_s=1e9)
-        self.node = GatewayNode(self.gateway_bus, GatewayCodec(load_dbc(dbc)), load_config(config),
+        gw_codec = GatewayCodec(profile.db, profile) if profile else GatewayCodec(load_dbc(dbc))
+        self.node = GatewayNode(self.gateway_bus, gw_codec, load_config(config),
                                 opts, traffic_log=traffic_log, clock=self.clock)
+        self.bridge = bridge
         self.codec = GatewayCodec(load_dbc(dbc))
         self.period_s = self.emulator.period_s
         self.periods: list[Period] = []
@@ -73,11 +79,12 @@ class SimRig:
         self.clock.t = t0
         self.emulator.send_samples()
         answers: list[can.Message] = []
-        while (msg := self.gateway_bus.recv(timeout=0)) is not None:
-            msg.timestamp = t0 + RX_DELAY_S
-            self.clock.t = msg.timestamp + COMPUTE_S  # what the gateway sends comes later
-            self.node.on_message(msg)
-            self._collect(answers)
+        while (sent := self.gateway_bus.recv(timeout=0)) is not None:
+            for msg in self.bridge.to_gateway(sent) if self.bridge else [sent]:
+                msg.timestamp = t0 + RX_DELAY_S
+                self.clock.t = msg.timestamp + COMPUTE_S  # what the gateway sends comes later
+                self.node.on_message(msg)
+                self._collect(answers)
         self.clock.t = t0 + HEALTH_AT_PERIODS * self.period_s
         self.node.idle(self.clock.t)
         self._collect(answers)
@@ -97,8 +104,9 @@ class SimRig:
     def _collect(self, into: list) -> None:
         """The gateway's frames sent just now, time-stamped on the simulated clock."""
         while (msg := self.plant_bus.recv(timeout=0)) is not None:
-            msg.timestamp = self.clock.t
-            into.append(msg)
+            for m in self.bridge.to_plant(msg) if self.bridge else [msg]:
+                m.timestamp = self.clock.t
+                into.append(m)
 
     def run(self, duration_s: float) -> "SimRig":
         for _ in range(int(round(duration_s / self.period_s))):

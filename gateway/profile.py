@@ -1,0 +1,357 @@
+"""Device profiles: where on a bus the gateway finds its inputs and puts its outputs.
+
+A profile (TOML) maps each quantity the gateway reads or writes onto a signal of a
+message of some DBC, with the unit the signal is in and a scale, offset and sign on top
+of the DBC's own, and says which integrity check each mapped message has. The project's
+emulator is one profile (``dbc/hydraulic_hil.profile.toml``); a real machine's encoder,
+pressure transmitters and valve are another, with no code changed::
+
+    [device]
+    name = "boom on can0"
+    dbc = "machine.dbc"        # relative to this file
+    sync = "SYNC"              # optional: the message that starts each sample
+
+    [messages.EncoderPos]      # one table a mapped message
+    integrity = "counter"      # "e2e" | "counter" | "none"
+    counter_signal = "Alive"   # for "counter"
+    cycle_ms = 1.0             # when the DBC has no GenMsgCycleTime
+
+    [inputs]
+    angle = { message = "EncoderPos", signal = "Position", unit = "deg", sign = -1 }
+    pressure_a = { message = "Transmitters", signal = "P1", unit = "bar" }
+    pressure_b = { message = "Transmitters", signal = "P2", unit = "bar" }
+
+    [outputs]
+    valve_command = { message = "ValveSetpoint", signal = "Setpoint", unit = "%" }
+
+A signal's value in SI units is ``sign * (scale * x + offset) * unit`` where ``x`` is the
+DBC's physical value (raw times the DBC's factor plus its offset) and ``unit`` the
+factor of the unit to SI (deg: pi/180 rad, bar: 1e5 Pa, %: 1 % of
+``command_full_scale_v``); the valve command is mapped back by the inverse. Signs: a
+positive angle lifts the boom, pressure A is the cap (piston) side, a positive command
+extends the cylinder, as in :mod:`gateway.actuator`.
+
+Integrity: ``e2e`` is the project's E2E profile (CRC-8 in byte 0, 4-bit alive counter in
+byte 1, 8-byte frames; see :mod:`gateway.codec`); ``counter`` an alive counter signal of
+at least 4 bits, checked modulo 16; ``none`` no check, for which the sample messages
+(angle and pressures) need a ``sync`` message: their samples are then numbered by the
+SYNC frames (the CANopen way: every device answers the same SYNC).
+
+Every profile is checked when loaded: each mapped message and signal exists in the DBC,
+each unit is one of the quantity's, agrees with the unit the DBC gives the signal, and
+every error names the file and key (:class:`~gateway.config.ConfigError`).
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from dataclasses import dataclass, field
+from pathlib import Path
+import cantools
+
+from .config import ConfigError
+
+DBC_DIR = Path(__file__).resolve().parents[1] / "dbc"
+#: The project's own profile (the emulator's DBC).
+DEFAULT_PROFILE = DBC_DIR / "hydraulic_hil.profile.toml"
+
+ANGLE = {"rad": 1.0, "mrad": 1e-3, "deg": math.pi / 180.0, "rev": 2.0 * math.pi}
+ANGULAR_VELOCITY = {"rad/s": 1.0, "mrad/s": 1e-3, "deg/s": math.pi / 180.0,
+                    "rpm": 2.0 * math.pi / 60.0}
+PRESSURE = {"Pa": 1.0, "kPa": 1e3, "MPa": 1e6, "bar": 1e5, "mbar": 1e2,
+            "psi": 6894.757293168361}
+VOLTAGE = {"V": 1.0, "mV": 1e-3, "%": None}  # %: of command_full_scale_v
+NUMBER = {"": 1.0}
+
+#: Quantity -> (its units, required, in the sensor sample).
+INPUTS: dict[str, tuple[dict, bool]] = {
+    "angle": (ANGLE, True),
+    "velocity": (ANGULAR_VELOCITY, False),
+    "pressure_a": (PRESSURE, True),
+    "pressure_b": (PRESSURE, True),
+    "pressure_supply": (PRESSURE, False),
+    "spool_position": (VOLTAGE, False),
+    "valve_state": (NUMBER, False),
+    "valve_lockstep": (NUMBER, False),
+}
+OUTPUTS: dict[str, tuple[dict, bool]] = {
+    "valve_command": (VOLTAGE, True),
+    "mode": (NUMBER, False),
+    "source_counter": (NUMBER, False),
+}
+INTEGRITY = ("e2e", "counter", "none")
+_UNIT_SETS = (ANGLE, ANGULAR_VELOCITY, PRESSURE, VOLTAGE)
+
+
+@dataclass(frozen=True)
+class SignalMap:
+    """One quantity on one signal: ``si = sign * (scale * x + offset) * factor``."""
+
+    quantity: str
+    message: str
+    signal: str
+    unit: str = ""
+    factor: float = 1.0  # the unit's value in SI units
+    scale: float = 1.0
+    offset: float = 0.0
+    sign: float = 1.0
+    valid: str | None = None  # velocity: a flag signal, 1 when the value is valid
+    following: int = 1  # valve_state: the value that means "following its command"
+
+    @property
+    def gain(self) -> float:
+        """``a`` of ``si = a * x + b``."""
+        return self.sign * self.scale * self.factor
+
+    @property
+    def bias(self) -> float:
+        """``b`` of ``si = a * x + b``."""
+        return self.sign * self.offset * self.factor
+
+    def to_si(self, x: float) -> float:
+        return self.gain * x + self.bias
+
+    def from_si(self, value: float) -> float:
+        return (value - self.bias) / self.gain
+
+
+@dataclass(frozen=True)
+class MessageSpec:
+    name: str
+    integrity: str = "e2e"
+    counter_signal: str | None = None
+    cycle_ms: float | None = None  # overrides the DBC's GenMsgCycleTime
+
+
+@dataclass(frozen=True)
+class DeviceProfile:
+    """A validated profile; :func:`load_profile` builds it."""
+
+    name: str
+    dbc: Path
+    inputs: dict[str, SignalMap]
+    outputs: dict[str, SignalMap]
+    messages: dict[str, MessageSpec]
+    sync: str | None = None
+    command_full_scale_v: float = 10.0
+    source: str = "<profile>"
+    db: cantools.database.can.Database | None = field(default=None, compare=False,
+                                                      repr=False)
+
+    def message_of(self, quantity: str) -> str | None:
+        m = self.inputs.get(quantity) or self.outputs.get(quantity)
+        return None if m is None else m.message
+
+    def integrity(self, message: str) -> str:
+        spec = self.messages.get(message)
+        return "none" if spec is None else spec.integrity
+
+
+_default_data: dict | None = None
+
+
+def default_profile(db: cantools.database.can.Database) -> DeviceProfile:
+    """The project's own profile on ``db`` (the project's DBC, or a variant of it)."""
+    global _default_data
+    if _default_data is None:
+        with open(DEFAULT_PROFILE, "rb") as fh:
+            _default_data = tomllib.load(fh)
+    return profile_from_dict(_default_data, DEFAULT_PROFILE, db=db)
+
+
+def load_profile(path: str | Path | None = None, dbc: str | Path | None = None) -> DeviceProfile:
+    """Load and validate a device profile (default: the project's own); ``dbc``
+    replaces the DBC the profile names.
+
+    Raises
+    ------
+    ConfigError
+        The file cannot be read or parsed, or any key is missing, unknown or wrong.
+    """
+    path = Path(path) if path else DEFAULT_PROFILE
+    try:
+        with open(path, "rb") as fh:
+            data = tomllib.load(fh)
+    except OSError as exc:
+        raise ConfigError(f"cannot read profile {path}: {exc.strerror}") from exc
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"{path}: invalid TOML: {exc}") from exc
+    return profile_from_dict(data, path, dbc)
+
+
+def profile_from_dict(data: dict, path: Path, dbc: str | Path | None = None,
+                      db: cantools.database.can.Database | None = None) -> DeviceProfile:
+    """Validate a parsed profile; ``dbc`` or ``db`` replace the DBC it names."""
+    src = str(path)
+
+    def fail(where: str, why: str) -> ConfigError:
+        return ConfigError(f"{src}: {where}: {why}")
+
+    _only(data, {"device", "messages", "inputs", "outputs"}, "", fail)
+    device = _table(data, "device", fail)
+    _only(device, {"name", "dbc", "sync", "command_full_scale_v"}, "[device]", fail)
+    if "dbc" not in device and dbc is None and db is None:
+        raise fail("[device]", "missing key 'dbc'")
+    dbc_path = Path(dbc) if dbc is not None else (path.parent / str(device.get("dbc", "")))
+    if db is None:
+        from .codec import load_dbc  # the DBC loader is the codec's
+
+        db = load_dbc(dbc_path, device_messages=False)
+    full_scale = device.get("command_full_scale_v", 10.0)
+    if not (isinstance(full_scale, (int, float)) and math.isfinite(full_scale) and full_scale > 0):
+        raise fail("[device] command_full_scale_v", f"must be a number > 0, got {full_scale!r}")
+    names = {m.name: m for m in db.messages}
+    sync = device.get("sync")
+    if sync is not None and sync not in names:
+        raise fail("[device] sync", f"the DBC has no message {sync!r}")
+
+    messages = {}
+    for name, spec in _table(data, "messages", fail).items():
+        where = f"[messages.{name}]"
+        if name not in names:
+            raise fail(where, f"the DBC has no message {name!r}")
+        if not isinstance(spec, dict):
+            raise fail(where, "must be a table")
+        _only(spec, {"integrity", "counter_signal", "cycle_ms"}, where, fail)
+        integrity = spec.get("integrity", "none")
+        if integrity not in INTEGRITY:
+            raise fail(f"{where} integrity", f"must be one of {', '.join(INTEGRITY)}, "
+                                             f"got {integrity!r}")
+        msg = names[name]
+        counter = spec.get("counter_signal")
+        if integrity == "e2e" and msg.length != 8:
+            raise fail(where, f"E2E protection needs an 8-byte frame, {name} has {msg.length}")
+        if integrity == "counter":
+            if counter is None:
+                raise fail(where, "integrity 'counter' needs counter_signal")
+            sig = _signal(msg, counter, f"{where} counter_signal", fail)
+            if sig.length < 4 or sig.is_signed or sig.is_float:
+                raise fail(f"{where} counter_signal", "an alive counter must be an unsigned "
+                                                      "integer of at least 4 bits")
+        elif counter is not None:
+            raise fail(f"{where} counter_signal", f"only for integrity 'counter', not {integrity!r}")
+        cycle = spec.get("cycle_ms")
+        if cycle is not None and not (isinstance(cycle, (int, float)) and math.isfinite(cycle)
+                                      and cycle > 0):
+            raise fail(f"{where} cycle_ms", f"must be a number > 0, got {cycle!r}")
+        messages[name] = MessageSpec(name, integrity, counter,
+                                     None if cycle is None else float(cycle))
+
+    inputs = _maps(_table(data, "inputs", fail), INPUTS, "inputs", names, full_scale, fail)
+    outputs = _maps(_table(data, "outputs", fail), OUTPUTS, "outputs", names, full_scale, fail)
+    for m in (*inputs.values(), *outputs.values()):
+        messages.setdefault(m.message, MessageSpec(m.message, "none"))
+    profile = DeviceProfile(str(device.get("name", path.stem)), dbc_path, inputs, outputs,
+                            messages, sync, float(full_scale), src, db)
+    _check_layout(profile, names, fail)
+    return profile
+
+
+def _check_layout(p: DeviceProfile, names: dict, fail) -> None:
+    enc, prs = p.inputs["angle"].message, p.inputs["pressure_a"].message
+    for q in ("pressure_b", "pressure_supply"):
+        if q in p.inputs and p.inputs[q].message != prs:
+            raise fail(f"[inputs] {q}", f"must be in the message of pressure_a ({prs}): the "
+                                        "gateway reads a sample's pressures from one frame")
+    if "velocity" in p.inputs and p.inputs["velocity"].message != enc:
+        raise fail("[inputs] velocity", f"must be in the message of angle ({enc})")
+    if enc == prs:
+        raise fail("[inputs] pressure_a", "angle and pressures must come in two messages")
+    status = [p.inputs[q].message for q in ("spool_position", "valve_state", "valve_lockstep")
+              if q in p.inputs]
+    if len(set(status)) > 1:
+        raise fail("[inputs]", "spool_position, valve_state and valve_lockstep must be in "
+                               "one message (the valve's status)")
+    if status and "spool_position" not in p.inputs:
+        raise fail("[inputs]", "a valve status needs spool_position")
+    if status and status[0] in (enc, prs):
+        raise fail("[inputs] spool_position", "the valve's status must be a message of its own")
+    cmd = p.outputs["valve_command"].message
+    for q in ("mode", "source_counter"):
+        if q in p.outputs and p.outputs[q].message != cmd:
+            raise fail(f"[outputs] {q}", f"must be in the message of valve_command ({cmd})")
+    if cmd in (enc, prs, *status):
+        raise fail("[outputs] valve_command", "the command must be a message of its own")
+    for name in (enc, prs):
+        if p.integrity(name) == "none" and p.sync is None:
+            raise fail(f"[messages.{name}]", "a sample message without counter or CRC needs "
+                                             "[device] sync (a SYNC message that numbers samples)")
+    for name in (enc, prs, *status):
+        spec = p.messages[name]
+        if spec.cycle_ms is None and not names[name].cycle_time:
+            raise fail(f"[messages.{name}]", "the DBC gives no GenMsgCycleTime: set cycle_ms")
+
+
+def _maps(table: dict, allowed: dict, section: str, names: dict, full_scale: float,
+          fail) -> dict[str, SignalMap]:
+    out = {}
+    for q, (_, required) in allowed.items():
+        if required and q not in table:
+            raise fail(f"[{section}]", f"missing key {q!r}")
+    for q, spec in table.items():
+        where = f"[{section}] {q}"
+        if q not in allowed:
+            raise fail(where, f"unknown quantity (known: {', '.join(allowed)})")
+        if not isinstance(spec, dict):
+            raise fail(where, "must be a table {message = ..., signal = ...}")
+        extra = {"valid"} if q == "velocity" else ({"following"} if q == "valve_state" else set())
+        _only(spec, {"message", "signal", "unit", "scale", "offset", "sign", *extra}, where, fail)
+        for key in ("message", "signal"):
+            if not isinstance(spec.get(key), str):
+                raise fail(where, f"missing key {key!r}")
+        msg = names.get(spec["message"])
+        if msg is None:
+            raise fail(f"{where} message", f"the DBC has no message {spec['message']!r}")
+        sig = _signal(msg, spec["signal"], f"{where} signal", fail)
+        units = allowed[q][0]
+        unit = spec.get("unit", "" if units is NUMBER else None)
+        if unit not in units:
+            raise fail(f"{where} unit", f"{unit!r} is not a unit of {q} (one of "
+                                        f"{', '.join(repr(u) for u in units)})")
+        dbc_unit = (sig.unit or "").strip()
+        if dbc_unit and units is not NUMBER and dbc_unit != unit:
+            for other in _UNIT_SETS:
+                if dbc_unit in other:
+                    raise fail(f"{where} unit", f"the DBC gives {spec['message']}.{sig.name} "
+                                                f"in {dbc_unit!r}, the profile says {unit!r}")
+        factor = units[unit] if units[unit] is not None else full_scale / 100.0
+        nums = {}
+        for key, default in (("scale", 1.0), ("offset", 0.0), ("sign", 1)):
+            v = spec.get(key, default)
+            if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+                raise fail(f"{where} {key}", f"must be a finite number, got {v!r}")
+            nums[key] = float(v)
+        if nums["sign"] not in (1.0, -1.0):
+            raise fail(f"{where} sign", f"must be 1 or -1, got {spec['sign']!r}")
+        if nums["scale"] == 0.0:
+            raise fail(f"{where} scale", "must not be 0")
+        valid = spec.get("valid")
+        if valid is not None:
+            _signal(msg, valid, f"{where} valid", fail)
+        following = spec.get("following", 1)
+        if isinstance(following, bool) or not isinstance(following, int):
+            raise fail(f"{where} following", f"must be an integer, got {following!r}")
+        out[q] = SignalMap(q, msg.name, sig.name, unit, factor, nums["scale"], nums["offset"],
+                           nums["sign"], valid, following)
+    return out
+
+
+def _signal(msg, name: str, where: str, fail):
+    for sig in msg.signals:
+        if sig.name == name:
+            return sig
+    raise fail(where, f"message {msg.name} has no signal {name!r}")
+
+
+def _table(data: dict, key: str, fail) -> dict:
+    v = data.get(key, {})
+    if not isinstance(v, dict):
+        raise fail(f"[{key}]", "must be a table")
+    return v
+
+
+def _only(table: dict, allowed: set, where: str, fail) -> None:
+    for key in table:
+        if key not in allowed:
+            raise fail(where or f"[{key}]", f"unknown key {key!r}")
