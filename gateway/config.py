@@ -259,11 +259,18 @@ def load_config(path_or_preset: str | Path = "default") -> GatewayConfig:
         path = PRESET_DIR / f"{path_or_preset}.toml"
         if not path.exists():
             raise ConfigError(f"unknown configuration preset {str(path_or_preset)!r}")
+    data = read_toml(path)
+    return config_from_dict(data, str(path.name if path.parent == PRESET_DIR else path))
+
+
+def read_toml(path: Path, what: str = "") -> dict:
+    """A TOML file's tables; a :class:`ConfigError` naming ``path`` (and ``what`` it
+    is) when it cannot be read or parsed."""
     try:
         with open(path, "rb") as fh:
-            data = tomllib.load(fh)
+            return tomllib.load(fh)
     except OSError as exc:
-        raise ConfigError(f"cannot read {path}: {exc.strerror}") from exc
+        raise ConfigError(f"cannot read {what}{' ' if what else ''}{path}: "
+                          f"{exc.strerror}") from exc
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: invalid TOML: {exc}") from exc
-    return config_from_dict(data, str(path.name if path.parent == PRESET_DIR else path))

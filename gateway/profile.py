@@ -45,12 +45,11 @@ every error names the file and key (:class:`~gateway.config.ConfigError`).
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 import cantools
 
-from .config import ConfigError
+from .config import ConfigError, read_toml
 
 DBC_DIR = Path(__file__).resolve().parents[1] / "dbc"
 #: The project's own profile (the emulator's DBC).
@@ -155,8 +154,7 @@ def default_profile(db: cantools.database.can.Database) -> DeviceProfile:
     """The project's own profile on ``db`` (the project's DBC, or a variant of it)."""
     global _default_data
     if _default_data is None:
-        with open(DEFAULT_PROFILE, "rb") as fh:
-            _default_data = tomllib.load(fh)
+        _default_data = read_toml(DEFAULT_PROFILE, "profile")
     return profile_from_dict(_default_data, DEFAULT_PROFILE, db=db)
 
 
@@ -170,14 +168,7 @@ def load_profile(path: str | Path | None = None, dbc: str | Path | None = None) 
         The file cannot be read or parsed, or any key is missing, unknown or wrong.
     """
     path = Path(path) if path else DEFAULT_PROFILE
-    try:
-        with open(path, "rb") as fh:
-            data = tomllib.load(fh)
-    except OSError as exc:
-        raise ConfigError(f"cannot read profile {path}: {exc.strerror}") from exc
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"{path}: invalid TOML: {exc}") from exc
-    return profile_from_dict(data, path, dbc)
+    return profile_from_dict(read_toml(path, "profile"), path, dbc)
 
 
 def profile_from_dict(data: dict, path: Path, dbc: str | Path | None = None,
@@ -222,6 +213,9 @@ def profile_from_dict(data: dict, path: Path, dbc: str | Path | None = None,
         counter = spec.get("counter_signal")
         if integrity == "e2e" and msg.length != 8:
             raise fail(where, f"E2E protection needs an 8-byte frame, {name} has {msg.length}")
+        if integrity == "e2e":
+            for sig in ("E2E_CRC", "E2E_Counter"):  # byte 0 and byte 1's low nibble
+                _signal(msg, sig, f"{where} integrity", fail)
         if integrity == "counter":
             if counter is None:
                 raise fail(where, "integrity 'counter' needs counter_signal")
