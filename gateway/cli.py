@@ -171,13 +171,22 @@ def _run_gateway(args: argparse.Namespace, bus: can.BusABC, stop: threading.Even
                              timeout_cycles=args.timeout_cycles,
                              busy_poll=getattr(args, "busy_poll", False),
                              dry_run=not getattr(args, "arm", True))
+    link = None
+    if codec.profile.canopen is not None:
+        from .cia408 import ValveLink
+
+        link = ValveLink(bus, codec.profile.canopen)
+        if not options.dry_run:  # a dry run leaves the valve as it is
+            link.start()
     traffic = open_traffic_log(args.log)
-    node = GatewayNode(bus, codec, cfg, options, traffic)
+    node = GatewayNode(bus, codec, cfg, options, traffic, valve_link=link)
     if start_peer is not None:  # start the plant only now that the gateway is ready
         start_peer()
     try:
         report = node.run(stop)
     finally:
+        if link is not None:
+            link.stop()  # after the last command (DISABLED): NMT stop
         if traffic is not None:
             traffic.stop()  # flushes and closes: the file is complete after any clean stop
     if args.report:
@@ -232,7 +241,9 @@ def _check_bus(args: argparse.Namespace, duration_s: float,
     from .check import check_frames, link_info, listen, table
 
     codec = _codec(args)
-    needed = {m.name for m in (codec.encoder, codec.pressures, codec.valve_status) if m}
+    # A CANopen valve sends its TPDO only once the gateway has started it.
+    valve = None if codec.profile.canopen else codec.valve_status
+    needed = {m.name for m in (codec.encoder, codec.pressures, valve) if m}
     link = None
     if getattr(args, "interface", None) == "socketcan" and getattr(args, "channel", None):
         link = link_info(args.channel)

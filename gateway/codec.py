@@ -386,6 +386,7 @@ class GatewayCodec:
         self._cmd_limit = min(abs(v) for v in ends) if ends else p.command_full_scale_v
         self._cmd_scale = (float(sig.scale), float(sig.offset))
         self._cmd_mode = out["mode"].signal if "mode" in out else None
+        self._mode_values = out["mode"].values if "mode" in out else (0, 1, 2)
         self._cmd_source = out["source_counter"].signal if "source_counter" in out else None
         self._cmd_counter = self._counter_signal(self.command)
         if self._cmd_counter and self._cmd_counter != "E2E_Counter":
@@ -558,7 +559,7 @@ class GatewayCodec:
         mode and the sample's counter where the profile maps them."""
         values = {self._cmd.signal: self._cmd.from_si(self.command_as_sent(command_v))}
         if self._cmd_mode:
-            values[self._cmd_mode] = mode
+            values[self._cmd_mode] = self._mode_values[mode]
         if self._cmd_source:
             values[self._cmd_source] = source_counter & 0x0F
         if self._cmd_counter == "E2E_Counter":

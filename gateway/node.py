@@ -27,7 +27,7 @@ import time
 from array import array
 from collections import Counter
 from dataclasses import dataclass, replace
-from typing import Any, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
 import can
 from can.interfaces.virtual import VirtualBus
@@ -43,10 +43,14 @@ from .measurement import Measurement, SampleFeed, StateObserver
 from .simulate import RunResult, Trace
 from .timing import (FLAG_BUS, FLAG_COUNTER, FLAG_CRC, FLAG_DEADLINE, FLAG_ENCODER_STALE,
                      FLAG_INCOMPLETE, FLAG_PRESSURE_STALE, FLAG_SENSOR, FLAG_SUPPLY_LOW,
-                     FLAG_VALVE, FLAG_VALVE_STATUS_STALE, FRAME_OK, FRAME_OLD, FRAME_REPEAT,
+                     FLAG_VALVE, FLAG_VALVE_LOST, FLAG_VALVE_STATUS_STALE, FRAME_OK,
+                     FRAME_OLD, FRAME_REPEAT,
                      MAX_DELTA_COUNTER, MODE_NAMES, MODE_RUN, MODE_SAFE, CommandLimits, FrameMonitor,
                      LoopStats, SampleChecks, Supervisor, percentiles_us)
 from .trajectory import PointToPoint, resume
+
+if TYPE_CHECKING:
+    from .cia408 import ValveLink
 
 log = logging.getLogger(__name__)
 #: errno values of a send or receive on an interface that is down or gone.
@@ -127,8 +131,13 @@ class GatewayNode:
 
     def __init__(self, bus: can.BusABC, codec: GatewayCodec, cfg: GatewayConfig,
                  options: GatewayOptions, traffic_log: can.Listener | None = None,
-                 clock: Callable[[], float] = time.time) -> None:
+                 clock: Callable[[], float] = time.time,
+                 valve_link: "ValveLink | None" = None) -> None:
+        """``valve_link``: a CANopen valve's :class:`~gateway.cia408.ValveLink`, whose
+        frames the node hands on and whose health it checks once it is started."""
         self.bus, self.codec, self.cfg, self.opt = bus, codec, cfg, options
+        self.valve_link = valve_link
+        self._link_ids = valve_link.ids if valve_link is not None else frozenset()
         if options.busy_poll and isinstance(bus, VirtualBus):
             raise ConfigError("busy polling needs the plant in another process: the "
                               "in-process virtual bus shares one interpreter with it")
@@ -269,6 +278,9 @@ class GatewayNode:
             return
         log.log(FRAME_LOG_LEVEL, "rx %s", msg)
         fid = msg.arbitration_id
+        if fid in self._link_ids:
+            self.valve_link.notify(msg)  # heartbeat, SDO, EMCY: the CANopen stack's
+            return
         try:
             frame = self.codec.decode(fid, bytes(msg.data))
         except FrameError as exc:
@@ -412,7 +424,8 @@ class GatewayNode:
             self.counts["supply_low_events"] += 1
         self._set(FLAG_SUPPLY_LOW, low)
         self.actuator.supply_pressure_pa = ps if low else nominal
-        healthy = not (self._conditions & (FLAG_SENSOR | FLAG_VALVE)) and not too_low
+        healthy = not (self._conditions & (FLAG_SENSOR | FLAG_VALVE | FLAG_VALVE_LOST)) \
+            and not too_low
         was_run = self.supervisor.mode == MODE_RUN
         mode = self.supervisor.update(healthy)
         if mode == MODE_RUN and not was_run and self.supervisor.safe_entries:
@@ -488,6 +501,13 @@ class GatewayNode:
         self._set(FLAG_ENCODER_STALE, enc in stale)
         self._set(FLAG_PRESSURE_STALE, prs in stale)
         self._set(FLAG_VALVE_STATUS_STALE, vs in stale)
+        link = self.valve_link
+        if link is not None and link.started:
+            why = link.check(now)
+            if why is not None and not self._conditions & FLAG_VALVE_LOST:
+                self.counts["valve_lost_events"] += 1
+                log.warning("CANopen valve: %s: valve to null", why)
+            self._set(FLAG_VALVE_LOST, why is not None)  # the next sample goes safe
         if self._k < 0:  # before the first sample: wait (the plant may start later)
             if self._waiting_since is None:
                 self._waiting_since = now
@@ -657,6 +677,7 @@ class GatewayNode:
                                         for k in ("range", "jump", "stuck")},
                 "supply_low_events": c["supply_low_events"],
                 "valve_faults": c["valve_faults"],
+                "valve_lost_events": c["valve_lost_events"],  # CANopen heartbeat or NMT
                 "unknown_frames": c["unknown_frames"],
                 "wrong_dlc": c["wrong_dlc"],
                 "malformed_frames": c["malformed_frames"],

@@ -45,8 +45,9 @@ every error names the file and key (:class:`~gateway.config.ConfigError`).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import Any
 import cantools
 
 from .config import ConfigError, read_toml
@@ -97,6 +98,7 @@ class SignalMap:
     sign: float = 1.0
     valid: str | None = None  # velocity: a flag signal, 1 when the value is valid
     following: int = 1  # valve_state: the value that means "following its command"
+    values: tuple[int, int, int] = (0, 1, 2)  # mode: the signal's null, control, stop
 
     @property
     def gain(self) -> float:
@@ -124,6 +126,17 @@ class MessageSpec:
 
 
 @dataclass(frozen=True)
+class CanopenSpec:
+    """A CANopen valve (CiA 408) the gateway starts, configures and watches."""
+
+    node_id: int
+    eds: Path  # its object dictionary
+    heartbeat_ms: int = 100  # the producer heartbeat time the gateway sets (0x1017)
+    heartbeat_timeout_ms: int = 350  # no heartbeat for this long: the valve is lost
+    start_timeout_s: float = 5.0  # for each step of the start (SDO, NMT, heartbeat)
+
+
+@dataclass(frozen=True)
 class DeviceProfile:
     """A validated profile; :func:`load_profile` builds it."""
 
@@ -137,6 +150,7 @@ class DeviceProfile:
     source: str = "<profile>"
     db: cantools.database.can.Database | None = field(default=None, compare=False,
                                                       repr=False)
+    canopen: CanopenSpec | None = None
 
     def message_of(self, quantity: str) -> str | None:
         m = self.inputs.get(quantity) or self.outputs.get(quantity)
@@ -179,7 +193,7 @@ def profile_from_dict(data: dict, path: Path, dbc: str | Path | None = None,
     def fail(where: str, why: str) -> ConfigError:
         return ConfigError(f"{src}: {where}: {why}")
 
-    _only(data, {"device", "messages", "inputs", "outputs"}, "", fail)
+    _only(data, {"device", "messages", "inputs", "outputs", "canopen"}, "", fail)
     device = _table(data, "device", fail)
     _only(device, {"name", "dbc", "sync", "command_full_scale_v"}, "[device]", fail)
     if "dbc" not in device and dbc is None and db is None:
@@ -236,10 +250,39 @@ def profile_from_dict(data: dict, path: Path, dbc: str | Path | None = None,
     outputs = _maps(_table(data, "outputs", fail), OUTPUTS, "outputs", names, full_scale, fail)
     for m in (*inputs.values(), *outputs.values()):
         messages.setdefault(m.message, MessageSpec(m.message, "none"))
+    co = _canopen(data.get("canopen"), path, fail)
     profile = DeviceProfile(str(device.get("name", path.stem)), dbc_path, inputs, outputs,
-                            messages, sync, float(full_scale), src, db)
+                            messages, sync, float(full_scale), src, db, co)
     _check_layout(profile, names, fail)
     return profile
+
+
+def _canopen(spec: Any, path: Path, fail) -> CanopenSpec | None:
+    if spec is None:
+        return None
+    if not isinstance(spec, dict):
+        raise fail("[canopen]", "must be a table")
+    _only(spec, {"node_id", "eds", "heartbeat_ms", "heartbeat_timeout_ms", "start_timeout_s"},
+          "[canopen]", fail)
+    for key in ("node_id", "eds"):
+        if key not in spec:
+            raise fail("[canopen]", f"missing key {key!r}")
+    node_id = spec["node_id"]
+    if isinstance(node_id, bool) or not isinstance(node_id, int) or not 1 <= node_id <= 127:
+        raise fail("[canopen] node_id", f"must be 1..127, got {node_id!r}")
+    eds = path.parent / str(spec["eds"])
+    if not eds.is_file():
+        raise fail("[canopen] eds", f"no such file {eds}")
+    out = CanopenSpec(node_id, eds)
+    for key, kind in (("heartbeat_ms", int), ("heartbeat_timeout_ms", int),
+                      ("start_timeout_s", (int, float))):
+        v = spec.get(key, getattr(out, key))
+        if isinstance(v, bool) or not isinstance(v, kind) or not (0 < v < 65536):
+            raise fail(f"[canopen] {key}", f"must be a number > 0, got {v!r}")
+        out = replace(out, **{key: v})
+    if out.heartbeat_timeout_ms <= out.heartbeat_ms:
+        raise fail("[canopen] heartbeat_timeout_ms", "must be longer than heartbeat_ms")
+    return out
 
 
 def _check_layout(p: DeviceProfile, names: dict, fail) -> None:
@@ -289,7 +332,8 @@ def _maps(table: dict, allowed: dict, section: str, names: dict, full_scale: flo
             raise fail(where, f"unknown quantity (known: {', '.join(allowed)})")
         if not isinstance(spec, dict):
             raise fail(where, "must be a table {message = ..., signal = ...}")
-        extra = {"valid"} if q == "velocity" else ({"following"} if q == "valve_state" else set())
+        extra = {"velocity": {"valid"}, "valve_state": {"following"},
+                 "mode": {"values"}}.get(q, set())
         _only(spec, {"message", "signal", "unit", "scale", "offset", "sign", *extra}, where, fail)
         for key in ("message", "signal"):
             if not isinstance(spec.get(key), str):
@@ -326,8 +370,13 @@ def _maps(table: dict, allowed: dict, section: str, names: dict, full_scale: flo
         following = spec.get("following", 1)
         if isinstance(following, bool) or not isinstance(following, int):
             raise fail(f"{where} following", f"must be an integer, got {following!r}")
+        values = spec.get("values", [0, 1, 2])
+        if not (isinstance(values, list) and len(values) == 3 and
+                all(isinstance(v, int) and not isinstance(v, bool) for v in values)):
+            raise fail(f"{where} values", f"must be 3 integers (null, control, stop), got "
+                                          f"{values!r}")
         out[q] = SignalMap(q, msg.name, sig.name, unit, factor, nums["scale"], nums["offset"],
-                           nums["sign"], valid, following)
+                           nums["sign"], valid, following, tuple(values))
     return out
 
 

@@ -36,6 +36,7 @@ FLAG_SENSOR = 1 << 7  # a reading out of range, jumping or stuck
 FLAG_SUPPLY_LOW = 1 << 8  # supply below supply_low_fraction: degraded
 FLAG_VALVE = 1 << 9  # the valve does not follow the commands
 FLAG_BUS = 1 << 10  # send or receive errors on the bus
+FLAG_VALVE_LOST = 1 << 11  # a CANopen valve's heartbeat is late or it left OPERATIONAL
 
 #: Largest alive-counter step still taken as "frames lost" rather than "out of order".
 MAX_DELTA_COUNTER = 7

@@ -158,8 +158,13 @@ def _cmd_run(args: argparse.Namespace) -> int:
     # A valve listens to its command and the gateway's status only: on SocketCAN the
     # kernel drops the rest, so other traffic (a flood) costs this process nothing.
     if getattr(args, "can_filters", None) is None:  # can.cli's --filter, if given, wins
+        ids = {codec.command.frame_id, codec.gateway_status_id}
+        if codec.cia408:  # and the valve's NMT commands and SDO requests
+            from .cia408 import DEFAULT_NODE_ID
+
+            ids |= {0x000, 0x600 + DEFAULT_NODE_ID}
         args.can_filters = [{"can_id": fid, "can_mask": 0x7FF, "extended": False}
-                            for fid in (codec.command.frame_id, codec.gateway_status_id)]
+                            for fid in sorted(ids)]
     bus = open_bus(args)
     emulator = Emulator(bus, codec, plant, options, faults=scenario)
     error = None

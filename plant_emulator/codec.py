@@ -1,7 +1,8 @@
 """The plant emulator's only place where CAN frames are built and parsed, from the DBC.
 
 The mirror of the gateway's codec: it encodes what a valve and its sensors send
-(Encoder, Pressures, ValveStatus, PlantTruth) and decodes the ValveCommand. E2E
+(Encoder, Pressures, ValveStatus, PlantTruth) and decodes the ValveCommand (or, with a
+CiA 408 DBC, the valve's TPDO1 and RPDO1). E2E
 protection is AUTOSAR profile 2 style as the DBC's comment states: CRC8 (0x2F) in byte 0
 over bytes 1..7 and the data ID ``(frame_id + 16 counter) mod 256``, alive counter in the
 low nibble of byte 1.
@@ -23,6 +24,10 @@ DEFAULT_DBC = Path(__file__).resolve().parents[1] / "dbc" / "hydraulic_hil.dbc"
 TRUTH_NAMES = ("I", "f", "Bf", "d1n", "inv_beta", "d21n", "d22n")
 STATE_NULL, STATE_FOLLOWING, STATE_FAULT = 0, 1, 2
 MODE_NULL, MODE_CONTROL, MODE_STOP = 0, 1, 2
+#: A DBC with these messages has a CANopen CiA 408 valve instead of the project's.
+CIA408_RPDO, CIA408_TPDO = "RPDO1_Valve", "TPDO1_Valve"
+#: CiA 408 control word bits 0-2 (Disabled, Hold, device Mode active) -> command mode.
+CONTROL_WORD_MODES = {0b111: MODE_CONTROL, 0b011: MODE_NULL}  # any other: DISABLED, stop
 
 
 class CommandError(PlantEmulatorError):
@@ -65,8 +70,9 @@ def load_dbc(path: str | Path | None = None) -> cantools.database.can.Database:
         raise ConfigError(f"cannot read DBC {path}: {exc.strerror}") from exc
     except Exception as exc:  # cantools raises several parser errors
         raise ConfigError(f"{path}: invalid DBC: {exc}") from exc
-    for name in ("ValveCommand", "Encoder", "Pressures", "ValveStatus", "PlantTruth",
-                 "GatewayStatus"):
+    cia408 = any(m.name == CIA408_RPDO for m in db.messages)
+    valve = (CIA408_RPDO, CIA408_TPDO) if cia408 else ("ValveCommand", "ValveStatus")
+    for name in (*valve, "Encoder", "Pressures", "PlantTruth", "GatewayStatus"):
         try:
             db.get_message_by_name(name)
         except KeyError:
@@ -83,15 +89,21 @@ class ValveCommandFrame:
 
 
 class PlantCodec:
-    """Encode the plant's frames, decode valve commands."""
+    """Encode the plant's frames, decode valve commands.
+
+    With a CiA 408 DBC (``dbc/cia408_valve.dbc``) the valve's frames are its PDOs: the
+    command is RPDO1 (control word, spool setpoint), the status TPDO1 (status word,
+    actual spool position), 16384 = 100 % = 10 V; :attr:`cia408` says which.
+    """
 
     def __init__(self, db: cantools.database.can.Database) -> None:
         m = db.get_message_by_name
         self.db = db
-        self.command = m("ValveCommand")
+        self.cia408 = any(msg.name == CIA408_RPDO for msg in db.messages)
+        self.command = m(CIA408_RPDO if self.cia408 else "ValveCommand")
         self.encoder = m("Encoder")
         self.pressures = m("Pressures")
-        self.valve_status = m("ValveStatus")
+        self.valve_status = m(CIA408_TPDO if self.cia408 else "ValveStatus")
         self.truth = m("PlantTruth")
         self.gateway_status_id = m("GatewayStatus").frame_id
         self._p_max = self.pressures.get_signal_by_name("PressureA").maximum
@@ -99,6 +111,11 @@ class PlantCodec:
 
     def cycle_s(self, name: str) -> float:
         return self.db.get_message_by_name(name).cycle_time / 1000.0
+
+    @property
+    def status_cycle_s(self) -> float:
+        """The valve status frame's cycle (ValveStatus, or the CiA 408 TPDO1's)."""
+        return self.valve_status.cycle_time / 1000.0
 
     def _build(self, msg, counter: int, values: dict) -> bytes:
         values["E2E_CRC"] = 0
@@ -125,6 +142,13 @@ class PlantCodec:
             "SpoolPosition": min(max(spool_v, -10.0), 10.0),
             "CommandsMissed": min(missed, 65535), "CommandsInvalid": min(invalid, 65535)})
 
+    def encode_valve_tpdo(self, status_rmhd: int, lockstep: bool, spool_v: float) -> bytes:
+        """CiA 408 TPDO1: status word bits 0-3 and the emulator's bit 14, actual spool
+        position in % (10 V = 100 %)."""
+        return self.valve_status.encode({
+            "StatusRMHD": status_rmhd, "StatusLocal": 0, "StatusLockstep": int(lockstep),
+            "SplActualValue": min(max(10.0 * spool_v, -100.0), 100.0)}, strict=False)
+
     def encode_truth(self, counter: int, index: int, value: float) -> bytes:
         return self._build(self.truth, counter, {"Index": index,
                                                  f"True_{TRUTH_NAMES[index]}": float(value)})
@@ -136,6 +160,8 @@ class PlantCodec:
         ------
         CommandLengthError, CommandCrcError, CommandError
         """
+        if self.cia408:
+            return self._decode_rpdo(data)
         fid = self.command.frame_id
         if len(data) != 8:
             raise CommandLengthError(f"valve command has {len(data)} bytes, expected 8")
@@ -146,3 +172,16 @@ class PlantCodec:
         if not math.isfinite(u) or abs(u) > 10.0 + 1e-9:
             raise CommandError(f"valve command {u} V out of range")
         return ValveCommandFrame(s["E2E_Counter"], s["Mode"], u, s["SourceCounter"])
+
+    def _decode_rpdo(self, data: bytes) -> ValveCommandFrame:
+        """CiA 408 RPDO1 as a command: the control word's mode, the setpoint in volts;
+        no counter (``-1``: the sample it answers is the latest one sent)."""
+        if len(data) != self.command.length:
+            raise CommandLengthError(f"RPDO1 has {len(data)} bytes, expected "
+                                     f"{self.command.length}")
+        s = self.command.decode(data, decode_choices=False)
+        mode = CONTROL_WORD_MODES.get(s["ControlWord"] & 0b111, MODE_STOP)
+        u = 0.1 * s["SplSetpoint"]
+        if not math.isfinite(u) or abs(u) > 10.0 + 1e-9:
+            raise CommandError(f"RPDO1 setpoint {u} V out of range")
+        return ValveCommandFrame(-1, mode, u, -1)

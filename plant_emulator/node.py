@@ -27,7 +27,7 @@ import threading
 import time
 from array import array
 from collections import Counter
-from dataclasses import asdict, dataclass, field
+from dataclasses import asdict, dataclass, field, replace
 from typing import Callable
 
 import can
@@ -35,6 +35,7 @@ import numpy as np
 
 from .codec import (MODE_CONTROL, MODE_STOP, STATE_FOLLOWING, STATE_NULL, TRUTH_NAMES, CommandError,
                     PlantCodec, protect)
+from .cia408 import Cia408Valve
 from .faults import FaultInjector, Scenario
 from .params import PlantEmulatorError
 from .sensors import SensedPlant
@@ -121,7 +122,9 @@ class Emulator:
         self.opt = options
         self.clock = clock
         self.period_s = codec.cycle_s("Encoder")
-        self.status_every = max(1, round(codec.cycle_s("ValveStatus") / self.period_s))
+        self.status_every = max(1, round(codec.status_cycle_s / self.period_s))
+        #: With a CiA 408 DBC: the CANopen side of the valve (NMT, SDO, heartbeat).
+        self.valve = Cia408Valve(bus) if codec.cia408 else None
         self.truth_every = max(1, round(codec.cycle_s("PlantTruth") / self.period_s))
         self.stats = EmulatorStats()
         self._truth = [plant.true_parameters()[n] for n in TRUTH_NAMES]
@@ -160,6 +163,9 @@ class Emulator:
         if msg.is_error_frame or msg.is_remote_frame:
             self.stats.bad_frames["error_or_remote"] += 1
             return
+        if self.valve is not None and msg.arbitration_id in self.valve.ids:
+            self.valve.notify(msg)  # NMT command or SDO request: the CANopen stack's
+            return
         if msg.arbitration_id != self.codec.command.frame_id or msg.is_extended_id:
             return  # not for the valve: other traffic is normal on a shared bus
         log.log(FRAME_LOG_LEVEL, "rx %s", msg)
@@ -168,6 +174,10 @@ class Emulator:
         except CommandError as exc:
             self.stats.bad_frames[exc.kind] += 1
             return
+        if self.valve is not None:  # a PDO names no sample: it answers the latest
+            if not self.valve.accept(cmd.mode):
+                return
+            cmd = replace(cmd, counter=0, source_counter=self._sent_counter & 0x0F)
         self.stats.commands += 1
         sc = cmd.source_counter
         if not self._answered[sc]:
@@ -212,11 +222,14 @@ class Emulator:
             self.plant.plant.supply_pressure_pa = ps
         frames = []
         # Status first, so that a gateway knows the plant's clock before the first sample.
-        if self._k % self.status_every == 0:
+        if self._k % self.status_every == 0 and self.valve is None:
             frames.append((self.codec.valve_status.frame_id, self.codec.encode_valve_status(
                 self._status_counter, self._state, self.opt.mode == "lockstep",
                 self._spool_v(), self.stats.missed_periods, sum(self.stats.bad_frames.values()))))
             self._status_counter += 1
+        elif self._k % self.status_every == 0 and self.valve.operational:  # TPDO1
+            frames.append((self.codec.valve_status.frame_id, self.codec.encode_valve_tpdo(
+                self.valve.status_rmhd, self.opt.mode == "lockstep", self._spool_v())))
         r = self.plant.read()
         k = self._k & 0x0F
         fault = self.faults.sensor
@@ -293,6 +306,8 @@ class Emulator:
                 if msg.arbitration_id == self.codec.command.frame_id:
                     self.on_message(msg)
                 return
+            if msg is not None and self.valve is not None:
+                self.on_message(msg)  # a CANopen valve is configured before the loop
 
     def run(self, stop: threading.Event) -> EmulatorStats:
         """Run until ``stop`` is set or the duration is reached; return the statistics.
@@ -302,10 +317,14 @@ class Emulator:
         BusDown
             When the interface goes away; ``stats`` holds the run up to then.
         """
+        if self.valve is not None:
+            self.valve.boot()
         start = self.clock()
         try:
             self._run(stop, start)
         finally:
+            if self.valve is not None:
+                self.valve.close()
             self.stats.wall_s = self.clock() - start
             self.stats.faults_injected = dict(self.faults.injected)
             self.stats.final_state = {STATE_NULL: "null", STATE_FOLLOWING: "following"}.get(

@@ -425,3 +425,38 @@ def test_an_unarmed_or_dry_gateway_puts_nothing_on_the_bus(tmp_path, mode):
     logged = [m for m in can.LogReader(str(log)) if m.arbitration_id == 0x080]
     assert len(logged) > 300  # it computed and logged every command
     assert json.loads(report.read_text())["dry_run"] is True
+
+
+def test_cia408_valve_over_socketcan(tmp_path):
+    """The CiA 408 profile between two processes on vcan0: the gateway starts the
+    emulated valve (NMT, SDO over the kernel's socket), the valve's heartbeat goes out
+    through python-can's cyclic sender (the kernel's broadcast manager), the loop tracks
+    within 2 times what `gateway simulate` gives on the project's own frames."""
+    duration = 3.0
+    capture = tmp_path / "candump.log"
+    dump = subprocess.Popen(["candump", "-L", "vcan0"], stdout=open(capture, "w"))
+    plant = emulator("--dbc", "dbc/cia408_valve.dbc", "--duration", str(duration + 1))
+    report = tmp_path / "report.json"
+    gw = subprocess.run([sys.executable, "-m", "gateway", "run", "-i", "socketcan", "-c", "vcan0",
+                         *ARMED, "--profile", "dbc/cia408_valve.profile.toml", "--duration",
+                         str(duration), "--report", str(report)],
+                        capture_output=True, text=True, timeout=1200)
+    assert gw.returncode == 0, gw.stderr
+    stop(plant)
+    time.sleep(0.5)
+    dump.send_signal(signal.SIGINT)
+    dump.wait(timeout=30)
+    rep = json.loads(report.read_text())
+    assert rep["loop"]["cycles"] == 3000 and rep["loop"]["valve_lost_events"] == 0
+    assert rep["loop"]["safe_state_entries"] == 0 and rep["loop"]["valve_faults"] == 0
+    sim = simulate(load_config(), "diarc", make_plant("dbc", 0), duration, "dbc")
+    e_sim = float(np.nanmax(np.abs(sim.error_rad)))
+    print(f"max |e|: CiA 408 over vcan0 {rep['tracking']['max_abs_error_rad']:.4e} rad, "
+          f"simulate {e_sim:.4e} rad")
+    assert rep["tracking"]["max_abs_error_rad"] <= 2.0 * e_sim
+    frames = list(can.LogReader(str(capture)))
+    nmt = [bytes(m.data) for m in frames if m.arbitration_id == 0]
+    assert nmt == [bytes([0x80, 16]), bytes([0x01, 16]), bytes([0x02, 16])]
+    assert any(m.arbitration_id == 0x590 for m in frames)  # SDO answers
+    assert len([m for m in frames if m.arbitration_id == 0x710]) >= 2  # heartbeats
+    assert len([m for m in frames if m.arbitration_id == 0x210]) >= 3000  # RPDO1
