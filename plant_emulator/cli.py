@@ -171,7 +171,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     try:
         print(f"plant emulator: {args.mode}, sensing {args.sensing}, "
               f"period {codec.cycle_s('Encoder') * 1e3:g} ms, "
-              f"{len(scenario.faults)} faults scheduled", file=sys.stderr)
+              f"{len(scenario.faults)} faults scheduled"
+              f"{', valve CiA 408 (CANopen node 16)' if codec.cia408 else ''}", file=sys.stderr)
         emulator.run(stop)
     except BusDown as exc:
         error = exc
@@ -222,7 +223,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="periods without a valid command before the spool returns to null")
     r.add_argument("--lockstep-timeout", type=float, default=1.0,
                    help="wall seconds to wait for a command in lockstep (default 1)")
-    r.add_argument("--dbc", default=None, help="DBC file (default: the project's)")
+    r.add_argument("--dbc", default=None,
+                   help="DBC file (default: the project's; dbc/cia408_valve.dbc makes the "
+                        "valve a CiA 408 CANopen node, 16)")
     r.add_argument("--stats-json", help="write the final statistics to this file")
     r.add_argument("--faults", metavar="SCENARIO.toml",
                    help="fault injection scenario (TOML [[fault]] tables; see README)")

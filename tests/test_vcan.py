@@ -79,23 +79,29 @@ def wait_for_frames(path, n, timeout=300):
     raise AssertionError(f"{path} did not reach {n} frames")
 
 
-def test_two_processes_lockstep_match_simulate_and_candump(tmp_path):
-    duration = 20.0
+def lockstep_pair(tmp_path, duration, gateway_args=(), emulator_args=()):
+    """The lockstep emulator and ``gateway run`` as two processes on vcan0 with candump
+    beside them, for ``duration`` s; the gateway's report and candump's capture file."""
     capture = tmp_path / "candump.log"
     dump = subprocess.Popen(["candump", "-L", "vcan0"], stdout=open(capture, "w"))
-    plant = emulator("--sensing", "dbc", "--duration", str(duration + 1))
-    log, report = tmp_path / "traffic.blf", tmp_path / "report.json"
+    plant = emulator(*emulator_args, "--duration", str(duration + 1))
+    report = tmp_path / "report.json"
     gw = subprocess.run([sys.executable, "-m", "gateway", "run", "-i", "socketcan", "-c", "vcan0",
-                         *ARMED, "--duration", str(duration), "--log", str(log), "--report",
-                         str(report)],
-                        capture_output=True, text=True, timeout=1800)
+                         *ARMED, "--duration", str(duration), "--report", str(report),
+                         *gateway_args], capture_output=True, text=True, timeout=1800)
     assert gw.returncode == 0, gw.stderr
     stop(plant)
     time.sleep(0.5)
     dump.send_signal(signal.SIGINT)
     dump.wait(timeout=30)
+    return json.loads(report.read_text()), capture
 
-    rep = json.loads(report.read_text())
+
+def test_two_processes_lockstep_match_simulate_and_candump(tmp_path):
+    duration = 20.0
+    log = tmp_path / "traffic.blf"
+    rep, capture = lockstep_pair(tmp_path, duration, ("--log", str(log)),
+                                 ("--sensing", "dbc"))
     assert rep["plant_clock"] == "lockstep" and rep["loop"]["cycles"] == 20000
     assert rep["loop"]["safe_state_entries"] == 0 and rep["loop"]["crc_errors"] == 0
 
@@ -433,20 +439,9 @@ def test_cia408_valve_over_socketcan(tmp_path):
     through python-can's cyclic sender (the kernel's broadcast manager), the loop tracks
     within 2 times what `gateway simulate` gives on the project's own frames."""
     duration = 3.0
-    capture = tmp_path / "candump.log"
-    dump = subprocess.Popen(["candump", "-L", "vcan0"], stdout=open(capture, "w"))
-    plant = emulator("--dbc", "dbc/cia408_valve.dbc", "--duration", str(duration + 1))
-    report = tmp_path / "report.json"
-    gw = subprocess.run([sys.executable, "-m", "gateway", "run", "-i", "socketcan", "-c", "vcan0",
-                         *ARMED, "--profile", "dbc/cia408_valve.profile.toml", "--duration",
-                         str(duration), "--report", str(report)],
-                        capture_output=True, text=True, timeout=1200)
-    assert gw.returncode == 0, gw.stderr
-    stop(plant)
-    time.sleep(0.5)
-    dump.send_signal(signal.SIGINT)
-    dump.wait(timeout=30)
-    rep = json.loads(report.read_text())
+    rep, capture = lockstep_pair(tmp_path, duration,
+                                 ("--profile", "dbc/cia408_valve.profile.toml"),
+                                 ("--dbc", "dbc/cia408_valve.dbc"))
     assert rep["loop"]["cycles"] == 3000 and rep["loop"]["valve_lost_events"] == 0
     assert rep["loop"]["safe_state_entries"] == 0 and rep["loop"]["valve_faults"] == 0
     sim = simulate(load_config(), "diarc", make_plant("dbc", 0), duration, "dbc")
