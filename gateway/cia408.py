@@ -8,8 +8,8 @@ and parsed by :mod:`gateway.codec` like any other. The network has no notifier o
 own in the loop: the gateway's node hands it the valve's NMT-side frames (heartbeat,
 SDO responses, EMCY), so one thread reads the bus.
 
-Start (:meth:`ValveLink.start`), before the loop and only when armed: NMT
-pre-operational; SDO: heartbeat producer time (0x1017), device mode 1 "setpoint via
+Start (:meth:`ValveLink.start`), before the loop and only when armed: a heartbeat (or
+boot-up message) from the valve; NMT pre-operational; SDO: heartbeat producer time (0x1017), device mode 1 "setpoint via
 bus" (0x6042), control mode 1 "spool position, open loop" (0x6043), hold setpoint 0
 (0x6314.1), RPDO1 and TPDO1 mapping (0x1400/0x1600, 0x1800/0x1A00); NMT start; a
 heartbeat that says OPERATIONAL. Stop (:meth:`ValveLink.stop`), after the gateway's
@@ -77,14 +77,14 @@ class ValveLink:
         spec, node = self.spec, self.node
         timeout = spec.start_timeout_s
         notifier = can.Notifier(self.network.bus, self.network.listeners, 0.05)
-        step = "NMT pre-operational"
+        step = "a heartbeat or boot-up message (is the valve powered and on the bus?)"
         try:
+            node.nmt.wait_for_heartbeat(timeout)
+            step = "NMT pre-operational"
             node.sdo.RESPONSE_TIMEOUT = timeout
             node.nmt.state = "PRE-OPERATIONAL"
             step = "SDO: heartbeat producer time 0x1017"
             node.sdo[0x1017].raw = spec.heartbeat_ms
-            step = "heartbeat"
-            node.nmt.wait_for_heartbeat(timeout)
             step = "SDO: device mode 0x6042, control mode 0x6043, hold setpoint 0x6314"
             node.sdo[0x6042].raw = DEVICE_MODE_BUS
             node.sdo[0x6043].raw = CONTROL_MODE_SPOOL

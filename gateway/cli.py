@@ -176,10 +176,15 @@ def _run_gateway(args: argparse.Namespace, bus: can.BusABC, stop: threading.Even
         from .cia408 import ValveLink
 
         link = ValveLink(bus, codec.profile.canopen)
-        if not options.dry_run:  # a dry run leaves the valve as it is
-            link.start()
     traffic = open_traffic_log(args.log)
     node = GatewayNode(bus, codec, cfg, options, traffic, valve_link=link)
+    if link is not None and not options.dry_run:  # a dry run leaves the valve alone
+        try:  # once the node is built (seconds on a slow machine), just before the loop
+            link.start()
+        except BaseException:
+            if traffic is not None:
+                traffic.stop()
+            raise
     if start_peer is not None:  # start the plant only now that the gateway is ready
         start_peer()
     try:

@@ -540,7 +540,8 @@ class GatewayNode:
 
     def _discard_backlog(self) -> None:
         """Frames that arrived before the loop started (while the process started up)
-        are logged and counted, never acted on: answering them would only be late."""
+        are logged and counted, never acted on: answering them would only be late (a
+        CANopen valve's heartbeats and SDO answers still go to its link)."""
         while True:
             try:
                 msg = self.bus.recv(timeout=0.0)
@@ -551,6 +552,8 @@ class GatewayNode:
             self.counts["frames_before_start"] += 1
             if self.traffic_log is not None:
                 self.traffic_log.on_message_received(msg)
+            if msg.arbitration_id in self._link_ids:
+                self.valve_link.notify(msg)  # a heartbeat is news whenever it came
 
     def _recv(self) -> can.Message | None:
         timeout = self.period_s

@@ -23,9 +23,10 @@ CIA_DBC = str(DBC_DIR / "cia408_valve.dbc")
 
 
 def run_loop(tmp_path, channel, *args, dbc=None, profile=PROFILE, during=None,
-             duration="3", mode="lockstep"):
+             duration="3", mode="lockstep", settle=None):
     """``gateway run`` against an emulator thread; the gateway's report, the emulator,
-    and every frame a capture of the bus saw."""
+    and every frame a capture of the bus saw. ``during(emulator)`` runs once the loop
+    does; the emulator stops once ``settle(emulator)`` holds (at most 5 s)."""
     capture = can.Bus(interface="virtual", channel=channel)
     plant_bus = can.Bus(interface="virtual", channel=channel)
     thread, stop, emulator = start_in_thread(plant_bus, mode=mode, duration_s=60.0,
@@ -43,6 +44,9 @@ def run_loop(tmp_path, channel, *args, dbc=None, profile=PROFILE, during=None,
         code = main(["run", "-i", "virtual", "-c", channel, *profile_args, "--duration",
                      duration, "--report", str(report), *args])
     finally:
+        end = time.monotonic() + 5.0
+        while settle is not None and not settle(emulator) and time.monotonic() < end:
+            time.sleep(0.01)  # the emulator's thread still reading the gateway's last
         stop.set()
         thread.join(timeout=5)
         plant_bus.shutdown()
@@ -55,8 +59,9 @@ def test_the_loop_on_a_cia408_valve_tracks_as_on_the_projects_own(tmp_path):
     code, own, _, _ = run_loop(tmp_path, "own-valve", "--arm", "--preflight", "0",
                                profile=None)
     assert code == 0
-    code, co, emulator, seen = run_loop(tmp_path, "cia408", "--arm", "--preflight", "0",
-                                        dbc=CIA_DBC)
+    code, co, emulator, seen = run_loop(
+        tmp_path, "cia408", "--arm", "--preflight", "0", dbc=CIA_DBC,
+        settle=lambda emulator: emulator.valve.node.nmt.state == "STOPPED")
     assert code == 0 and co["error"] is None and co["profile"] == "CiA 408 valve, node 16"
     loop = co["loop"]
     assert loop["cycles"] == own["loop"]["cycles"] == 3000
@@ -108,7 +113,7 @@ def test_a_valve_that_does_not_answer_is_a_clear_error(tmp_path, capsys):
     assert main(["run", "-i", "virtual", "-c", "nobody", "--profile", str(quick), "--arm",
                  "--preflight", "0", "--duration", "0.1"]) == 2
     err = capsys.readouterr().err
-    assert "CANopen valve node 16: SDO: heartbeat producer time 0x1017 failed" in err
+    assert "CANopen valve node 16: a heartbeat or boot-up message" in err and "failed" in err
 
 
 @pytest.mark.parametrize("old, new, message", [

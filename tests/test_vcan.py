@@ -11,6 +11,7 @@ import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import can
 import cantools
@@ -66,12 +67,12 @@ def stop(proc, sig=signal.SIGINT, timeout=60):
     return proc.returncode, out, err
 
 
-def wait_for_frames(path, n, timeout=300):
-    """Wait until a text traffic log holds ``n`` lines (the loop is running)."""
+def wait_for_frames(path, n, timeout=300, pattern=""):
+    """Wait until a text traffic log holds ``n`` lines (containing ``pattern``)."""
     end = time.monotonic() + timeout
     while time.monotonic() < end:
         try:
-            if sum(1 for _ in open(path)) >= n:
+            if sum(pattern in line for line in open(path)) >= n:
                 return
         except OSError:
             pass
@@ -79,12 +80,14 @@ def wait_for_frames(path, n, timeout=300):
     raise AssertionError(f"{path} did not reach {n} frames")
 
 
-def lockstep_pair(tmp_path, duration, gateway_args=(), emulator_args=()):
+def lockstep_pair(tmp_path, duration, gateway_args=(), emulator_args=(), wait_for=None):
     """The lockstep emulator and ``gateway run`` as two processes on vcan0 with candump
     beside them, for ``duration`` s; the gateway's report and candump's capture file."""
     capture = tmp_path / "candump.log"
     dump = subprocess.Popen(["candump", "-L", "vcan0"], stdout=open(capture, "w"))
     plant = emulator(*emulator_args, "--duration", str(duration + 1))
+    if wait_for:  # a frame the emulator sends before any gateway (a CANopen heartbeat)
+        wait_for_frames(capture, 1, pattern=wait_for)
     report = tmp_path / "report.json"
     gw = subprocess.run([sys.executable, "-m", "gateway", "run", "-i", "socketcan", "-c", "vcan0",
                          *ARMED, "--duration", str(duration), "--report", str(report),
@@ -439,9 +442,17 @@ def test_cia408_valve_over_socketcan(tmp_path):
     through python-can's cyclic sender (the kernel's broadcast manager), the loop tracks
     within 2 times what `gateway simulate` gives on the project's own frames."""
     duration = 3.0
-    rep, capture = lockstep_pair(tmp_path, duration,
-                                 ("--profile", "dbc/cia408_valve.profile.toml"),
-                                 ("--dbc", "dbc/cia408_valve.dbc"))
+    # TCG stalls the whole VM for a few hundred ms now and then: a consumer heartbeat
+    # time of 2 s here (350 ms in the shipped profile), so a stall is not a lost valve.
+    profile = tmp_path / "cia408_valve.profile.toml"
+    profile.write_text(Path("dbc/cia408_valve.profile.toml").read_text()
+                       .replace('"cia408_valve.', f'"{Path("dbc").resolve()}/cia408_valve.')
+                       .replace("heartbeat_timeout_ms = 350", "heartbeat_timeout_ms = 2000"))
+    rep, capture = lockstep_pair(tmp_path, duration, ("--profile", str(profile)),
+                                 ("--dbc", "dbc/cia408_valve.dbc"), wait_for=" 710#")
+    frames = list(can.LogReader(str(capture)))
+    beats = [m.timestamp for m in frames if m.arbitration_id == 0x710]
+    print(f"{len(beats)} heartbeats, largest gap {1e3 * max(np.diff(beats)):.0f} ms")
     assert rep["loop"]["cycles"] == 3000 and rep["loop"]["valve_lost_events"] == 0
     assert rep["loop"]["safe_state_entries"] == 0 and rep["loop"]["valve_faults"] == 0
     sim = simulate(load_config(), "diarc", make_plant("dbc", 0), duration, "dbc")
@@ -449,7 +460,6 @@ def test_cia408_valve_over_socketcan(tmp_path):
     print(f"max |e|: CiA 408 over vcan0 {rep['tracking']['max_abs_error_rad']:.4e} rad, "
           f"simulate {e_sim:.4e} rad")
     assert rep["tracking"]["max_abs_error_rad"] <= 2.0 * e_sim
-    frames = list(can.LogReader(str(capture)))
     nmt = [bytes(m.data) for m in frames if m.arbitration_id == 0]
     assert nmt == [bytes([0x80, 16]), bytes([0x01, 16]), bytes([0x02, 16])]
     assert any(m.arbitration_id == 0x590 for m in frames)  # SDO answers
