@@ -152,10 +152,6 @@ class DeviceProfile:
                                                       repr=False)
     canopen: CanopenSpec | None = None
 
-    def message_of(self, quantity: str) -> str | None:
-        m = self.inputs.get(quantity) or self.outputs.get(quantity)
-        return None if m is None else m.message
-
     def integrity(self, message: str) -> str:
         spec = self.messages.get(message)
         return "none" if spec is None else spec.integrity
