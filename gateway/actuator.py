@@ -17,32 +17,32 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from .config import ActuatorConfig
+from .config import ActuatorConfig, ValveConfig
 
 # The actuator's constants, in the flat array the compiled functions take
 # (``Actuator.constants``): areas S1, S2 (m^2); valve flow gain kq (m^3/(s V sqrt(Pa)));
 # command limit (V); transition pressure squared (Pa^2); tank pressure (Pa); linkage
 # a*b, a^2+b^2 (m^2), rod length at q = 0 (m), phi0 (rad); dead volumes A, B (m^3);
-# gravity torque at q = 0 (N m); friction smoothing velocity (rad/s).
-(_S1, _S2, _KQ, _UMAX, _PCR2, _PT, _AB, _A2B2, _LC0, _PHI0, _VA0, _VB0, _G0,
- EPS) = range(14)
+# friction smoothing velocity (rad/s).
+(_S1, _S2, _KQ, _UMAX, _PCR2, _PT, _AB, _A2B2, _LC0, _PHI0, _VA0, _VB0,
+ EPS) = range(13)
 
 
 @njit(cache=True)
 def kinematics(c: np.ndarray, q: float) -> tuple:  # pragma: no cover - compiled
-    """``(Jx, dJx/dq, V1, V2, G, dG/dq)`` at angle ``q`` (rad): see :class:`Kinematics`.
+    """``(Jx, dJx/dq, V1, V2)`` at angle ``q`` (rad): see :class:`Kinematics`.
 
     ``Lc = sqrt(a^2 + b^2 - 2 a b cos(q + phi0))`` is the cylinder's length, so
     ``Jx = a b sin(q + phi0) / Lc``; the chambers' volumes grow and shrink by ``S1 x``
-    and ``S2 x`` with the stroke ``x = Lc - Lc(0)``; gravity is ``G0 cos q``.
+    and ``S2 x`` with the stroke ``x = Lc - Lc(0)``. Gravity, ``G0 cos q``, is not
+    geometry: its amplitude ``G0`` is estimated (a payload changes it).
     """
     phi = q + c[_PHI0]
     lc = math.sqrt(c[_A2B2] - 2.0 * c[_AB] * math.cos(phi))
     jx = c[_AB] * math.sin(phi) / lc
     djx = (c[_AB] * math.cos(phi) - jx * jx) / lc
     x = lc - c[_LC0]
-    return (jx, djx, c[_VA0] + c[_S1] * x, c[_VB0] - c[_S2] * x,
-            c[_G0] * math.cos(q), -c[_G0] * math.sin(q))
+    return jx, djx, c[_VA0] + c[_S1] * x, c[_VB0] - c[_S2] * x
 
 
 @njit(cache=True)
@@ -97,16 +97,12 @@ class Kinematics:
         ``d Jx / dq`` (m/rad^2).
     v1, v2 : float
         Chamber volumes (m^3).
-    gravity_nm, dgravity_nm_rad : float
-        Gravity torque ``G(q)`` (N m) and its derivative (N m/rad).
     """
 
     jx: float
     djx: float
     v1: float
     v2: float
-    gravity_nm: float
-    dgravity_nm_rad: float
 
 
 class Actuator:
@@ -126,7 +122,7 @@ class Actuator:
             self.s1, self.s2, self.kq, self.u_max, cfg.valve_transition_pressure_pa**2,
             cfg.tank_pressure_pa, ab, a2b2, math.sqrt(a2b2 - 2 * ab * math.cos(cfg.linkage_phi0_rad)),
             cfg.linkage_phi0_rad, cfg.dead_volume_a_m3, cfg.dead_volume_b_m3,
-            cfg.gravity_torque_nm, cfg.friction_smoothing_rad_s])
+            cfg.friction_smoothing_rad_s])
         #: Supply pressure (Pa) of the valve map: the configured one, or the measured one
         #: while the gateway runs degraded on a low supply.
         self.supply_pressure_pa = cfg.supply_pressure_pa
@@ -161,3 +157,99 @@ class Actuator:
     def command_for_flow(self, q_ld: float, p1: float, p2: float, v1: float, v2: float) -> float:
         """:func:`command_for_flow` at the current supply pressure."""
         return command_for_flow(self.constants, q_ld, p1, p2, v1, v2, self.supply_pressure_pa)
+
+
+class SpoolModel:
+    """The controller's model of the valve's spool, and the command that shapes it.
+
+    The spool (order ``n`` of :class:`~gateway.config.ValveConfig`: 1, a lag
+    ``1/(tau s + 1)``; 2, ``wn^2/(s^2 + 2 zeta wn s + wn^2)``) takes the command ``u``
+    (V) to the spool position ``xv`` (V: the orifice opening in command volts, which is
+    what the valve map uses). Sampled with the command held over each period ``T``
+    (zero-order hold, exact) it is ``G(z) = N(z)/D(z)``, ``D(z) = z^n + a1 z^(n-1) + ...
+    + an``, ``N(z) = b1 z^(n-1) + ... + bn`` (``N(1) = D(1)``: unit static gain). The model
+    is kept in the coordinates ``xi`` with ``D(z) xi = u`` and ``xv = N(z) xi``.
+
+    Compensation: the law asks for a spool position ``xv_d`` (the opening that gives the
+    flow it wants). The command ``u = K D(z)/Df(z) xv_d`` makes the modelled spool answer
+    ``xv = K N(z)/Df(z) xv_d``, where ``Df`` has the sampled poles of the same spool
+    ``compensation_hz / bandwidth_hz`` times faster and ``K = Df(1)/N(1)`` keeps the static
+    gain 1. Since ``D(z) xi = u``, the command is
+    ``u_k = K xv_d,k + sum_i (a_i - af_i) xi_(k+n-i)``: no state beyond the model's own.
+    The model advances with the command as actually held (saturated, limited, quantised:
+    :meth:`advance`), so the compensation cannot wind up, and :attr:`position_v` is the
+    spool position that the estimator's flow regressors use. The price is noise: the
+    command's high-frequency gain is ``(compensation_hz / bandwidth_hz)^n``.
+
+    Order 0 (an instant valve) passes the command through and the position is the
+    command held.
+    """
+
+    def __init__(self, cfg: ValveConfig, period_s: float, command_limit_v: float) -> None:
+        self.order = n = int(cfg.order)
+        self.u_max = command_limit_v
+        self.compensating = bool(n and cfg.compensation_hz)
+        self._xi = [0.0] * n  # xi_k .. xi_(k+n-1)
+        self._u = 0.0  # order 0: the command held
+        if n == 0:
+            self._a = self._b = self._af = np.zeros(0)
+            self._k = 1.0
+            return
+        from scipy.signal import cont2discrete  # only where a spool is modelled
+
+        def poles(hz: float) -> np.ndarray:
+            wn = 2.0 * math.pi * hz
+            den = [1.0 / wn, 1.0] if n == 1 else [1.0, 2.0 * cfg.damping * wn, wn * wn]
+            return np.roots(den)
+
+        den = np.real(np.poly(poles(cfg.bandwidth_hz)))
+        num, dend, _ = cont2discrete(([den[-1]], den), period_s, method="zoh")
+        self._a = np.asarray(dend, dtype=float)[1:]  # a1 .. an
+        self._b = np.asarray(num, dtype=float).ravel()[1:]  # b1 .. bn
+        if self.compensating:
+            af = np.real(np.poly(np.exp(poles(cfg.compensation_hz) * period_s)))[1:]
+        else:
+            af = self._a
+        self._af = af
+        self._k = float((1.0 + af.sum()) / self._b.sum())
+
+    @property
+    def position_v(self) -> float:
+        """The modelled spool position now (V): ``N(z) xi`` at the current sample."""
+        if self.order == 0:
+            return self._u
+        xi = self._xi  # xi_k .. xi_(k+n-1); N(z) xi_k = b1 xi_(k+n-1) + ... + bn xi_k
+        return float(sum(b * x for b, x in zip(self._b, reversed(xi))))
+
+    def command(self, spool_wanted_v: float) -> float:
+        """The command (V, saturated) that makes the modelled spool answer
+        ``spool_wanted_v`` as the compensation's filter would."""
+        if not self.compensating:
+            return spool_wanted_v
+        u = self._k * spool_wanted_v
+        for a, af, x in zip(self._a, self._af, reversed(self._xi)):
+            u += (a - af) * x
+        return min(max(u, -self.u_max), self.u_max)
+
+    def advance(self, held_v: float) -> tuple[float, float]:
+        """One period with ``held_v`` (V) held on the valve: the spool position (V) at
+        its start and at its end (an instant valve: ``held_v`` at both)."""
+        if self.order == 0:
+            self._u = held_v
+            return held_v, held_v
+        start = self.position_v
+        xi = self._xi
+        new = min(max(held_v, -self.u_max), self.u_max)
+        for a, x in zip(self._a, reversed(xi)):
+            new -= a * x
+        xi.append(new)
+        del xi[0]
+        return start, self.position_v
+
+    def settle(self, held_v: float) -> None:
+        """At rest with ``held_v`` (V) held for long: after a long gap in the samples."""
+        if self.order == 0:
+            self._u = held_v
+            return
+        x = held_v / (1.0 + float(self._a.sum()))
+        self._xi = [x] * self.order

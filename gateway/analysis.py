@@ -14,8 +14,8 @@ float32 rounding of the ParameterEstimate frame.
 
 Batch fit
 ---------
-Each update leaves the filtered regressions ``tau_1f = phi_1f^T theta[0:4]`` and
-``tau_2f = phi_2f^T theta[4:7]`` (see :mod:`gateway.estimator`). Stacking every sample
+Each update leaves the filtered regressions ``tau_1f = phi_1f^T theta[0:5]`` and
+``tau_2f = phi_2f^T theta[5:8]`` (see :mod:`gateway.estimator`). Stacking every sample
 after the filters' start-up (``WARMUP_FILTER_CONSTANTS`` filter time constants after
 each (re)start) gives two linear least-squares problems, solved with the estimator's
 bounds ``theta_min <= theta <= theta_max`` by :func:`scipy.optimize.lsq_linear`.
@@ -59,7 +59,7 @@ from scipy.linalg import cho_solve, solve_triangular
 from scipy.optimize import lsq_linear
 
 from .actuator import Actuator
-from .config import THETA_NAMES, GatewayConfig
+from .config import FILTER_PERIODS, N_MECH, N_THETA, THETA_NAMES, GatewayConfig, tuning
 from .controller import Diarc, StateEstimate
 from .estimator import Estimator
 from .measurement import Measurement, SampleFeed, StateObserver
@@ -79,8 +79,8 @@ PLOT_POINTS = 4000  # time series are decimated to about this many points for pl
 class Replay:
     """The online estimator run over a recording, one row per sample."""
 
-    theta: np.ndarray  # (n, 7) theta_hat after each sample
-    phi1: np.ndarray  # (n, 4) filtered regressor of the force regression
+    theta: np.ndarray  # (n, 8) theta_hat after each sample
+    phi1: np.ndarray  # (n, 5) filtered regressor of the force regression
     tau1: np.ndarray  # (n,) its filtered output (N m)
     phi2: np.ndarray  # (n, 3) filtered regressor of the flow regression
     tau2: np.ndarray  # (n,) its filtered output (m^2/s)
@@ -97,16 +97,16 @@ def replay(run: Run, cfg: GatewayConfig, progress: Callable[[float], None] | Non
     act = Actuator(cfg.actuator)
     ctrl = Diarc(cfg, act)
     est = ctrl.estimator
-    feed = SampleFeed(StateObserver(cfg.observer.bandwidth_hz, period), ctrl,
+    feed = SampleFeed(StateObserver(tuning(cfg, period).observer_hz, period), ctrl,
                       MAX_DELTA_COUNTER)
     checks = SampleChecks(cfg.supervision, cfg.actuator.supply_pressure_pa,
                           cfg.actuator.tank_pressure_pa, period)
     nominal_supply = cfg.actuator.supply_pressure_pa
-    warmup = int(math.ceil(WARMUP_FILTER_CONSTANTS * cfg.estimator.filter_time_constant_s
+    warmup = int(math.ceil(WARMUP_FILTER_CONSTANTS * est.k
                            / period))
     n = len(run)
     theta = np.empty((n, len(THETA_NAMES)))
-    phi1, phi2 = np.zeros((n, 4)), np.zeros((n, 3))
+    phi1, phi2 = np.zeros((n, N_MECH)), np.zeros((n, N_THETA - N_MECH))
     tau1, tau2 = np.zeros(n), np.zeros(n)
     usable = np.zeros(n, dtype=bool)
     every = max(1, round(EXCITATION_EVERY_S / period))
@@ -279,22 +279,23 @@ def analyze_run(run: Run, cfg: GatewayConfig,
                          f"to fit (the filters need {WARMUP_FILTER_CONSTANTS:g} time "
                          f"constants after each start)")
     lo, hi = np.array(cfg.estimator.theta_min), np.array(cfg.estimator.theta_max)
-    lags = int(math.ceil(HAC_LAG_FILTER_CONSTANTS * cfg.estimator.filter_time_constant_s
+    filter_s = max(cfg.estimator.filter_time_constant_s, FILTER_PERIODS * run.period_s)
+    lags = int(math.ceil(HAC_LAG_FILTER_CONSTANTS * filter_s
                          / run.period_s))
     eps = cfg.actuator.friction_smoothing_rad_s
     moving = use & (np.abs(rep.phi1[:, 2]) >= MOVING_FRICTION_WIDTHS * eps)
     if moving.sum() < 10 * len(THETA_NAMES):
         moving = use
-    fit1 = batch_fit(rep.phi1[moving], rep.tau1[moving], lo[:4], hi[:4], lags)
+    fit1 = batch_fit(rep.phi1[moving], rep.tau1[moving], lo[:N_MECH], hi[:N_MECH], lags)
     act = Actuator(cfg.actuator)
     sigma = (noise_bound_pa(run.pressure_a_pa), noise_bound_pa(run.pressure_b_pa))
     var_phi = ((act.s1 * sigma[0]) ** 2 + (act.s2 * sigma[1]) ** 2) * \
         derivative_noise_gain(Estimator(cfg.estimator, act, run.period_s, compiled=False))
-    noise = np.zeros((3, 3))
+    noise = np.zeros((N_THETA - N_MECH, N_THETA - N_MECH))
     noise[0, 0] = var_phi
-    raw2 = batch_fit(rep.phi2[use], rep.tau2[use], lo[4:], hi[4:], lags)
+    raw2 = batch_fit(rep.phi2[use], rep.tau2[use], lo[N_MECH:], hi[N_MECH:], lags)
     try:
-        full2 = batch_fit(rep.phi2[use], rep.tau2[use], lo[4:], hi[4:], lags, noise)
+        full2 = batch_fit(rep.phi2[use], rep.tau2[use], lo[N_MECH:], hi[N_MECH:], lags, noise)
     except np.linalg.LinAlgError:  # the bound exceeds the regressor's own spread
         full2 = raw2
     mid2 = 0.5 * (raw2.theta + full2.theta)

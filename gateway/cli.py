@@ -23,7 +23,8 @@ from typing import TYPE_CHECKING, Callable, Sequence
 import can
 import can.cli
 
-from .config import GatewayError, load_config
+from . import sweep
+from .config import GatewayError, config_for_machine, load_config
 from .simulate import DEFAULT_PLANT, load_plant_factory, make_plant, simulate
 
 if TYPE_CHECKING:
@@ -45,25 +46,35 @@ def _progress(label: str) -> Callable[[float], None] | None:
 
 
 def _cmd_simulate(args: argparse.Namespace) -> int:
-    cfg = load_config(args.config)
+    config = config_for_machine(args.config, args.plant_params)
+    cfg = load_config(config)
     factory = load_plant_factory(args.plant)
     controllers = [c.strip() for c in args.controller.split(",") if c.strip()]
     if not controllers:
         raise GatewayError("--controller names no controller")
     runs = []
     for name in controllers:
-        plant = make_plant(factory, args.sensing, args.seed, args.plant_params)
+        plant = make_plant(factory, args.sensing, args.seed, args.plant_params, args.scenario)
         bar = _progress(f"{name:6s}")
         run = simulate(cfg, name, plant, args.duration, args.sensing, bar)
         if bar is not None:
             bar(1.0)
             sys.stderr.write("\n")
         runs.append(run)
-    summaries = [r.summary() for r in runs]
+    summaries = [{**r.summary(), "config": config} for r in runs]
+    print(f"config {config}, plant {args.plant_params or 'default'}")
     for s in summaries:
         tr, par = s["tracking"], s["parameters"]
+        late = tr["max_abs_error_after_startup_rad"]
         print(f"{s['controller']:6s} {s['sensing']:9s} max |e| = {tr['max_abs_error_rad']:.3e} rad"
-              f"  rms = {tr['rms_error_rad']:.3e} rad  wall = {s['wall_time_s']:.2f} s")
+              f" at {tr['time_of_max_error_s']:.2f} s"
+              + ("" if late is None else f", after start-up {late:.3e} rad")
+              + f"  rms = {tr['rms_error_rad']:.3e} rad  wall = {s['wall_time_s']:.2f} s")
+        print(f"       command at its limit {100 * tr['command_at_limit_share']:.2f} % of samples"
+              + ("" if late is None else
+                 f" ({100 * tr['command_at_limit_share_after_startup']:.2f} % after start-up)")
+              + (f", chatter (std of du) {tr['command_step_std_v']:.3g} V"
+                 if tr["command_step_std_v"] is not None else ""))
         if par["true"] is not None:
             cells = []
             for n, t, e in zip(par["names"], par["true"], par["estimate_final"]):
@@ -470,10 +481,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--sensing", default="ideal", help="ideal or realistic (default: ideal)")
     p.add_argument("--duration", type=float, default=20.0, help="simulated seconds (default 20)")
     p.add_argument("--seed", type=int, default=0, help="sensor noise seed (default 0)")
-    p.add_argument("--config", default="default",
-                   help="gateway TOML file or preset name (default: default)")
+    p.add_argument("--config", default=None,
+                   help="gateway TOML file or preset name (default: the gateway preset named "
+                        "as --plant-params if there is one, e.g. realistic, else default)")
     p.add_argument("--plant-params", default=None,
                    help="plant TOML file or preset name, passed to the plant factory")
+    p.add_argument("--scenario", default=None,
+                   help="scenario TOML with scheduled plant changes (payload, load_torque), "
+                        "passed to the plant factory")
     p.add_argument("--plant", default=DEFAULT_PLANT,
                    help=f"plant factory as module:callable (default: {DEFAULT_PLANT})")
     p.add_argument("--json", help="write the result as JSON to this file")
@@ -565,6 +580,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run on this Dask cluster (e.g. tcp://host:8786); the workers must "
                         "be able to read the log paths")
     a.set_defaults(func=_cmd_analyze)
+    sweep.add_parser(sub)
     return parser
 
 

@@ -15,9 +15,13 @@ from typing import Any
 
 PRESET_DIR = Path(__file__).with_name("presets")
 
-#: Names of the paper's parameter vector, in the paper's order (eq. 8).
-THETA_NAMES = ("I", "f", "Bf", "d1n", "inv_beta", "d21n", "d22n")
-THETA_UNITS = ("kg m^2", "N m", "N m s/rad", "N m", "1/Pa", "m^3/s", "m^3/s")
+#: Names of the parameter vector: the paper's (eq. 8) with the gravity torque amplitude
+#: ``G0`` (``G(q) = G0 cos q``, N m) after ``d1n``, since a payload changes it.
+THETA_NAMES = ("I", "f", "Bf", "d1n", "G0", "inv_beta", "d21n", "d22n")
+THETA_UNITS = ("kg m^2", "N m", "N m s/rad", "N m", "N m", "1/Pa", "m^3/s", "m^3/s")
+#: ``theta[:N_MECH]`` enters the motion's regression (``I .. G0``), the rest the flow's.
+N_MECH = 5
+N_THETA = len(THETA_NAMES)
 
 
 class GatewayError(Exception):
@@ -35,6 +39,23 @@ def _key(check: str = "> 0", length: int = 0) -> Any:
 @dataclass(frozen=True)
 class LoopConfig:
     period_s: float = _key()
+    tuned_period_s: float = _key()  # the period [diarc] and [observer] are tuned at
+
+
+#: How the loop's gains follow its period ``T`` when it is more than ``KNEE`` times slower
+#: than the period they were tuned at, ``T0`` (:func:`tuning`): with ``r = KNEE T0 / T``,
+#: the force gain ``kQ1`` goes as ``r^0.5``, the velocity gain ``kF1`` as ``r^0.8``, the
+#: fast compensation's gains as ``r^1.76``; ``k1`` stays. The sampled loop's delay (the
+#: hold's ``T/2``, more than an 80 Hz spool's lag from 5 ms on) bounds how fast the inner
+#: loops can be, and the fast compensation's integrators come first. Fitted with
+#: ``gateway sweep`` on the default plant, realistic sensing (README: slower loops); up to
+#: ``KNEE T0`` the tuned gains did best (2 ms: 9.8e-5 rad against 1.9-2.4e-4 scaled).
+PERIOD_EXPONENTS = {"kq1": 0.5, "kf1": 0.8, "gamma_dc": 1.76}
+PERIOD_KNEE = 2.0
+#: The velocity observer's bandwidth at most this fraction of the loop rate (Hz).
+OBSERVER_RATE_FRACTION = 0.1
+#: The estimator's filter time constant at least this many loop periods.
+FILTER_PERIODS = 6.0
 
 
 @dataclass(frozen=True)
@@ -53,8 +74,24 @@ class ActuatorConfig:
     valve_flow_gain_m3_s_v_sqrtpa: float = _key()
     valve_transition_pressure_pa: float = _key()
     command_limit_v: float = _key()
-    gravity_torque_nm: float = _key(">= 0")
     friction_smoothing_rad_s: float = _key()
+
+
+@dataclass(frozen=True)
+class ValveConfig:
+    """The controller's model of the valve's spool, from the valve's data sheet.
+
+    ``order`` 0 is an instant valve (the paper's); 1 a first-order lag with corner
+    ``bandwidth_hz``; 2 a second-order spool with natural frequency ``bandwidth_hz`` and
+    ``damping``. ``compensation_hz`` > 0 asks the command to make the modelled spool
+    respond as a filter of the same order at that frequency (critically damped), 0 sends
+    the law's command as it is; see :class:`gateway.actuator.SpoolModel`.
+    """
+
+    order: float = _key(">= 0")
+    bandwidth_hz: float = _key(">= 0")
+    damping: float = _key(">= 0")
+    compensation_hz: float = _key(">= 0")
 
 
 @dataclass(frozen=True)
@@ -83,8 +120,8 @@ class DiarcConfig:
 class DarcConfig:
     """Direct adaptation ``theta' = Proj(-G1 Psi1 z2 - G2 Psi2 z3)`` of the DARC baseline."""
 
-    gamma_z2: tuple[float, ...] = _key(">= 0", 4)  # on I, f, Bf, d1n
-    gamma_z3: tuple[float, ...] = _key(">= 0", 3)  # on 1/beta, d21n, d22n
+    gamma_z2: tuple[float, ...] = _key(">= 0", N_MECH)  # on I, f, Bf, d1n, G0
+    gamma_z3: tuple[float, ...] = _key(">= 0", N_THETA - N_MECH)  # on 1/beta, d21n, d22n
 
 
 @dataclass(frozen=True)
@@ -93,11 +130,13 @@ class EstimatorConfig:
 
     filter_time_constant_s: float = _key()
     forgetting_1_s: float = _key()
-    gamma1: tuple[float, ...] = _key(">= 0", 4)
-    gamma2: tuple[float, ...] = _key(">= 0", 3)
-    theta_min: tuple[float, ...] = _key("finite", 7)
-    theta_max: tuple[float, ...] = _key("finite", 7)
-    theta_initial: tuple[float, ...] = _key("finite", 7)
+    change_window_s: float = _key()  # the change detector's short window (s)
+    change_ratio: float = _key(">= 0")  # residual RMS / tau1 RMS above this: reset; 0: off
+    gamma1: tuple[float, ...] = _key(">= 0", N_MECH)
+    gamma2: tuple[float, ...] = _key(">= 0", N_THETA - N_MECH)
+    theta_min: tuple[float, ...] = _key("finite", N_THETA)
+    theta_max: tuple[float, ...] = _key("finite", N_THETA)
+    theta_initial: tuple[float, ...] = _key("finite", N_THETA)
 
 
 @dataclass(frozen=True)
@@ -144,6 +183,7 @@ class SafetyConfig:
 class GatewayConfig:
     loop: LoopConfig
     actuator: ActuatorConfig
+    valve: ValveConfig
     trajectory: TrajectoryConfig
     diarc: DiarcConfig
     darc: DarcConfig
@@ -226,13 +266,26 @@ def _check_consistency(cfg: GatewayConfig, source: str) -> None:
             fail(f"[estimator] theta_min[{i}] ({name}) must be below theta_max[{i}]")
         if not lo <= x0 <= hi:
             fail(f"[estimator] theta_initial[{i}] ({name}) must lie within its bounds")
-    for i in (0, 4):
+    for i in (0, N_MECH):
         if est.theta_min[i] <= 0.0:
             fail(f"[estimator] theta_min[{i}] ({THETA_NAMES[i]}) must be > 0")
     if est.filter_time_constant_s < 2 * cfg.loop.period_s:
         fail("[estimator] filter_time_constant_s must be at least two loop periods")
-    if cfg.observer.bandwidth_hz * cfg.loop.period_s > 0.25:
-        fail("[observer] bandwidth_hz must be below a quarter of the loop rate")
+    if cfg.observer.bandwidth_hz * cfg.loop.tuned_period_s > 0.25:
+        fail("[observer] bandwidth_hz must be below a quarter of the loop rate it is tuned at")
+    if not 0.0005 - 1e-12 <= cfg.loop.period_s <= 0.01 + 1e-12:
+        fail("[loop] period_s must lie in 0.5 .. 10 ms")
+    v = cfg.valve
+    if v.order not in (0.0, 1.0, 2.0):
+        fail(f"[valve] order must be 0 (instant), 1 or 2, got {v.order:g}")
+    if v.order and v.bandwidth_hz <= 0.0:
+        fail("[valve] bandwidth_hz must be > 0 for a valve of order 1 or 2")
+    if v.order == 2 and v.damping <= 0.0:
+        fail("[valve] damping must be > 0 for a second-order valve")
+    if v.order and v.compensation_hz and v.compensation_hz < v.bandwidth_hz:
+        fail("[valve] compensation_hz must be 0 (none) or at least bandwidth_hz")
+    if v.compensation_hz * cfg.loop.period_s > 0.5:
+        fail("[valve] compensation_hz must be below half the loop rate")
     if cfg.trajectory.high_rad <= cfg.trajectory.low_rad:
         fail("[trajectory] high_rad must exceed low_rad")
     sup = cfg.supervision
@@ -250,6 +303,42 @@ def _check_consistency(cfg: GatewayConfig, source: str) -> None:
             cfg.trajectory.high_rad <= saf.angle_max_rad <= sup.angle_max_rad:
         fail("[safety] angle_min_rad .. angle_max_rad must hold the trajectory and lie "
              "inside [supervision]'s range")
+
+
+@dataclass(frozen=True)
+class Tuning:
+    """The loop's gains as it runs at ``period_s`` (see :data:`PERIOD_EXPONENTS`)."""
+
+    period_s: float
+    k1: float  # 1/s
+    kf1: float
+    kq1: float
+    gamma_dc1: float
+    gamma_dc2: float
+    observer_hz: float
+
+
+def tuning(cfg: GatewayConfig, period_s: float | None = None) -> Tuning:
+    """The ``[diarc]`` gains and the observer's bandwidth for a loop at ``period_s`` (s;
+    default ``[loop] period_s``), from those tuned at ``[loop] tuned_period_s``."""
+    t = cfg.loop.period_s if period_s is None else period_s
+    r = min(1.0, PERIOD_KNEE * cfg.loop.tuned_period_s / t)
+    g, e = cfg.diarc, PERIOD_EXPONENTS
+    dc = r ** e["gamma_dc"]
+    return Tuning(t, g.k1, g.kf1 * r ** e["kf1"], g.kq1 * r ** e["kq1"], g.gamma_dc1 * dc,
+                  g.gamma_dc2 * dc, min(cfg.observer.bandwidth_hz, OBSERVER_RATE_FRACTION / t))
+
+
+def config_for_machine(config: str | None, plant_params: str | None) -> str:
+    """The gateway configuration to use: ``config`` when given; else, when the plant is
+    a shipped plant preset named like a gateway preset (``realistic``), that preset: the
+    controller configured for that machine (its valve's data sheet); else ``default``."""
+    if config:
+        return config
+    if plant_params and not Path(plant_params).suffix and \
+            (PRESET_DIR / f"{plant_params}.toml").exists():
+        return plant_params
+    return "default"
 
 
 def load_config(path_or_preset: str | Path = "default") -> GatewayConfig:

@@ -3,17 +3,23 @@
 Notation (paper eqs. 13-27; units SI, angle in rad)::
 
     z1 = q - qd,  xr = qd' - k1 z1,  z2 = q' - xr                    (13)
-    Psi1^T theta = I xr' + f s(q') + Bf q' - d1n      (d1n enters as in eq. 1)
-    F_Ld = [Psi1^T theta_hat + G(q) - I_min kF1 z2 - dc1_hat] / Jx    (15), (22)
+    Psi1^T theta = I xr' + f s(q') + Bf q' - d1n + G0 cos q   (d1n as in eq. 1; G0 estimated)
+    F_Ld = [Psi1^T theta_hat - I_min kF1 z2 - dc1_hat] / Jx    (15), (22)
     z3 = FL - F_Ld
     Q_Ld = Jx f1 q' + Psi2^T theta_hat + Y_Q - dc2_hat - (1/beta)_min kQ1 z3   (18), (22)
     Psi2^T theta = (1/beta) F_Ld'c - f2 d21n - f3 d22n,  Y_Q = -Jx (w1/w2) z2
     dc_i_hat' = Proj(gamma_i z_{i+1})                                  (23)
-    u = Q_Ld / (kq g(P1, P2)),  saturated                              (valve map inverse)
+    xv_d = Q_Ld / (kq g(P1, P2)),  saturated                           (valve map inverse)
+    u = the command that makes the modelled spool answer xv_d          (SpoolModel)
 
 ``F_Ld'c`` is the calculable part of ``dF_Ld/dt``: the partial derivatives of ``F_Ld``
 taken analytically, with ``q''`` replaced by the model's acceleration
-``(Jx FL - G - f s - Bf q' + d1n) / I`` under ``theta_hat``.
+``(Jx FL - G0 cos q - f s - Bf q' + d1n) / I`` under ``theta_hat``.
+
+The valve map gives the spool position ``xv_d`` (V) that passes the flow wanted; with a
+spool model in the configuration (:class:`gateway.actuator.SpoolModel`) the command sent
+is shaped so that the modelled spool answers ``xv_d`` faster than the bare spool would,
+and the estimator learns from the modelled spool position, not from the command.
 
 DIARC takes ``theta_hat`` from the indirect estimator (:mod:`gateway.estimator`) and
 adds the fast dynamic compensation ``dc1_hat, dc2_hat``. DARC (Yao and Tomizuka's direct
@@ -29,8 +35,8 @@ from dataclasses import dataclass
 import numpy as np
 from numba import njit
 
-from .actuator import EPS, Actuator, command_for_flow, kinematics
-from .config import GatewayConfig
+from .actuator import EPS, Actuator, SpoolModel, command_for_flow, kinematics
+from .config import N_MECH, N_THETA, GatewayConfig, tuning
 from .estimator import Estimator
 from .trajectory import Reference
 
@@ -57,11 +63,11 @@ class ControlOutput:
 
 
 @njit(cache=True)
-def model_accel(jx: float, gravity_nm: float, fl: float, s: float, w: float,
+def model_accel(jx: float, cos_q: float, fl: float, s: float, w: float,
                 theta: np.ndarray) -> float:  # pragma: no cover - compiled
     """Paper eq. (1) solved for ``q''`` (rad/s^2) under ``theta``: Jacobian ``jx``
-    (m/rad), gravity torque (N m), cylinder force ``fl`` (N), ``s = s(q')``, ``w = q'``."""
-    return (jx * fl - gravity_nm - theta[1] * s - theta[2] * w + theta[3]) / theta[0]
+    (m/rad), ``cos q``, cylinder force ``fl`` (N), ``s = s(q')``, ``w = q'`` (rad/s)."""
+    return (jx * fl - theta[4] * cos_q - theta[1] * s - theta[2] * w + theta[3]) / theta[0]
 
 
 @njit(cache=True)
@@ -81,24 +87,26 @@ def backstepping_law(act, gains, qd, wd, ad, jd, q, w, p1, p2, theta, dc1, dc2, 
     q, w, p1, p2 : float
         Angle (rad), velocity (rad/s), chamber pressures (Pa).
     theta : ndarray
-        ``theta_hat`` (7).
+        ``theta_hat`` (8).
     dc1, dc2 : float
         Fast compensation ``dc1_hat`` (N m), ``dc2_hat`` (m^2/s).
     supply_pa : float
         The valve map's supply pressure (Pa).
     psi : ndarray
-        Out: ``Psi1`` (4) then ``Psi2`` (3), for direct adaptation.
+        Out: ``Psi1`` (5) then ``Psi2`` (3), for direct adaptation.
 
     Returns
     -------
     tuple of float
-        Command (V, saturated), ``z1`` (rad), ``z2`` (rad/s), ``z3`` (N), and the
-        model's acceleration (rad/s^2) under ``theta``.
+        Spool position wanted (V, saturated), ``z1`` (rad), ``z2`` (rad/s), ``z3`` (N),
+        and the model's acceleration (rad/s^2) under ``theta``.
     """
     k1, c1, c2, coupling = gains[0], gains[1], gains[2], gains[3]
-    i_h, f_h, bf_h, d1_h, ib_h, d21_h, d22_h = (theta[0], theta[1], theta[2], theta[3],
-                                                theta[4], theta[5], theta[6])
-    jx, djx, v1, v2, g, dg = kinematics(act, q)
+    i_h, f_h, bf_h, d1_h, g0_h, ib_h, d21_h, d22_h = (
+        theta[0], theta[1], theta[2], theta[3], theta[4], theta[5], theta[6], theta[7])
+    jx, djx, v1, v2 = kinematics(act, q)
+    cos_q = math.cos(q)
+    g, dg = g0_h * cos_q, -g0_h * math.sin(q)
     s1, s2, eps = act[0], act[1], act[EPS]
 
     z1 = q - qd
@@ -113,7 +121,7 @@ def backstepping_law(act, gains, qd, wd, ad, jd, q, w, p1, p2, theta, dc1, dc2, 
     fl = p1 * s1 - p2 * s2
     z3 = fl - f_ld
 
-    acc = model_accel(jx, g, fl, s, w, theta)
+    acc = model_accel(jx, cos_q, fl, s, w, theta)
     n_q = dg - c1 * k1
     n_w = -i_h * k1 + f_h * ds + bf_h - c1
     n_t = i_h * (jd + k1 * ad) + c1 * (ad + k1 * wd)
@@ -126,8 +134,8 @@ def backstepping_law(act, gains, qd, wd, ad, jd, q, w, p1, p2, theta, dc1, dc2, 
             - jx * coupling * z2 - dc2 - c2 * z3)
     u = command_for_flow(act, q_ld, p1, p2, v1, v2, supply_pa)
 
-    psi[0], psi[1], psi[2], psi[3] = xr_dot, s, w, -1.0
-    psi[4], psi[5], psi[6] = f_ld_dot, -f2, -f3
+    psi[0], psi[1], psi[2], psi[3], psi[4] = xr_dot, s, w, -1.0, cos_q
+    psi[5], psi[6], psi[7] = f_ld_dot, -f2, -f3
     return u, z1, z2, z3, acc
 
 
@@ -136,18 +144,18 @@ class BacksteppingLaw:
 
     def __init__(self, cfg: GatewayConfig, actuator: Actuator) -> None:
         self.act = actuator
-        g = cfg.diarc
+        g = tuning(cfg)
         self.k1 = g.k1
         self.c1 = cfg.estimator.theta_min[0] * g.kf1  # I_min kF1 (N m s/rad)
-        self.c2 = cfg.estimator.theta_min[4] * g.kq1  # (1/beta)_min kQ1 (m^2/(s N))
-        self.coupling = g.coupling_w1_w2_m
+        self.c2 = cfg.estimator.theta_min[N_MECH] * g.kq1  # (1/beta)_min kQ1 (m^2/(s N))
+        self.coupling = cfg.diarc.coupling_w1_w2_m
         self._gains = np.array([self.k1, self.c1, self.c2, self.coupling])
         self.theta_min = cfg.estimator.theta_min
         self.theta_max = cfg.estimator.theta_max
         self.eps = actuator.cfg.friction_smoothing_rad_s
         # Regressors of the last call, for direct adaptation (DARC): views of one array.
-        self._psi = np.zeros(7)
-        self.psi1, self.psi2 = self._psi[:4], self._psi[4:]
+        self._psi = np.zeros(N_THETA)
+        self.psi1, self.psi2 = self._psi[:N_MECH], self._psi[N_MECH:]
         # Compile (or load from numba's cache) now, not in the first period.
         self.compute(Reference(0.0, 0.0, 0.0, 0.0), StateEstimate(0.0, 0.0, 1.0, 1.0),
                      np.array(cfg.estimator.theta_initial, dtype=float), 0.0, 0.0)
@@ -157,22 +165,25 @@ class BacksteppingLaw:
     def tare_static_load(self, x: StateEstimate, theta: np.ndarray) -> None:
         """Start ``d1n_hat`` at the load that the measured force holds (boom at rest).
 
-        At rest eq. (1) reads ``0 = Jx FL - G(q) + d1``, so the first sample gives ``d1n``
-        exactly; starting from the configured 0 instead would make the boom drop by the
-        5 N m of the default plant before the estimator has caught up (a start-up bump,
-        like a load cell before its tare). The estimate stays within its bounds.
+        At rest eq. (1) reads ``0 = Jx FL - G0 cos q + d1``, so the first sample gives
+        ``d1n`` exactly under the initial ``G0_hat`` (a payload error goes into ``d1n``
+        first, and the estimator tells the two apart once the boom moves); starting from
+        the configured 0 instead would make the boom drop by the 5 N m of the default
+        plant before the estimator has caught up (a start-up bump, like a load cell
+        before its tare). The estimate stays within its bounds.
         """
         kin = self.act.kinematics(x.angle_rad)
         fl = x.pressure_a_pa * self.act.s1 - x.pressure_b_pa * self.act.s2
-        theta[3] = min(max(kin.gravity_nm - kin.jx * fl, self.theta_min[3]), self.theta_max[3])
+        d1 = theta[4] * math.cos(x.angle_rad) - kin.jx * fl
+        theta[3] = min(max(d1, self.theta_min[3]), self.theta_max[3])
 
     def model_accel(self, x: StateEstimate, theta: np.ndarray) -> float:
         """The model's acceleration (rad/s^2) at state ``x`` under ``theta``, as
         :meth:`compute` gives it; the observer predicts with it."""
         fl = x.pressure_a_pa * self.act.s1 - x.pressure_b_pa * self.act.s2
         kin = self.act.kinematics(x.angle_rad)
-        return model_accel(kin.jx, kin.gravity_nm, fl, math.tanh(x.velocity_rad_s / self.eps),
-                           x.velocity_rad_s, theta)
+        return model_accel(kin.jx, math.cos(x.angle_rad), fl,
+                           math.tanh(x.velocity_rad_s / self.eps), x.velocity_rad_s, theta)
 
     def compute(self, ref: Reference, x: StateEstimate, theta: np.ndarray,
                 dc1: float, dc2: float) -> ControlOutput:
@@ -192,10 +203,11 @@ class Diarc:
     def __init__(self, cfg: GatewayConfig, actuator: Actuator) -> None:
         self.law = BacksteppingLaw(cfg, actuator)
         self.estimator = Estimator(cfg.estimator, actuator, cfg.loop.period_s)
-        g = cfg.diarc
+        self.spool = SpoolModel(cfg.valve, cfg.loop.period_s, actuator.u_max)
+        g = tuning(cfg)
         self.dt = cfg.loop.period_s
         self.gamma_dc1, self.gamma_dc2 = g.gamma_dc1, g.gamma_dc2
-        self.dc1_max, self.dc2_max = g.dc1_max_nm, g.dc2_max_m2_s
+        self.dc1_max, self.dc2_max = cfg.diarc.dc1_max_nm, cfg.diarc.dc2_max_m2_s
         self.dc1 = 0.0
         self.dc2 = 0.0
         self._u_held = 0.0
@@ -215,14 +227,21 @@ class Diarc:
                        self.dc1_max)
         self.dc2 = min(max(self.dc2 + dt * self.gamma_dc2 * out.z3_n, -self.dc2_max),
                        self.dc2_max)
-        self._u_held = out.command_v
-        return out
+        u = self.spool.command(out.command_v)
+        self._u_held = u
+        return out if u == out.command_v else ControlOutput(
+            u, out.z1_rad, out.z2_rad_s, out.z3_n, out.model_accel_rad_s2)
+
+    def _update(self, x: StateEstimate) -> np.ndarray:
+        """The estimator's update over the period now ending, with the spool position
+        the model gives at its start and end under the command held."""
+        start, end = self.spool.advance(self._u_held)
+        return self.estimator.update(x.angle_rad, x.velocity_rad_s, x.pressure_a_pa,
+                                     x.pressure_b_pa, end, start)
 
     def _learn(self, x: StateEstimate) -> np.ndarray:
-        """The estimator's update with the command held over the last period; the first
-        sample in control also tares ``d1n``."""
-        theta = self.estimator.update(x.angle_rad, x.velocity_rad_s, x.pressure_a_pa,
-                                      x.pressure_b_pa, self._u_held)
+        """:meth:`_update`; the first sample in control also tares ``d1n``."""
+        theta = self._update(x)
         if not self._started:
             self._started = True
             self.law.tare_static_load(x, theta)
@@ -236,16 +255,17 @@ class Diarc:
 
     def observe(self, x: StateEstimate) -> None:
         """A sample while not in control (safe state): keep the estimator's filters fed."""
-        self.estimator.update(x.angle_rad, x.velocity_rad_s, x.pressure_a_pa,
-                              x.pressure_b_pa, self._u_held)
+        self._update(x)
 
     def applied(self, command_v: float) -> None:
         """The command actually held on the valve (the safe state may override ours)."""
         self._u_held = command_v
 
     def restart(self) -> None:
-        """After a long gap in the samples: the estimator's filters start again."""
+        """After a long gap in the samples: the estimator's filters start again, and the
+        spool is taken to have settled at the command held."""
         self.estimator.restart_filters()
+        self.spool.settle(self._u_held)
 
 
 class Darc:
@@ -255,12 +275,14 @@ class Darc:
 
     def __init__(self, cfg: GatewayConfig, actuator: Actuator) -> None:
         self.law = BacksteppingLaw(cfg, actuator)
+        self.spool = SpoolModel(cfg.valve, cfg.loop.period_s, actuator.u_max)
         dt = cfg.loop.period_s
         self.g_z2 = np.array(cfg.darc.gamma_z2) * dt
         self.g_z3 = np.array(cfg.darc.gamma_z3) * dt
         self.theta_min = np.array(cfg.estimator.theta_min)
         self.theta_max = np.array(cfg.estimator.theta_max)
         self._theta = np.array(cfg.estimator.theta_initial, dtype=float)
+        self._u_held = 0.0
         self._started = False
 
     @property
@@ -269,24 +291,31 @@ class Darc:
 
     def step(self, ref: Reference, x: StateEstimate, periods: int = 1) -> ControlOutput:
         """One control period; ``periods`` > 1 after samples lost on the bus."""
+        self.spool.advance(self._u_held)
         if not self._started:
             self._started = True
             self.law.tare_static_load(x, self._theta)
         out = self.law.compute(ref, x, self._theta, 0.0, 0.0)
         th = self._theta
-        th[:4] -= periods * self.g_z2 * self.law.psi1 * out.z2_rad_s
-        th[4:] -= periods * self.g_z3 * self.law.psi2 * out.z3_n
+        th[:N_MECH] -= periods * self.g_z2 * self.law.psi1 * out.z2_rad_s
+        th[N_MECH:] -= periods * self.g_z3 * self.law.psi2 * out.z3_n
         np.clip(th, self.theta_min, self.theta_max, out=th)
-        return out
+        u = self.spool.command(out.command_v)
+        self._u_held = u
+        return out if u == out.command_v else ControlOutput(
+            u, out.z1_rad, out.z2_rad_s, out.z3_n, out.model_accel_rad_s2)
 
     def observe(self, x: StateEstimate) -> None:
-        """DARC learns only from tracking errors while in control: nothing to do."""
+        """DARC learns only from tracking errors; the spool model follows the valve."""
+        self.spool.advance(self._u_held)
 
     def applied(self, command_v: float) -> None:
-        """DARC adapts from tracking errors only; the applied command does not enter."""
+        """The command actually held on the valve: the spool model's input."""
+        self._u_held = command_v
 
     def restart(self) -> None:
-        """DARC keeps no filters: nothing to restart after a gap."""
+        """After a long gap: the spool is taken to have settled at the command held."""
+        self.spool.settle(self._u_held)
 
 
 CONTROLLERS = {"diarc": Diarc, "darc": Darc}

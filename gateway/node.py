@@ -37,7 +37,7 @@ from .actuator import Actuator
 from .codec import (COMMAND_CONTROL, COMMAND_NULL, COMMAND_STOP, VALVE_FOLLOWING, CrcError,
                     EncoderFrame, FrameError, GatewayCodec, PressureFrame, StopRequestFrame,
                     TruthFrame, ValveStatusFrame)
-from .config import THETA_NAMES, ConfigError, GatewayConfig
+from .config import THETA_NAMES, ConfigError, GatewayConfig, tuning
 from .controller import CONTROLLERS
 from .measurement import Measurement, SampleFeed, StateObserver
 from .simulate import RunResult, Trace
@@ -152,7 +152,7 @@ class GatewayNode:
             self.cfg = cfg
         self.actuator = Actuator(cfg.actuator)
         self.controller = CONTROLLERS[options.controller](cfg, self.actuator)
-        self.observer = StateObserver(cfg.observer.bandwidth_hz, self.period_s)
+        self.observer = StateObserver(tuning(cfg).observer_hz, self.period_s)
         self.feed = SampleFeed(self.observer, self.controller, MAX_DELTA_COUNTER)
         self.trajectory = PointToPoint(cfg.trajectory)
         watched = {m.frame_id: (m.name, codec.cycle_s(m.frame_id))
@@ -625,12 +625,10 @@ class GatewayNode:
             dict(zip(THETA_NAMES, self.truth))
         return RunResult(self.opt.controller, "can", self.opt.duration_s, wall_s, truth,
                          Trace(np.array(tr["t"]), np.array(tr["ref"]), np.array(tr["q"]),
-                               np.array(tr["u"]), theta))
+                               np.array(tr["u"]), theta), self.cfg.safety.command_limit_v)
 
     def report(self, wall_s: float) -> dict[str, Any]:
         res = self.result(wall_s)
-        e = res.error_rad
-        e = e[np.isfinite(e)]
         monitor = self.monitor.summary()
         sensors = [monitor[self.codec.encoder.name], monitor[self.codec.pressures.name]]
         c = self.counts
@@ -644,8 +642,7 @@ class GatewayNode:
             "error": self.error,
             "stop_request": self.stop_request,
             "tracking": {
-                "max_abs_error_rad": float(np.max(np.abs(e))) if len(e) else None,
-                "rms_error_rad": float(np.sqrt(np.mean(e * e))) if len(e) else None,
+                **res.tracking(),
                 "note": "measured angle (DBC resolution) against the reference, in run mode",
             },
             "parameters": {

@@ -14,7 +14,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 from .config import THETA_NAMES, THETA_UNITS  # noqa: E402
 from .simulate import RunResult  # noqa: E402
 
-_LABELS = {"I": "I", "f": "f", "Bf": "B_f", "d1n": "d_{1n}", "inv_beta": "1/\\beta",
+_LABELS = {"I": "I", "f": "f", "Bf": "B_f", "d1n": "d_{1n}", "G0": "G_0", "inv_beta": "1/\\beta",
            "d21n": "d_{21n}", "d22n": "d_{22n}"}
 
 
@@ -76,8 +76,8 @@ def plot_analysis(result, path: str | Path) -> None:
     ``result`` is a :class:`gateway.analysis.Analysis`.
     """
     s = result.summary()
-    fig = plt.figure(figsize=(13, 9), layout="constrained")
-    grid = fig.add_gridspec(3, 4)
+    fig = plt.figure(figsize=(13, 11), layout="constrained")
+    grid = fig.add_gridspec(4, 4)
     for i, name in enumerate(THETA_NAMES):
         ax = fig.add_subplot(grid[i // 4, i % 4])
         row = s["parameters"][i]
@@ -90,7 +90,7 @@ def plot_analysis(result, path: str | Path) -> None:
         ax.axhline(b, color="C3", lw=1, label="batch fit")
         ax.axhspan(b - u, b + u, color="C3", alpha=0.15, lw=0)
         _finish_parameter_axis(ax, i, row.get("true"))
-    ax = fig.add_subplot(grid[1, 3])
+    ax = fig.add_subplot(grid[2, :])
     ex = np.where(result.excitation > 0.0, result.excitation, np.nan)  # log axis
     ax.semilogy(result.excitation_t_s, ex[:, 0], lw=1, label="P1 (force)")
     ax.semilogy(result.excitation_t_s, ex[:, 1], lw=1, label="P2 (flow)")
@@ -99,7 +99,7 @@ def plot_analysis(result, path: str | Path) -> None:
     ax.grid(alpha=0.3)
     for j, (title, unit) in enumerate((("force regression", "N m"),
                                        ("flow regression", "m^2/s"))):
-        ax = fig.add_subplot(grid[2, 2 * j:2 * j + 2])
+        ax = fig.add_subplot(grid[3, 2 * j:2 * j + 2])
         ax.plot(result.residual_t_s, result.residuals[:, j], lw=0.5)
         ax.set(title=f"Batch residuals, {title}", xlabel="t (s)", ylabel=unit)
         ax.ticklabel_format(axis="y", style="sci", scilimits=(0, 0))

@@ -24,13 +24,16 @@ from typing import Any, Callable, Protocol
 import numpy as np
 
 from .actuator import Actuator
-from .config import THETA_NAMES, ConfigError, GatewayConfig
+from .config import THETA_NAMES, ConfigError, GatewayConfig, tuning
 from .controller import CONTROLLERS
 from .measurement import Measurement, StateObserver
 from .timing import CommandLimits
 from .trajectory import PointToPoint
 
 DEFAULT_PLANT = "plant_emulator.sensors:make_plant"
+#: Where the start-up ends (s): the first move, with the estimates still far off and the
+#: ramp-in of the command; reports give the largest error over the run and after this.
+STARTUP_S = 2.0
 
 
 class SimulatedPlant(Protocol):
@@ -58,10 +61,21 @@ def load_plant_factory(spec: str) -> Callable[..., SimulatedPlant]:
 
 
 def make_plant(factory: Callable[..., SimulatedPlant], sensing: str, seed: int,
-               params: str | None) -> SimulatedPlant:
-    """Call a plant factory; a factory with the wrong signature is a configuration error."""
+               params: str | None, scenario: str | None = None,
+               overrides: dict[str, Any] | None = None) -> SimulatedPlant:
+    """Call a plant factory; a factory with the wrong signature is a configuration error.
+
+    ``scenario`` (a scenario TOML with scheduled plant changes) and ``overrides`` (dotted
+    plant keys to values) are passed only when given, so that a factory taking just
+    ``(sensing, seed, params)`` still serves the plain runs.
+    """
+    extra: dict[str, Any] = {}
+    if scenario:
+        extra["scenario"] = scenario
+    if overrides:
+        extra["overrides"] = overrides
     try:
-        return factory(sensing=sensing, seed=seed, params=params)
+        return factory(sensing=sensing, seed=seed, params=params, **extra)
     except TypeError as exc:
         raise ConfigError(f"plant factory cannot be called as "
                           f"factory(sensing, seed, params): {exc}") from exc
@@ -75,7 +89,7 @@ class Trace:
     reference_rad: np.ndarray
     angle_rad: np.ndarray  # true angle of the plant
     command_v: np.ndarray
-    theta: np.ndarray  # (n, 7) estimates
+    theta: np.ndarray  # (n, 8) estimates
 
 
 @dataclass(frozen=True)
@@ -86,10 +100,41 @@ class RunResult:
     wall_time_s: float
     true_theta: dict[str, float] | None
     trace: Trace
+    command_limit_v: float = 10.0  # |u| at which the command counts as at its limit
 
     @property
     def error_rad(self) -> np.ndarray:
         return self.trace.angle_rad - self.trace.reference_rad
+
+    def tracking(self) -> dict[str, float | None]:
+        """Where the error is and what the valve was asked: the ``tracking`` figures of
+        ``gateway simulate``'s JSON and of ``gateway run``'s report.
+
+        ``max_abs_error_rad`` over the run and ``..._after_startup_rad`` from
+        :data:`STARTUP_S` on, with the time of the largest (s); the share of samples
+        with the command at its limit, over the run and after the start-up; and the std
+        of the command's sample-to-sample change (V), a measure of chatter. Samples
+        without an angle (not in control) are left out.
+        """
+        t, e, u = self.trace.t_s, self.error_rad, self.trace.command_v
+        ok = np.isfinite(e)
+        t, e, u = t[ok], np.abs(e[ok]), u[ok]
+        if not len(e):
+            return {"max_abs_error_rad": None, "rms_error_rad": None}
+        late = t >= STARTUP_S
+        at_limit = np.abs(u) >= self.command_limit_v * (1.0 - 1e-6)
+        i = int(np.argmax(e))
+        return {
+            "max_abs_error_rad": float(e[i]),
+            "time_of_max_error_s": float(t[i]),
+            "max_abs_error_after_startup_rad": float(e[late].max()) if late.any() else None,
+            "rms_error_rad": float(np.sqrt(np.mean(e * e))),
+            "max_abs_command_v": float(np.max(np.abs(u))),
+            "command_at_limit_share": float(at_limit.mean()),
+            "command_at_limit_share_after_startup":
+                float(at_limit[late].mean()) if late.any() else None,
+            "command_step_std_v": float(np.std(np.diff(u))) if len(u) > 2 else None,
+        }
 
     def estimate_at(self, t_s: float) -> list[float]:
         i = min(int(np.searchsorted(self.trace.t_s, t_s - 1e-9)), len(self.trace.t_s) - 1)
@@ -97,18 +142,13 @@ class RunResult:
 
     def summary(self) -> dict[str, Any]:
         """The JSON document of ``gateway simulate``."""
-        e = self.error_rad
         truth = None if self.true_theta is None else \
             [self.true_theta.get(n) for n in THETA_NAMES]
         return {
             "controller": self.controller,
             "sensing": self.sensing,
             "duration_s": self.duration_s,
-            "tracking": {
-                "max_abs_error_rad": float(np.max(np.abs(e))),
-                "rms_error_rad": float(np.sqrt(np.mean(e * e))),
-                "max_abs_command_v": float(np.max(np.abs(self.trace.command_v))),
-            },
+            "tracking": self.tracking(),
             "parameters": {
                 "names": list(THETA_NAMES),
                 "true": truth,
@@ -131,7 +171,7 @@ def simulate(cfg: GatewayConfig, controller: str, plant: SimulatedPlant, duratio
                           f"got {duration_s}")
     actuator = Actuator(cfg.actuator)
     ctrl = CONTROLLERS[controller](cfg, actuator)
-    observer = StateObserver(cfg.observer.bandwidth_hz, period)
+    observer = StateObserver(tuning(cfg).observer_hz, period)
     trajectory = PointToPoint(cfg.trajectory)
     limits = CommandLimits(cfg.safety)  # as the gateway applies them, from t = 0
     n = int(round(duration_s / period))
@@ -165,4 +205,4 @@ def simulate(cfg: GatewayConfig, controller: str, plant: SimulatedPlant, duratio
     except (AttributeError, NotImplementedError):
         truth = None
     return RunResult(controller, sensing, duration_s, wall, truth,
-                     Trace(t, ref, angle, command, theta))
+                     Trace(t, ref, angle, command, theta), cfg.safety.command_limit_v)

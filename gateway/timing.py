@@ -179,8 +179,12 @@ class CommandLimits:
     In order: ``|u| <= command_limit_v`` (V); no command driving the boom further out
     of ``[angle_min_rad, angle_max_rad]`` (a positive command extends the rod, which
     raises the angle; the other sign still brings the boom back); and over the first
-    ``ramp_in_s`` after arming the command scaled from 0 to 1 in proportion to the
-    time, so the valve never jumps to what a just-started controller asks.
+    ``ramp_in_s`` after arming a limit that rises from 0 to ``command_limit_v`` in
+    proportion to the time, so the valve never jumps to what a just-started controller
+    asks. (A limit, not a scaling: the command that holds the boom at rest is small and
+    passes; scaling every command down made the loop's gain ramp too, and the fast
+    compensation's integrators wound up against it, 5e-5 rad at rest in the first 0.2 s
+    with realistic sensing.)
     """
 
     def __init__(self, cfg: SafetyConfig) -> None:
@@ -197,7 +201,9 @@ class CommandLimits:
         if (u > 0.0 and angle_rad >= c.angle_max_rad) or (u < 0.0 and angle_rad <= c.angle_min_rad):
             u, why = 0.0, "angle"
         if armed_s < c.ramp_in_s:
-            u, why = u * max(armed_s, 0.0) / c.ramp_in_s, why or "ramp"
+            bound = c.command_limit_v * max(armed_s, 0.0) / c.ramp_in_s
+            if abs(u) > bound:
+                u, why = math.copysign(bound, u), why or "ramp"
         return u, why
 
 

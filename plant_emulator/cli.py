@@ -228,9 +228,12 @@ def build_parser() -> argparse.ArgumentParser:
                         "valve a CiA 408 CANopen node, 16)")
     r.add_argument("--stats-json", help="write the final statistics to this file")
     r.add_argument("--faults", metavar="SCENARIO.toml",
-                   help="fault injection scenario (TOML [[fault]] tables; see README)")
+                   help="fault injection scenario (TOML [[fault]] tables; see README); "
+                        "kinds payload and load_torque change the plant's tip mass (kg) "
+                        "and external torque (N m) over their window")
     r.add_argument("--fault", action="append", default=[], metavar="KIND[:TARGET][@T0[-T1]][,k=v]",
-                   help="one fault, e.g. drop:sensors@2-4,rate=0.2 (repeatable)")
+                   help="one fault, e.g. drop:sensors@2-4,rate=0.2 or payload@2-6,value=1.58 "
+                        "(repeatable)")
     r.set_defaults(func=_cmd_run)
     return parser
 

@@ -21,7 +21,7 @@ from fastcrc import crc8
 from .params import ConfigError, PlantEmulatorError
 
 DEFAULT_DBC = Path(__file__).resolve().parents[1] / "dbc" / "hydraulic_hil.dbc"
-TRUTH_NAMES = ("I", "f", "Bf", "d1n", "inv_beta", "d21n", "d22n")
+TRUTH_NAMES = ("I", "f", "Bf", "d1n", "G0", "inv_beta", "d21n", "d22n")
 STATE_NULL, STATE_FOLLOWING, STATE_FAULT = 0, 1, 2
 MODE_NULL, MODE_CONTROL, MODE_STOP = 0, 1, 2
 #: A DBC with these messages has a CANopen CiA 408 valve instead of the project's.

@@ -204,7 +204,12 @@ def equilibrium(p: PlantParams, angle_rad: float | None = None) -> np.ndarray:
 
 @dataclass
 class Plant:
-    """The boom joint with its state; ``advance`` integrates one held-input interval."""
+    """The boom joint with its state; ``advance`` integrates one held-input interval.
+
+    ``t_s`` (s) is the sum of the intervals advanced, summed with compensation so that
+    after ``k`` periods of ``T`` it is ``k T`` to within an ulp rather than ``k`` rounding
+    errors off: schedules compare it with sample times.
+    """
 
     params: PlantParams
     x: np.ndarray
@@ -217,6 +222,7 @@ class Plant:
     def __post_init__(self) -> None:
         self._p = param_array(self.params)
         self.x = np.array(self.x, dtype=float)
+        self._t_carry = 0.0  # what the running sum t_s has lost to rounding (s)
         # Compile (or load from numba's cache) now, not inside the first timed period.
         _advance(self.x.copy(), 0.0, self._p, self.params.integrator.substep_s,
                  self.params.integrator.substep_s)
@@ -224,7 +230,29 @@ class Plant:
     def advance(self, u_v: float, dt_s: float) -> None:
         """Hold the valve command ``u_v`` (V) for ``dt_s`` (s)."""
         _advance(self.x, float(u_v), self._p, float(dt_s), self.params.integrator.substep_s)
-        self.t_s += dt_s
+        step = float(dt_s) - self._t_carry  # Kahan summation of the intervals
+        t = self.t_s + step
+        self._t_carry = (t - self.t_s) - step
+        self.t_s = t
+
+    def set_params(self, params: PlantParams) -> None:
+        """Change the parameters from now on, keeping the state ``x`` and the time ``t_s``.
+
+        A supply pressure set through :attr:`supply_pressure_pa` (a failing pump) that
+        differs from the old parameters' stays in force; otherwise the supply is the new
+        parameters'.
+
+        Parameters
+        ----------
+        params : PlantParams
+            The plant from now on, already validated.
+        """
+        ps = float(self._p[_PS])
+        overridden = ps != self.params.supply.supply_pressure_pa
+        self.params = params
+        self._p = param_array(params)
+        if overridden:
+            self._p[_PS] = ps
 
     @property
     def supply_pressure_pa(self) -> float:

@@ -7,6 +7,14 @@ exactly the same frames every time. :class:`FaultInjector` is pure: the emulator
 once per period, what to do to the sensor reading, to the frames about to be sent, to
 the valve and to the supply; it never touches a bus or a clock.
 
+Two kinds are not faults of the rig but events of the machine: ``payload`` (the boom
+picks up or sets down a load) and ``load_torque`` (an external torque steps). They
+change the plant's parameters, not its frames: :class:`ParameterSchedule` says which
+overrides are in force at a sample time, and
+:class:`~plant_emulator.sensors.SensedPlant` applies them, so ``gateway simulate`` and
+the bus emulator follow the same rule. When such an entry ends, the parameter goes back
+to the plant file's value.
+
 Kinds, and what ``target`` names for each:
 
 ======================  =============  ==================================================
@@ -30,11 +38,32 @@ out_of_range            signal         sensor reports ``value``
 stuck_spool             --             spool held at ``value`` V whatever the command
 ignore_commands         --             valve commands received but not applied
 supply_drop             --             supply pressure falls to ``value`` Pa
+payload                 --             tip mass ``[boom] tip_mass_kg`` is ``value`` kg
+                                       (>= 0): inertia I and gravity torque G0 change
+load_torque             --             external torque d1 ``[disturbance] torque_nm`` is
+                                       ``value`` N m (positive lifts the boom)
 ======================  =============  ==================================================
 
 Messages: ``Encoder``, ``Pressures``, ``ValveStatus``, ``PlantTruth``, ``sensors`` (Encoder
 and Pressures together) or ``all`` (the whole node). Signals: ``angle``, ``velocity``,
 ``pressure_a``, ``pressure_b``, ``supply``.
+
+For example, a 1.58 kg load picked up at 2 s and set down at 6 s, and a 10 N m push
+from 4 s on::
+
+    [[fault]]
+    kind = "payload"
+    start_s = 2.0
+    end_s = 6.0
+    value = 1.58
+
+    [[fault]]
+    kind = "load_torque"
+    start_s = 4.0
+    value = 10.0
+
+or on the command line ``--fault payload@2-6,value=1.58 --fault load_torque@4,value=10``.
+Where two entries of one parameter overlap, the later one in the file wins.
 """
 
 from __future__ import annotations
@@ -44,7 +73,7 @@ import tomllib
 from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterable
 
 import numpy as np
 
@@ -54,11 +83,16 @@ FRAME_KINDS = ("drop", "silence", "delay", "duplicate", "reorder", "corrupt", "b
                "freeze_counter", "skip_counter")
 SENSOR_KINDS = ("stuck", "offset", "noise", "out_of_range")
 OTHER_KINDS = ("unknown_frame", "stuck_spool", "ignore_commands", "supply_drop")
-KINDS = FRAME_KINDS + SENSOR_KINDS + OTHER_KINDS
+#: Scheduled plant parameter changes: kind -> the dotted plant parameter it sets.
+PARAMETER_KINDS = {"payload": "boom.tip_mass_kg", "load_torque": "disturbance.torque_nm"}
+KINDS = FRAME_KINDS + SENSOR_KINDS + OTHER_KINDS + tuple(PARAMETER_KINDS)
 MESSAGES = ("Encoder", "Pressures", "ValveStatus", "PlantTruth")
 TARGET_GROUPS = {"sensors": ("Encoder", "Pressures"), "all": MESSAGES}
 SIGNALS = ("angle", "velocity", "pressure_a", "pressure_b", "supply")
-_NEEDS_VALUE = ("delay", "offset", "noise", "out_of_range", "stuck_spool", "supply_drop")
+_NEEDS_VALUE = ("delay", "offset", "noise", "out_of_range", "stuck_spool", "supply_drop",
+                *PARAMETER_KINDS)
+#: Slack on the start and end of a fault's window (s), for sample times that are sums.
+TIME_SLACK_S = 1e-12
 
 
 @dataclass(frozen=True)
@@ -80,6 +114,10 @@ class Fault:
 
     def messages(self) -> tuple[str, ...]:
         return TARGET_GROUPS.get(self.target, (self.target,))
+
+    def active_at(self, t_s: float) -> bool:
+        """Whether the fault is in force at sample time ``t_s`` (s): ``[start_s, end_s)``."""
+        return self.start_s <= t_s + TIME_SLACK_S < self.end_s
 
 
 def _check(f: Fault, where: str) -> Fault:
@@ -107,6 +145,11 @@ def _check(f: Fault, where: str) -> Fault:
         raise ConfigError(f"{where}: noise needs value = rms > 0")
     if f.kind == "supply_drop" and f.value <= 0:
         raise ConfigError(f"{where}: supply_drop needs value = the supply pressure in Pa (> 0)")
+    if f.kind in PARAMETER_KINDS and f.target:
+        raise ConfigError(f"{where}: {f.kind} takes no target, got {f.target!r}")
+    if f.kind == "payload" and f.value < 0:
+        raise ConfigError(f"{where}: payload needs value = the tip mass in kg (>= 0), "
+                          f"got {f.value}")
     if f.kind == "unknown_frame" and not 0 <= f.frame_id <= 0x7FF:
         raise ConfigError(f"{where}: frame_id must be an 11-bit CAN ID, got {f.frame_id}")
     return f
@@ -171,7 +214,8 @@ def load_scenario(path: str | Path) -> Scenario:
 def parse_fault(text: str) -> Fault:
     """A one-off from the command line: ``KIND[:TARGET][@START[-END]][,key=value...]``.
 
-    Example: ``drop:sensors@2-4,rate=0.2`` or ``supply_drop@5-8,value=3.5e6``.
+    Example: ``drop:sensors@2-4,rate=0.2``, ``supply_drop@5-8,value=3.5e6`` or
+    ``payload@1,value=1.58``.
     """
     where = f"--fault {text!r}"
     head, *options = text.split(",")
@@ -199,6 +243,57 @@ def parse_fault(text: str) -> Fault:
         except ValueError:
             raise ConfigError(f"{where}: {key} must be a number, got {value!r}") from None
     return _from_table(table, where)
+
+
+def parameter_overrides(faults: Iterable[Fault], t_s: float) -> dict[str, float]:
+    """The plant parameter overrides in force at sample time ``t_s`` (s).
+
+    Parameters
+    ----------
+    faults : iterable of Fault
+        Any faults; only the ``payload`` and ``load_torque`` ones count.
+    t_s : float
+        Sample time of the plant (s).
+
+    Returns
+    -------
+    dict
+        Dotted plant parameter (``"boom.tip_mass_kg"`` in kg, ``"disturbance.torque_nm"``
+        in N m) -> its value; a parameter with no entry in force is absent (the plant
+        file's value holds). Of overlapping entries the later one wins.
+    """
+    out: dict[str, float] = {}
+    for f in faults:
+        key = PARAMETER_KINDS.get(f.kind)
+        if key is not None and f.active_at(t_s):
+            out[key] = f.value
+    return out
+
+
+@dataclass(frozen=True)
+class ParameterSchedule:
+    """The scheduled plant parameter changes of a scenario (``payload``, ``load_torque``)."""
+
+    faults: tuple[Fault, ...] = ()
+
+    def __post_init__(self) -> None:
+        for i, f in enumerate(self.faults):
+            if f.kind not in PARAMETER_KINDS:
+                raise ConfigError(f"parameter schedule[{i}]: takes "
+                                  f"{' and '.join(PARAMETER_KINDS)} only, got {f.kind!r}")
+            _check(f, f"parameter schedule[{i}]")
+
+    @classmethod
+    def from_scenario(cls, scenario: Scenario) -> "ParameterSchedule":
+        """The scenario's ``payload`` and ``load_torque`` entries; the rest is left out."""
+        return cls(tuple(f for f in scenario.faults if f.kind in PARAMETER_KINDS))
+
+    def __bool__(self) -> bool:
+        return bool(self.faults)
+
+    def overrides_at(self, t_s: float) -> dict[str, float]:
+        """See :func:`parameter_overrides`."""
+        return parameter_overrides(self.faults, t_s)
 
 
 @dataclass(frozen=True)
@@ -252,7 +347,7 @@ class FaultInjector:
         changed = []
         on = []
         for a in self._state:
-            active = a.fault.start_s <= t_s + 1e-12 < a.fault.end_s
+            active = a.fault.active_at(t_s)
             was = a in self._on
             if active and not was:
                 changed.append(FaultEvent(a.fault.label, "start", k, t_s))
@@ -311,6 +406,13 @@ class FaultInjector:
     def supply_pressure_pa(self, nominal_pa: float) -> float:
         drop = self._active("supply_drop")
         return drop[-1].fault.value if drop else nominal_pa
+
+    # -- the plant's parameters ------------------------------------------------------
+    def parameter_overrides(self, t_s: float) -> dict[str, float]:
+        """The plant parameter overrides in force at ``t_s`` (s); see
+        :func:`parameter_overrides`. The plant applies them itself
+        (:class:`~plant_emulator.sensors.SensedPlant`); this is the same rule, for asking."""
+        return parameter_overrides(self.scenario.faults, t_s)
 
     # -- frames ------------------------------------------------------------------------
     def frames(self, frames: list[tuple[int, bytes]]) -> list[tuple[int, bytes]]:

@@ -16,6 +16,11 @@ latest valid valve command. Two clocks:
 
 Like a real valve, the spool returns to null after ``null_after_periods`` periods without
 a valid command. Bad frames are counted by kind, never raised.
+
+The scenario's ``payload`` and ``load_torque`` entries are handed to the plant
+(:meth:`SensedPlant.follow`), which applies them at its sample time; their start and end
+are fault events like the others', and the PlantTruth frames announce the parameters in
+force from the period they change in.
 """
 
 from __future__ import annotations
@@ -36,8 +41,8 @@ import numpy as np
 from .codec import (MODE_CONTROL, MODE_STOP, STATE_FOLLOWING, STATE_NULL, TRUTH_NAMES, CommandError,
                     PlantCodec, protect)
 from .cia408 import Cia408Valve
-from .faults import FaultInjector, Scenario
-from .params import PlantEmulatorError
+from .faults import FaultInjector, ParameterSchedule, Scenario
+from .params import PlantEmulatorError, PlantParams
 from .sensors import SensedPlant
 
 log = logging.getLogger(__name__)
@@ -127,7 +132,6 @@ class Emulator:
         self.valve = Cia408Valve(bus) if codec.cia408 else None
         self.truth_every = max(1, round(codec.cycle_s("PlantTruth") / self.period_s))
         self.stats = EmulatorStats()
-        self._truth = [plant.true_parameters()[n] for n in TRUTH_NAMES]
         self._u = 0.0
         self._state = STATE_NULL
         self._since_command = 0
@@ -146,6 +150,23 @@ class Emulator:
         ids = {m.name: m.frame_id for m in (codec.encoder, codec.pressures, codec.valve_status,
                                              codec.truth)}
         self.faults = FaultInjector(faults or Scenario(), ids, protect)
+        schedule = ParameterSchedule.from_scenario(self.faults.scenario)
+        if schedule:  # payload and load_torque change the plant: its business
+            plant.follow(schedule)
+        self._truth: list[float] = []
+        self._truth_params: PlantParams | None = None  # what _truth was computed from
+        self._update_truth()
+
+    def _update_truth(self) -> bool:
+        """Recompute the announced truth (``TRUTH_NAMES`` order) when the plant's parameters
+        changed; return whether they did."""
+        params = self.plant.params
+        if params is self._truth_params:
+            return False
+        truth = self.plant.true_parameters()
+        self._truth = [float(truth[n]) for n in TRUTH_NAMES]
+        self._truth_params = params
+        return True
 
     # -- I/O wrappers --------------------------------------------------------------
     def _send(self, frame_id: int, data: bytes) -> None:
@@ -220,6 +241,9 @@ class Emulator:
         ps = self.faults.supply_pressure_pa(self._ps_nominal)
         if ps != self.plant.plant.supply_pressure_pa:
             self.plant.plant.supply_pressure_pa = ps
+        if self._update_truth() and self._k > 0:
+            log.info("plant parameters changed at sample %d (t = %.3f s): %s", self._k, t_s,
+                     ", ".join(f"{n} = {v:.6g}" for n, v in zip(TRUTH_NAMES, self._truth)))
         frames = []
         # Status first, so that a gateway knows the plant's clock before the first sample.
         if self._k % self.status_every == 0 and self.valve is None:
@@ -387,7 +411,8 @@ def start_in_thread(bus: can.BusABC, mode: str = "realtime", duration_s: float |
     from .codec import load_dbc
     from .sensors import make_plant
 
-    emulator = Emulator(bus, PlantCodec(load_dbc(dbc)), make_plant(sensing, seed, params),
+    emulator = Emulator(bus, PlantCodec(load_dbc(dbc)),
+                        make_plant(sensing, seed, params, scenario=faults),
                         EmulatorOptions(mode=mode, duration_s=duration_s,
                                         lockstep_timeout_s=lockstep_timeout_s), faults=faults)
     stop = threading.Event()

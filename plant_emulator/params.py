@@ -173,12 +173,14 @@ class PlantParams:
         return 0.0, math.acos(max(-1.0, min(1.0, cos_arg))) - lk.phi0_rad  # validated on load
 
     def true_parameters(self) -> dict[str, float]:
-        """The paper's parameter vector ``[I, f, Bf, d1n, 1/beta, d21n, d22n]`` of this plant."""
+        """The gateway's parameter vector ``[I, f, Bf, d1n, G0, 1/beta, d21n, d22n]`` of this
+        plant: the paper's, with the gravity torque amplitude ``G0`` (N m)."""
         return {
             "I": self.inertia_kg_m2,
             "f": self.friction.coulomb_nm,
             "Bf": self.friction.viscous_nm_s_rad,
             "d1n": self.disturbance.torque_nm,
+            "G0": self.gravity_torque_nm,
             "inv_beta": 1.0 / self.supply.bulk_modulus_pa,
             "d21n": self.disturbance.flow_a_m3_s,
             "d22n": self.disturbance.flow_b_m3_s,

@@ -17,7 +17,7 @@ from gateway.codec import (GatewayCodec, crc_ok, crc_ok_columns, decode_columns,
 from gateway.config import THETA_NAMES, load_config
 from gateway.recording import build_runs, read_frames
 
-ACCURACY = {"I": 0.02, "f": 0.02, "Bf": 0.02, "inv_beta": 0.02}
+ACCURACY = {"I": 0.02, "f": 0.02, "Bf": 0.02, "G0": 0.02, "inv_beta": 0.02}
 
 
 def record(path, duration_s: float, sensing: str = "dbc", seed: int = 0) -> dict:

@@ -189,7 +189,9 @@ def test_soft_limits_clamp_hold_and_ramp():
     assert lim.apply(2.0, 1.6, 2.0) == (0.0, "angle")  # would lift it further out
     assert lim.apply(-2.0, 1.6, 2.0) == (-2.0, None)  # brings it back: allowed
     assert lim.apply(-2.0, 0.05, 2.0) == (0.0, "angle")
-    assert lim.apply(4.0, 0.8, 0.125) == (1.0, "ramp")
+    assert lim.apply(4.0, 0.8, 0.125) == (1.5, "ramp")  # the limit rises: 6 V x 0.125/0.5
+    assert lim.apply(-4.0, 0.8, 0.125) == (-1.5, "ramp")
+    assert lim.apply(1.0, 0.8, 0.125) == (1.0, None)  # below the rising limit: as it is
     assert lim.apply(4.0, 0.8, 0.0) == (0.0, "ramp")
 
 
@@ -203,7 +205,8 @@ def test_the_gateway_ramps_in_after_arming_and_simulate_does_the_same():
     rig = SimRig().run(1.0)
     rig.close()
     limited = rig.report()["loop"]["commands_limited"]
-    assert limited == {"command": 0, "angle": 0, "ramp": 500}
+    assert limited["command"] == limited["angle"] == 0
+    assert 0 < limited["ramp"] < 500  # the first samples' commands, above the rising limit
     sim = simulate(load_config(), "diarc", make_plant("dbc", 0), 1.0, "dbc")
     sent = [p.commands[0][1] for p in rig.periods]
     assert sent[0] == 0.0 and sim.trace.command_v[0] == 0.0

@@ -11,7 +11,7 @@ from gateway.config import load_config
 from gateway.simulate import load_plant_factory, simulate
 
 PAPER_DIARC_MAX_ERROR_RAD = 7.11e-5
-KEY = ["I", "f", "Bf", "inv_beta"]
+KEY = ["I", "f", "Bf", "G0", "inv_beta"]
 
 
 @pytest.fixture(scope="module")
@@ -78,8 +78,10 @@ def test_simulate_cli_writes_json_and_plot(tmp_path):
                           "wall_time_s"}
         assert set(d["tracking"]) >= {"max_abs_error_rad", "rms_error_rad"}
         assert set(d["parameters"]) >= {"names", "true", "estimate_at_15s", "estimate_final"}
-        assert d["parameters"]["names"][:7] == ["I", "f", "Bf", "d1n", "inv_beta", "d21n",
-                                                "d22n"]
+        assert d["parameters"]["names"] == ["I", "f", "Bf", "d1n", "G0", "inv_beta", "d21n",
+                                            "d22n"]
+        assert set(d["tracking"]) >= {"max_abs_error_after_startup_rad", "time_of_max_error_s",
+                                      "command_at_limit_share", "command_step_std_v"}
         assert d["parameters"]["true"][0] == pytest.approx(1.3867, abs=1e-4)
         assert d["parameters"]["estimate_at_15s"] is None  # a 2 s run has no 15 s sample
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" and png.stat().st_size > 20_000

@@ -48,15 +48,22 @@ def test_plant_params_errors_name_the_key(edit, message):
 
 @pytest.mark.parametrize("edit, message", [
     (lambda d: d["diarc"].pop("k1"), "missing key 'k1'"),
-    (lambda d: d["estimator"].update(gamma1=[1.0, 2.0]), "gamma1 must be a list of 4"),
+    (lambda d: d["estimator"].update(gamma1=[1.0, 2.0]), "gamma1 must be a list of 5"),
     (lambda d: d["diarc"].update(kq1=-5.0), "kq1 must be > 0"),
-    (lambda d: d["estimator"].update(theta_initial=[30.0, 5, 1, 0, 6.7e-10, 0, 0]),
+    (lambda d: d["estimator"].update(theta_initial=[30.0, 5, 1, 0, 23.5, 6.7e-10, 0, 0]),
      r"theta_initial\[0\] \(I\) must lie within its bounds"),
     (lambda d: d.update(extra={}), "unknown section"),
     (lambda d: d["supervision"].pop("give_up_s"), r"\[supervision\]: missing key 'give_up_s'"),
     (lambda d: d["supervision"].update(angle_max_rad=1.0), "trajectory must lie inside"),
     (lambda d: d["supervision"].update(supply_min_fraction=0.9), "supply_min_fraction <"),
     (lambda d: d["supervision"].update(valve_tolerance_v=0.0), "valve_tolerance_v must be > 0"),
+    (lambda d: d["valve"].update(order=3), r"\[valve\] order must be 0 \(instant\), 1 or 2"),
+    (lambda d: d["valve"].update(order=2, bandwidth_hz=0.0), "bandwidth_hz must be > 0"),
+    (lambda d: d["valve"].update(order=2, bandwidth_hz=80.0, damping=0.7, compensation_hz=40.0),
+     "compensation_hz must be 0 \\(none\\) or at least bandwidth_hz"),
+    (lambda d: d["valve"].update(order=2, bandwidth_hz=80.0, damping=0.7, compensation_hz=600.0),
+     "compensation_hz must be below half the loop rate"),
+    (lambda d: d["estimator"].update(change_ratio=-1.0), "change_ratio must be >= 0"),
 ])
 def test_gateway_config_errors_name_the_key(edit, message):
     doc = _gateway_doc()

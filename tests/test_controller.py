@@ -2,12 +2,13 @@
 
 import ast
 import pathlib
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
-from gateway.actuator import Actuator
-from gateway.config import load_config
+from gateway.actuator import Actuator, SpoolModel
+from gateway.config import THETA_NAMES, load_config
 from gateway.controller import Diarc, StateEstimate, backstepping_law
 from gateway.estimator import Estimator
 from gateway.trajectory import Reference
@@ -55,7 +56,7 @@ def test_filtered_regression_holds_for_the_true_parameters():
         res1.append(r1)
         res2.append(r2)
         sig1.append(est.phi1[0] * theta_true[0])  # inertia torque, N m
-        sig2.append(est.phi2[0] * theta_true[4])  # compressibility flow, m^2/s
+        sig2.append(est.phi2[0] * theta_true[5])  # compressibility flow, m^2/s
         plant.advance(u, 1e-3)
         u_prev = u
     res1, res2 = np.abs(res1[200:]), np.abs(res2[200:])
@@ -131,9 +132,9 @@ def test_compiled_control_law_equals_its_plain_python():
     for _ in range(200):
         args = (act.constants, law._gains, *rng.uniform(-1, 1, 4) + (0.8, 0, 0, 0),
                 0.8 + 0.3 * rng.uniform(-1, 1), 0.2 * rng.uniform(-1, 1),
-                *rng.uniform(0.5e6, 8e6, 2), theta * rng.uniform(0.5, 1.5, 7),
+                *rng.uniform(0.5e6, 8e6, 2), theta * rng.uniform(0.5, 1.5, len(theta)),
                 rng.uniform(-5, 5), rng.uniform(-1e-5, 1e-5), 10e6)
-        psi_c, psi_p = np.zeros(7), np.zeros(7)
+        psi_c, psi_p = np.zeros(len(theta)), np.zeros(len(theta))
         fast = backstepping_law(*args, psi_c)
         plain = backstepping_law.py_func(*args, psi_p)
         np.testing.assert_allclose(fast, plain, rtol=1e-12, atol=1e-300)
@@ -146,14 +147,96 @@ def test_compiled_estimator_step_equals_the_numpy_statement():
     act = Actuator(cfg.actuator)
     fast = Estimator(cfg.estimator, act, cfg.loop.period_s, compiled=True)
     plain = Estimator(cfg.estimator, act, cfg.loop.period_s, compiled=False)
-    plant = Plant.at_rest(load_params())
+    params = load_params()
+    plant = Plant.at_rest(params)
     for k in range(2000):
+        if k == 1200:  # a 10 N m load step: the change detector's path runs in both
+            plant.set_params(replace(params, disturbance=replace(params.disturbance,
+                                                                 torque_nm=15.0)))
         u = 3.0 * np.sin(2 * np.pi * 0.7 * k * 1e-3)
         x = plant.x
         a = fast.update(x[0], x[1], x[2], x[3], u).copy()
         b = plain.update(x[0], x[1], x[2], x[3], u)
         plant.advance(u, 1e-3)
     np.testing.assert_allclose(a, b, rtol=1e-9, atol=1e-20)
-    np.testing.assert_allclose(fast.p1, plain.p1, rtol=1e-12)
+    np.testing.assert_allclose(fast.p1, plain.p1, rtol=1e-12, atol=1e-300)
     np.testing.assert_allclose(fast.p2, plain.p2, rtol=1e-12)
     assert not np.allclose(a, np.array(cfg.estimator.theta_initial))  # it did adapt
+    assert fast.changes == plain.changes >= 1  # the step was seen, by both
+
+
+def test_spool_model_matches_the_plant_spool_and_compensation_speeds_it_up():
+    """The controller's sampled spool model (exact under a held command) against the
+    emulator's 80 Hz spool integrated by RK4; and with compensation at 200 Hz the
+    modelled spool reaches 90 % of a step wanted in under half the bare spool's time."""
+    cfg = load_config("realistic")
+    act = Actuator(cfg.actuator)
+    params = load_params("realistic")
+    plant = Plant.at_rest(params)
+    bare = SpoolModel(replace(cfg.valve, compensation_hz=0.0), 1e-3, act.u_max)
+    rng = np.random.default_rng(1)
+    for _ in range(300):
+        u = float(rng.uniform(-4, 4))
+        start, end = bare.advance(u)
+        assert start == pytest.approx(float(plant.x[4]), abs=1e-6)
+        plant.advance(u, 1e-3)
+        assert end == pytest.approx(float(plant.x[4]), abs=1e-6)
+
+    def rise_samples(model: SpoolModel) -> int:
+        model.settle(0.0)
+        for k in range(200):
+            model.advance(model.command(1.0))
+            if model.position_v >= 0.9:
+                return k + 1
+        return 200
+
+    fast = SpoolModel(cfg.valve, 1e-3, act.u_max)
+    assert fast.command(1.0) > 1.0  # the command leads the spool
+    assert 2 * rise_samples(fast) <= rise_samples(bare)
+    instant = SpoolModel(load_config().valve, 1e-3, act.u_max)
+    assert instant.command(1.5) == 1.5 and instant.advance(1.5) == (1.5, 1.5)
+
+
+def _simulate(cfg_name: str, plant_name: str, sensing: str = "ideal", **plant_kw):
+    from gateway.simulate import simulate
+    from plant_emulator.sensors import make_plant
+
+    return simulate(load_config(cfg_name), "diarc", make_plant(sensing, 0, plant_name, **plant_kw),
+                    20.0, sensing)
+
+
+@pytest.mark.slow
+def test_diarc_holds_the_realistic_plant_when_it_knows_its_valve():
+    """80 Hz spool and leakage: the realistic preset's valve model and compensation."""
+    tr = _simulate("realistic", "realistic").tracking()
+    assert tr["max_abs_error_rad"] <= 1e-4
+    assert tr["command_at_limit_share_after_startup"] < 0.01
+
+
+@pytest.mark.slow
+def test_an_unknown_payload_is_estimated():
+    """Tip mass 0.5 -> 1.58 kg, not told: I and G0 within 5 % at 20 s, error <= 1e-4 rad."""
+    res = _simulate("default", "default", overrides={"boom.tip_mass_kg": 1.58})
+    assert res.tracking()["max_abs_error_rad"] <= 1e-4
+    for name in ("I", "G0"):
+        i = THETA_NAMES.index(name)
+        assert res.trace.theta[-1, i] == pytest.approx(res.true_theta[name], rel=0.05)
+
+
+@pytest.mark.slow
+def test_a_load_step_mid_move_is_followed_without_bounds_or_chatter(tmp_path):
+    """d1 5 -> 15 N m at 7 s: max |e| <= 1e-3 rad, back below 1e-4 within 1 s, no
+    estimate at a bound, no command at +-10 V."""
+    scenario = tmp_path / "step.toml"
+    scenario.write_text('[[fault]]\nkind = "load_torque"\nstart_s = 7.0\nvalue = 15.0\n')
+    res = _simulate("default", "default", scenario=str(scenario))
+    cfg = load_config()
+    t, e = res.trace.t_s, np.abs(res.error_rad)
+    after = t >= 7.0
+    assert e[after].max() <= 1e-3
+    assert t[after & (e > 1e-4)].max() <= 8.0
+    th = res.trace.theta[after]
+    lo, hi = np.array(cfg.estimator.theta_min), np.array(cfg.estimator.theta_max)
+    assert ((th > lo) & (th < hi)).all()
+    assert not (np.abs(res.trace.command_v) >= 9.99).any()
+    assert res.trace.theta[-1, THETA_NAMES.index("d1n")] == pytest.approx(15.0, rel=0.05)

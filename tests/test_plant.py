@@ -21,7 +21,8 @@ def test_default_preset_matches_the_engineering_notes(params):
     lo, hi = params.angle_limits_rad
     assert lo == 0.0 and hi == pytest.approx(1.93, abs=5e-3)
     truth = params.true_parameters()
-    assert list(truth) == ["I", "f", "Bf", "d1n", "inv_beta", "d21n", "d22n"]
+    assert list(truth) == ["I", "f", "Bf", "d1n", "G0", "inv_beta", "d21n", "d22n"]
+    assert truth["G0"] == pytest.approx(params.gravity_torque_nm)
     assert truth["inv_beta"] == pytest.approx(1e-9)
 
 

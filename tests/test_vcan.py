@@ -141,7 +141,7 @@ def test_two_processes_lockstep_match_simulate_and_candump(tmp_path):
         assert 20000 <= s["samples"] <= 20100, (path.name, s["counts"])
         batches.append(np.array([p["batch"] for p in s["parameters"]]))
         for p in s["parameters"]:
-            if p["name"] in ("I", "f", "Bf", "inv_beta"):
+            if p["name"] in ("I", "f", "Bf", "G0", "inv_beta"):
                 assert abs(p["batch_error_rel"]) <= 0.02, p
     np.testing.assert_allclose(batches[0][[0, 1, 2, 4]], batches[1][[0, 1, 2, 4]], rtol=1e-3)
 
