@@ -5,6 +5,8 @@ Data flow: sensor sample -> :mod:`gateway.measurement` -> :mod:`gateway.controll
 without CAN.
 """
 
+import hydraulic_hil_dbc  # noqa: F401  (first: the numba cache of a read-only install)
+
 from .config import ConfigError, GatewayError, THETA_NAMES, load_config
 
 __all__ = ["ConfigError", "GatewayError", "THETA_NAMES", "load_config"]

@@ -21,13 +21,15 @@ import cantools
 import numpy as np
 from fastcrc import crc8
 
+from hydraulic_hil_dbc import DBC_DIR
+
 from .config import THETA_NAMES, ConfigError, GatewayError
 
 if TYPE_CHECKING:
     from .profile import DeviceProfile
 
 #: The project's DBC; ``HIL_DBC`` in the environment or ``--dbc`` overrides it.
-DEFAULT_DBC = Path(__file__).resolve().parents[1] / "dbc" / "hydraulic_hil.dbc"
+DEFAULT_DBC = DBC_DIR / "hydraulic_hil.dbc"
 
 COMMAND_NULL, COMMAND_CONTROL, COMMAND_STOP = 0, 1, 2
 VALVE_NULL, VALVE_FOLLOWING, VALVE_FAULT = 0, 1, 2

@@ -33,8 +33,8 @@ def _finish_parameter_axis(ax, i: int, truth: float | None) -> None:
 def plot_runs(runs: Sequence[RunResult], path: str | Path) -> None:
     """Tracking error of every run on one axis (paper Fig. 4b), and each parameter
     estimate against its true value (paper Fig. 3)."""
-    fig = plt.figure(figsize=(13, 8), layout="constrained")
-    grid = fig.add_gridspec(3, 4)
+    fig = plt.figure(figsize=(13, 10), layout="constrained")
+    grid = fig.add_gridspec(4, 4, height_ratios=(1.2, 1, 1, 0.8))
     ax_ref = fig.add_subplot(grid[0, :2])
     ax_err = fig.add_subplot(grid[0, 2:])
     first = runs[0].trace
@@ -59,7 +59,7 @@ def plot_runs(runs: Sequence[RunResult], path: str | Path) -> None:
             ax.plot(run.trace.t_s, run.trace.theta[:, i], lw=1, label=run.controller.upper())
         _finish_parameter_axis(ax, i, runs[0].true_theta.get(name) if runs[0].true_theta
                                else None)
-    ax = fig.add_subplot(grid[2, 3])
+    ax = fig.add_subplot(grid[3, :])
     for run in runs:
         ax.plot(run.trace.t_s, run.trace.command_v, lw=0.6, label=run.controller.upper())
     ax.set(title="Valve command", xlabel="t (s)", ylabel="u (V)")

@@ -50,9 +50,10 @@ from pathlib import Path
 from typing import Any
 import cantools
 
+from hydraulic_hil_dbc import DBC_DIR
+
 from .config import ConfigError, read_toml
 
-DBC_DIR = Path(__file__).resolve().parents[1] / "dbc"
 #: The project's own profile (the emulator's DBC).
 DEFAULT_PROFILE = DBC_DIR / "hydraulic_hil.profile.toml"
 

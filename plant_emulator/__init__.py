@@ -4,6 +4,8 @@ Data flow: valve command -> :mod:`plant_emulator.dynamics` (integrated at its su
 -> :mod:`plant_emulator.sensors` -> sensor sample.
 """
 
+import hydraulic_hil_dbc  # noqa: F401  (first: the numba cache of a read-only install)
+
 from .params import ConfigError, PlantEmulatorError, PlantParams, load_params
 
 __all__ = ["ConfigError", "PlantEmulatorError", "PlantParams", "load_params"]

@@ -20,9 +20,11 @@ from pathlib import Path
 import can
 import canopen
 
+from hydraulic_hil_dbc import DBC_DIR
+
 from .codec import MODE_CONTROL, MODE_NULL
 
-DEFAULT_EDS = Path(__file__).resolve().parents[1] / "dbc" / "cia408_valve.eds"
+DEFAULT_EDS = DBC_DIR / "cia408_valve.eds"
 DEFAULT_NODE_ID = 16
 #: Status word bits 0-3 (Ready, device Mode active, Hold, Disabled).
 RMHD_INIT, RMHD_DISABLED, RMHD_HOLD, RMHD_ACTIVE = 0b1000, 0b1001, 0b1011, 0b1111

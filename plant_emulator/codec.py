@@ -18,9 +18,11 @@ from pathlib import Path
 import cantools
 from fastcrc import crc8
 
+from hydraulic_hil_dbc import DBC_DIR
+
 from .params import ConfigError, PlantEmulatorError
 
-DEFAULT_DBC = Path(__file__).resolve().parents[1] / "dbc" / "hydraulic_hil.dbc"
+DEFAULT_DBC = DBC_DIR / "hydraulic_hil.dbc"
 TRUTH_NAMES = ("I", "f", "Bf", "d1n", "G0", "inv_beta", "d21n", "d22n")
 STATE_NULL, STATE_FOLLOWING, STATE_FAULT = 0, 1, 2
 MODE_NULL, MODE_CONTROL, MODE_STOP = 0, 1, 2

@@ -11,4 +11,6 @@ fi
 .venv/bin/python -m pip install --quiet -e '.[test]'
 # Unit, closed-loop and in-process CAN tests here; the SocketCAN (vcan) tests inside a VM.
 .venv/bin/python -m pytest -m "not vcan" "$@"
+# The wheel, installed in a fresh venv and run from outside the checkout.
+PYTHON=.venv/bin/python bash tests/wheel_check.sh
 bash tests/vm/run_vcan.sh "$@"

@@ -1,0 +1,45 @@
+"""What both processes share that is not logic: the contract's files, and where compiled
+code is cached.
+
+A package (installed as ``hydraulic_hil_dbc``) so that a wheel carries the DBC files,
+device profiles and EDS, and both sides find them wherever the project is installed.
+Imported first by both packages, it also points numba's cache somewhere writable when
+the installation is not (a read-only root file system, a container): numba's
+``cache=True`` otherwise raises at import (``cannot cache function ...: no locator
+available``) when neither the package folder nor the user's cache folder can be written.
+"""
+
+import os
+import tempfile
+import warnings
+from pathlib import Path
+
+#: The folder of the shipped DBC, profile and EDS files.
+DBC_DIR = Path(__file__).resolve().parent
+
+
+def _writable(folder: Path) -> bool:
+    try:
+        folder.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryFile(dir=folder):
+            return True
+    except OSError:
+        return False
+
+
+def ensure_numba_cache() -> None:
+    """Set ``NUMBA_CACHE_DIR`` to a writable temporary folder (with a warning) when the
+    installed packages' folder and the user's cache folder are both read-only and the
+    variable is not set; otherwise leave numba's own choice alone."""
+    if os.environ.get("NUMBA_CACHE_DIR") or _writable(DBC_DIR / "__pycache__"):
+        return
+    home = Path(os.environ.get("XDG_CACHE_HOME") or Path("~/.cache").expanduser())
+    if _writable(home / "numba"):
+        return
+    target = Path(tempfile.gettempdir()) / f"hydraulic-hil-numba-{os.getuid()}"
+    os.environ["NUMBA_CACHE_DIR"] = str(target)
+    warnings.warn(f"the installation and {home} are read-only: numba caches compiled code "
+                  f"in {target} (set NUMBA_CACHE_DIR to choose)", RuntimeWarning, stacklevel=2)
+
+
+ensure_numba_cache()
