@@ -63,6 +63,7 @@ from .config import FILTER_PERIODS, N_MECH, N_THETA, THETA_NAMES, GatewayConfig,
 from .controller import Diarc, StateEstimate
 from .estimator import Estimator
 from .measurement import Measurement, SampleFeed, StateObserver
+from .parallel import parallel_map
 from .recording import Run
 from .timing import MAX_DELTA_COUNTER, SampleChecks
 
@@ -452,29 +453,7 @@ def analyze_logs(paths: list[str], dbc: str | None = None, config: str = "defaul
         if progress is not None:
             progress(done / len(paths))
 
-    if scheduler is not None:
-        try:
-            from dask.distributed import Client, as_completed
-        except ImportError as exc:
-            raise ValueError("--scheduler needs dask.distributed: pip install "
-                             "'hydraulic-hil[dask]'") from exc
-        try:
-            client = Client(scheduler, timeout="10s")
-        except (OSError, TimeoutError) as exc:
-            raise ValueError(f"cannot reach the Dask scheduler at {scheduler}: {exc}") \
-                from exc
-        with client:
-            futures = client.map(analyze_log, paths, dbc=dbc, config=config, pure=False)
-            for _ in as_completed(futures):
-                tick()
-            return client.gather(futures)
-    from concurrent.futures import ProcessPoolExecutor, as_completed as done_first
-
-    with ProcessPoolExecutor(max_workers=jobs) as pool:
-        futures = [pool.submit(analyze_log, p, dbc, config) for p in paths]
-        for _ in done_first(futures):
-            tick()
-        return [f.result() for f in futures]
+    return parallel_map(analyze_log, paths, jobs, scheduler, tick, dbc=dbc, config=config)
 
 
 def _fmt(v: float | None, spec: str = ".5g") -> str:

@@ -63,6 +63,7 @@ import numpy as np
 from .config import PRESET_DIR, ConfigError, GatewayConfig, GatewayError, config_for_machine, \
     config_from_dict, read_toml
 from .controller import CONTROLLERS
+from .parallel import parallel_map
 from .simulate import DEFAULT_PLANT, load_plant_factory, simulate
 
 #: The figures of a point, in the order of :class:`Row` and ``to_json``; looked up in a
@@ -725,40 +726,14 @@ def run_sweep(spec: SweepSpec | str | Path, jobs: int = 1, scheduler: str | None
             progress(done / len(todo))
 
     rows: list[Row]
-    if scheduler is not None:
-        rows = _on_dask(todo, setup, scheduler, tick)
-    elif jobs == 1 or len(todo) == 1:
+    if scheduler is None and (jobs == 1 or len(todo) == 1):
         rows = []
         for p in todo:
             rows.append(run_point(p, setup))
             tick()
     else:
-        from concurrent.futures import ProcessPoolExecutor, as_completed
-
-        with ProcessPoolExecutor(max_workers=min(jobs, len(todo))) as pool:
-            futures = [pool.submit(run_point, p, setup) for p in todo]
-            for _ in as_completed(futures):
-                tick()
-            rows = [f.result() for f in futures]
+        rows = parallel_map(run_point, todo, jobs, scheduler, tick, setup=setup)
     return SweepResult(spec, tuple(rows), aggregate(rows), time.perf_counter() - start)
-
-
-def _on_dask(todo: list[Point], setup: Setup, scheduler: str, tick: Callable[[], None]
-             ) -> list[Row]:
-    try:
-        from dask.distributed import Client, as_completed
-    except ImportError as exc:
-        raise ConfigError("--scheduler needs dask.distributed: pip install "
-                          "'hydraulic-hil[dask]'") from exc
-    try:
-        client = Client(scheduler, timeout="10s")
-    except (OSError, TimeoutError) as exc:
-        raise ConfigError(f"cannot reach the Dask scheduler at {scheduler}: {exc}") from exc
-    with client:
-        futures = client.map(run_point, todo, setup=setup, pure=False)
-        for _ in as_completed(futures):
-            tick()
-        return list(client.gather(futures))
 
 
 # -- output -------------------------------------------------------------------------
