@@ -81,6 +81,8 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
                 if t:
                     cells.append(f"{n} {100 * (e - t) / t:+.2f}%")
             print("       final estimate error: " + ", ".join(cells))
+        if par.get("changes_detected"):
+            print(f"       parameter changes seen by the estimator: {par['changes_detected']}")
     if args.json:
         doc = summaries[0] if len(summaries) == 1 else summaries
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
@@ -478,7 +480,10 @@ def build_parser() -> argparse.ArgumentParser:
                                    "loop rate, and report tracking and estimation.")
     p.add_argument("--controller", default="diarc",
                    help="diarc, darc, or a comma-separated list (default: diarc)")
-    p.add_argument("--sensing", default="ideal", help="ideal or realistic (default: ideal)")
+    p.add_argument("--sensing", default="ideal",
+                   help="the plant's sensors, as the plant factory names them; the project's: "
+                        "ideal, realistic (20-bit encoder, no velocity, 10 kPa noise) or dbc "
+                        "(quantised as the DBC does) (default: ideal)")
     p.add_argument("--duration", type=float, default=20.0, help="simulated seconds (default 20)")
     p.add_argument("--seed", type=int, default=0, help="sensor noise seed (default 0)")
     p.add_argument("--config", default=None,
@@ -555,8 +560,10 @@ def build_parser() -> argparse.ArgumentParser:
     _add_run_arguments(d)
     d.add_argument("--mode", choices=("realtime", "lockstep"), default="realtime",
                    help="the plant emulator's clock (default: realtime)")
-    d.add_argument("--sensing", default="dbc", help="the emulator's sensors (default: dbc)")
-    d.add_argument("--channel", default="vcan0", help="SocketCAN channel to use if up")
+    d.add_argument("--sensing", default="dbc", choices=("ideal", "realistic", "dbc"),
+                   help="the emulator's sensors (default: dbc)")
+    d.add_argument("--channel", default="vcan0",
+                   help="SocketCAN channel to use if up (default: vcan0)")
     d.add_argument("--out", default="out/demo", help="output folder (default: out/demo)")
     d.add_argument("--log-format", default=".blf", help="traffic log suffix (default .blf)")
     d.set_defaults(func=_cmd_demo)

@@ -40,7 +40,7 @@ from .codec import (COMMAND_CONTROL, COMMAND_NULL, COMMAND_STOP, VALVE_FOLLOWING
 from .config import THETA_NAMES, ConfigError, GatewayConfig, tuning
 from .controller import CONTROLLERS
 from .measurement import Measurement, SampleFeed, StateObserver
-from .simulate import RunResult, Trace
+from .simulate import RunResult, Trace, changes_detected
 from .timing import (FLAG_BUS, FLAG_COUNTER, FLAG_CRC, FLAG_DEADLINE, FLAG_ENCODER_STALE,
                      FLAG_INCOMPLETE, FLAG_PRESSURE_STALE, FLAG_SENSOR, FLAG_SUPPLY_LOW,
                      FLAG_VALVE, FLAG_VALVE_LOST, FLAG_VALVE_STATUS_STALE, FRAME_OK,
@@ -625,7 +625,8 @@ class GatewayNode:
             dict(zip(THETA_NAMES, self.truth))
         return RunResult(self.opt.controller, "can", self.opt.duration_s, wall_s, truth,
                          Trace(np.array(tr["t"]), np.array(tr["ref"]), np.array(tr["q"]),
-                               np.array(tr["u"]), theta), self.cfg.safety.command_limit_v)
+                               np.array(tr["u"]), theta), self.cfg.safety.command_limit_v,
+                         changes_detected(self.controller))
 
     def report(self, wall_s: float) -> dict[str, Any]:
         res = self.result(wall_s)
@@ -649,6 +650,7 @@ class GatewayNode:
                 "names": list(THETA_NAMES),
                 "true": self.truth if all(v is not None for v in self.truth) else None,
                 "estimate_final": [float(v) for v in self.controller.theta],
+                "changes_detected": res.changes_detected,
             },
             "loop": {
                 "cycles": self.stats.cycles,

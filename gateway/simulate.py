@@ -101,6 +101,7 @@ class RunResult:
     true_theta: dict[str, float] | None
     trace: Trace
     command_limit_v: float = 10.0  # |u| at which the command counts as at its limit
+    changes_detected: int | None = None  # parameter changes the estimator saw (DIARC)
 
     @property
     def error_rad(self) -> np.ndarray:
@@ -154,9 +155,16 @@ class RunResult:
                 "true": truth,
                 "estimate_at_15s": self.estimate_at(15.0) if self.duration_s >= 15.0 else None,
                 "estimate_final": [float(v) for v in self.trace.theta[-1]],
+                "changes_detected": self.changes_detected,
             },
             "wall_time_s": self.wall_time_s,
         }
+
+
+def changes_detected(ctrl: Any) -> int | None:
+    """How many parameter changes a controller's estimator saw (None without one)."""
+    est = getattr(ctrl, "estimator", None)
+    return None if est is None else est.changes
 
 
 def simulate(cfg: GatewayConfig, controller: str, plant: SimulatedPlant, duration_s: float,
@@ -205,4 +213,5 @@ def simulate(cfg: GatewayConfig, controller: str, plant: SimulatedPlant, duratio
     except (AttributeError, NotImplementedError):
         truth = None
     return RunResult(controller, sensing, duration_s, wall, truth,
-                     Trace(t, ref, angle, command, theta), cfg.safety.command_limit_v)
+                     Trace(t, ref, angle, command, theta), cfg.safety.command_limit_v,
+                     changes_detected(ctrl))

@@ -215,12 +215,13 @@ def build_parser() -> argparse.ArgumentParser:
                         "valve command (default: realtime)")
     r.add_argument("--sensing", default="dbc",
                    help="ideal, realistic or dbc (noise-free; default: dbc)")
-    r.add_argument("--seed", type=int, default=0, help="sensor noise seed")
+    r.add_argument("--seed", type=int, default=0, help="sensor noise seed (default 0)")
     r.add_argument("--params", default="default", help=f"plant TOML file or preset ({presets})")
     r.add_argument("--duration", type=float, default=None,
                    help="simulated seconds to run (default: until stopped)")
     r.add_argument("--null-after", type=int, default=10,
-                   help="periods without a valid command before the spool returns to null")
+                   help="periods without a valid command before the spool returns to null "
+                        "(default 10)")
     r.add_argument("--lockstep-timeout", type=float, default=1.0,
                    help="wall seconds to wait for a command in lockstep (default 1)")
     r.add_argument("--dbc", default=None,
