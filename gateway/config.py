@@ -361,5 +361,8 @@ def read_toml(path: Path, what: str = "") -> dict:
     except OSError as exc:
         raise ConfigError(f"cannot read {what}{' ' if what else ''}{path}: "
                           f"{exc.strerror}") from exc
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not a TOML file (not UTF-8 text: byte {exc.start})") \
+            from exc
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: invalid TOML: {exc}") from exc

@@ -196,6 +196,9 @@ def load_scenario(path: str | Path) -> Scenario:
         doc = tomllib.loads(Path(path).read_text())
     except OSError as exc:
         raise ConfigError(f"cannot read fault scenario {path}: {exc.strerror}") from exc
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not a TOML file (not UTF-8 text: byte {exc.start})") \
+            from exc
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: invalid TOML: {exc}") from exc
     unknown = set(doc) - {"seed", "fault"}

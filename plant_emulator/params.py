@@ -276,6 +276,9 @@ def load_params(path_or_preset: str | Path = "default") -> PlantParams:
             data = tomllib.load(fh)
     except OSError as exc:
         raise ConfigError(f"cannot read {path}: {exc.strerror}") from exc
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not a TOML file (not UTF-8 text: byte {exc.start})") \
+            from exc
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"{path}: invalid TOML: {exc}") from exc
     return params_from_dict(data, str(path.name if path.parent == PRESET_DIR else path))

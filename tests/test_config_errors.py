@@ -182,3 +182,14 @@ def test_plant_run_rejects_a_bad_fault_before_touching_the_bus(tmp_path):
     r = _run("plant_emulator", "run", "-i", "virtual", "-c", "x", "--faults", str(scenario))
     assert r.returncode == 2 and "fault[0]: noise needs value = rms > 0" in r.stderr
     assert r.stderr.strip().count("\n") == 0
+
+
+@pytest.mark.parametrize("option", ["--config", "--plant-params", "--scenario"])
+def test_a_binary_file_as_toml_is_one_line_naming_it(tmp_path, capsys, option):
+    from gateway.cli import main
+
+    bad = tmp_path / "noise.toml"
+    bad.write_bytes(bytes(range(128, 256)) * 3)
+    assert main(["simulate", option, str(bad), "--duration", "0.1"]) == 2
+    err = capsys.readouterr().err
+    assert err == f"error: {bad}: not a TOML file (not UTF-8 text: byte 0)\n"
