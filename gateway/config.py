@@ -42,20 +42,26 @@ class LoopConfig:
     tuned_period_s: float = _key()  # the period [diarc] and [observer] are tuned at
 
 
-#: How the loop's gains follow its period ``T`` when it is more than ``KNEE`` times slower
-#: than the period they were tuned at, ``T0`` (:func:`tuning`): with ``r = KNEE T0 / T``,
-#: the force gain ``kQ1`` goes as ``r^0.5``, the velocity gain ``kF1`` as ``r^0.8``, the
-#: fast compensation's gains as ``r^1.76``; ``k1`` stays. The sampled loop's delay (the
-#: hold's ``T/2``, more than an 80 Hz spool's lag from 5 ms on) bounds how fast the inner
-#: loops can be, and the fast compensation's integrators come first. Fitted with
-#: ``gateway sweep`` on the default plant, realistic sensing (README: slower loops); up to
-#: ``KNEE T0`` the tuned gains did best (2 ms: 9.8e-5 rad against 1.9-2.4e-4 scaled).
-PERIOD_EXPONENTS = {"kq1": 0.5, "kf1": 0.8, "gamma_dc": 1.76}
+#: How the loop's gains follow its period ``T`` when it is more than ``PERIOD_KNEE`` times
+#: slower than the period they were tuned at, ``T0`` (:func:`tuning`): with
+#: ``r = PERIOD_KNEE T0 / T``, the velocity gain ``kF1`` goes as ``r`` and the force gain
+#: ``kQ1`` as ``r^0.9`` (the inner loops keep about their rate per sample, ``lambda T``:
+#: the hold's delay ``T/2`` bounds them, more than an 80 Hz spool's lag from 5 ms on),
+#: the fast compensation's gains as ``r^1.76`` (its integrators must slow first); ``k1``
+#: stays. Fitted with ``gateway sweep`` and a random search over the gains on the default
+#: plant, realistic sensing, ten seeds (README: slower loops); up to ``PERIOD_KNEE T0``
+#: the tuned gains did best (2 ms: 5.5e-5 rad against 1.9-2.4e-4 scaled).
+PERIOD_EXPONENTS = {"kq1": 0.9, "kf1": 1.0, "gamma_dc1": 3.0, "gamma_dc2": 1.76}
 PERIOD_KNEE = 2.0
 #: The velocity observer's bandwidth at most this fraction of the loop rate (Hz).
 OBSERVER_RATE_FRACTION = 0.1
 #: The estimator's filter time constant at least this many loop periods.
-FILTER_PERIODS = 6.0
+FILTER_PERIODS = 5.0
+#: The controller's friction smoothing velocity (rad/s) at least this times the period
+#: (rad/s^2 x s): the smooth sign must not switch within a sample or two at the
+#: trajectory's accelerations (0.66 rad/s^2), or the model's friction jumps from sample to
+#: sample. Raises it from 5 ms on (5 ms: 5.5e-4 -> 3.2e-4 rad, four seeds).
+FRICTION_SMOOTHING_RATE = 2.0
 
 
 @dataclass(frozen=True)
@@ -316,17 +322,19 @@ class Tuning:
     gamma_dc1: float
     gamma_dc2: float
     observer_hz: float
+    friction_smoothing_rad_s: float
 
 
 def tuning(cfg: GatewayConfig, period_s: float | None = None) -> Tuning:
-    """The ``[diarc]`` gains and the observer's bandwidth for a loop at ``period_s`` (s;
-    default ``[loop] period_s``), from those tuned at ``[loop] tuned_period_s``."""
+    """The ``[diarc]`` gains, the observer's bandwidth and the friction smoothing for a
+    loop at ``period_s`` (s; default ``[loop] period_s``), from those tuned at ``[loop]
+    tuned_period_s``."""
     t = cfg.loop.period_s if period_s is None else period_s
     r = min(1.0, PERIOD_KNEE * cfg.loop.tuned_period_s / t)
     g, e = cfg.diarc, PERIOD_EXPONENTS
-    dc = r ** e["gamma_dc"]
-    return Tuning(t, g.k1, g.kf1 * r ** e["kf1"], g.kq1 * r ** e["kq1"], g.gamma_dc1 * dc,
-                  g.gamma_dc2 * dc, min(cfg.observer.bandwidth_hz, OBSERVER_RATE_FRACTION / t))
+    return Tuning(t, g.k1, g.kf1 * r ** e["kf1"], g.kq1 * r ** e["kq1"],
+                  g.gamma_dc1 * r ** e["gamma_dc1"], g.gamma_dc2 * r ** e["gamma_dc2"], min(cfg.observer.bandwidth_hz, OBSERVER_RATE_FRACTION / t),
+                  max(cfg.actuator.friction_smoothing_rad_s, FRICTION_SMOOTHING_RATE * t))
 
 
 def config_for_machine(config: str | None, plant_params: str | None) -> str:

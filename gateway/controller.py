@@ -145,6 +145,9 @@ class BacksteppingLaw:
     def __init__(self, cfg: GatewayConfig, actuator: Actuator) -> None:
         self.act = actuator
         g = tuning(cfg)
+        #: The actuator's constants with the friction smoothing of this loop rate.
+        self.constants = actuator.constants.copy()
+        self.constants[EPS] = g.friction_smoothing_rad_s
         self.k1 = g.k1
         self.c1 = cfg.estimator.theta_min[0] * g.kf1  # I_min kF1 (N m s/rad)
         self.c2 = cfg.estimator.theta_min[N_MECH] * g.kq1  # (1/beta)_min kQ1 (m^2/(s N))
@@ -152,7 +155,7 @@ class BacksteppingLaw:
         self._gains = np.array([self.k1, self.c1, self.c2, self.coupling])
         self.theta_min = cfg.estimator.theta_min
         self.theta_max = cfg.estimator.theta_max
-        self.eps = actuator.cfg.friction_smoothing_rad_s
+        self.eps = g.friction_smoothing_rad_s
         # Regressors of the last call, for direct adaptation (DARC): views of one array.
         self._psi = np.zeros(N_THETA)
         self.psi1, self.psi2 = self._psi[:N_MECH], self._psi[N_MECH:]
@@ -189,7 +192,7 @@ class BacksteppingLaw:
                 dc1: float, dc2: float) -> ControlOutput:
         """:func:`backstepping_law` for reference ``ref`` at state ``x``."""
         return ControlOutput(*backstepping_law(
-            self.act.constants, self._gains, ref.angle_rad, ref.velocity_rad_s,
+            self.constants, self._gains, ref.angle_rad, ref.velocity_rad_s,
             ref.accel_rad_s2, ref.jerk_rad_s3, x.angle_rad, x.velocity_rad_s,
             x.pressure_a_pa, x.pressure_b_pa, theta, dc1, dc2, self.act.supply_pressure_pa,
             self._psi))
@@ -202,7 +205,8 @@ class Diarc:
 
     def __init__(self, cfg: GatewayConfig, actuator: Actuator) -> None:
         self.law = BacksteppingLaw(cfg, actuator)
-        self.estimator = Estimator(cfg.estimator, actuator, cfg.loop.period_s)
+        self.estimator = Estimator(cfg.estimator, actuator, cfg.loop.period_s,
+                                   friction_smoothing_rad_s=self.law.eps)
         self.spool = SpoolModel(cfg.valve, cfg.loop.period_s, actuator.u_max)
         g = tuning(cfg)
         self.dt = cfg.loop.period_s

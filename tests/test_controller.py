@@ -240,3 +240,43 @@ def test_a_load_step_mid_move_is_followed_without_bounds_or_chatter(tmp_path):
     assert ((th > lo) & (th < hi)).all()
     assert not (np.abs(res.trace.command_v) >= 9.99).any()
     assert res.trace.theta[-1, THETA_NAMES.index("d1n")] == pytest.approx(15.0, rel=0.05)
+
+
+def test_the_gains_follow_the_loop_period_by_the_documented_rule():
+    from gateway.config import (FILTER_PERIODS, FRICTION_SMOOTHING_RATE, OBSERVER_RATE_FRACTION,
+                                PERIOD_EXPONENTS, PERIOD_KNEE, tuning)
+
+    cfg = load_config()
+    g = cfg.diarc
+    for period in (0.0005, 0.001, 0.002):  # up to the knee: the tuned gains
+        t = tuning(cfg, period)
+        assert (t.k1, t.kf1, t.kq1, t.gamma_dc1, t.gamma_dc2) == (
+            g.k1, g.kf1, g.kq1, g.gamma_dc1, g.gamma_dc2)
+        assert t.observer_hz == cfg.observer.bandwidth_hz
+        assert t.friction_smoothing_rad_s == cfg.actuator.friction_smoothing_rad_s
+    t = tuning(cfg, 0.01)
+    r = PERIOD_KNEE * cfg.loop.tuned_period_s / 0.01
+    assert t.k1 == g.k1
+    assert t.kf1 == pytest.approx(g.kf1 * r ** PERIOD_EXPONENTS["kf1"])
+    assert t.kq1 == pytest.approx(g.kq1 * r ** PERIOD_EXPONENTS["kq1"])
+    assert t.gamma_dc1 == pytest.approx(g.gamma_dc1 * r ** PERIOD_EXPONENTS["gamma_dc1"])
+    assert t.gamma_dc2 == pytest.approx(g.gamma_dc2 * r ** PERIOD_EXPONENTS["gamma_dc2"])
+    assert t.observer_hz == pytest.approx(OBSERVER_RATE_FRACTION / 0.01)
+    assert t.friction_smoothing_rad_s == pytest.approx(FRICTION_SMOOTHING_RATE * 0.01)
+    est = Estimator(cfg.estimator, Actuator(cfg.actuator), 0.01)
+    assert est.k == pytest.approx(FILTER_PERIODS * 0.01)
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("period_s, limit_rad", [(0.002, 1e-4), (0.005, 5e-4), (0.01, 3e-3)])
+def test_slower_loops_hold_the_benchmark(period_s, limit_rad):
+    """Default plant, realistic sensing, seed 0, 20 s, at a 2, 5 and 10 ms loop."""
+    from gateway.simulate import simulate
+    from plant_emulator.sensors import make_plant
+
+    cfg = load_config()
+    cfg = replace(cfg, loop=replace(cfg.loop, period_s=period_s))
+    res = simulate(cfg, "diarc", make_plant("realistic", 0), 20.0, "realistic")
+    tr = res.tracking()
+    assert tr["max_abs_error_rad"] <= limit_rad
+    assert tr["command_at_limit_share_after_startup"] == 0.0
