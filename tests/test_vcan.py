@@ -143,7 +143,7 @@ def test_two_processes_lockstep_match_simulate_and_candump(tmp_path):
         for p in s["parameters"]:
             if p["name"] in ("I", "f", "Bf", "G0", "inv_beta"):
                 assert abs(p["batch_error_rel"]) <= 0.02, p
-    np.testing.assert_allclose(batches[0][[0, 1, 2, 4]], batches[1][[0, 1, 2, 4]], rtol=1e-3)
+    np.testing.assert_allclose(batches[0][[0, 1, 2, 4, 5]], batches[1][[0, 1, 2, 4, 5]], rtol=1e-3)
 
 
 @pytest.mark.parametrize("suffix", [".asc", ".log"])
