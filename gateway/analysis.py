@@ -445,15 +445,7 @@ def analyze_logs(paths: list[str], dbc: str | None = None, config: str = "defaul
                 (lambda f, i=i: progress((i + f) / len(paths)))
             results.append(analyze_log(p, dbc, config, part))
         return results
-    done = 0
-
-    def tick() -> None:
-        nonlocal done
-        done += 1
-        if progress is not None:
-            progress(done / len(paths))
-
-    return parallel_map(analyze_log, paths, jobs, scheduler, tick, dbc=dbc, config=config)
+    return parallel_map(analyze_log, paths, jobs, scheduler, progress, dbc=dbc, config=config)
 
 
 def _fmt(v: float | None, spec: str = ".5g") -> str:

@@ -2,7 +2,8 @@
 
 What ``gateway analyze --jobs/--scheduler`` and ``gateway sweep --jobs/--scheduler`` share:
 each job is a picklable call ``fn(item, **kwargs)``; the results come back in the order
-of ``items`` whatever order they finish in, and ``tick`` is called as each one does.
+of ``items`` whatever order they finish in, and ``progress`` is told the fraction done
+as each one finishes.
 """
 
 from __future__ import annotations
@@ -13,17 +14,31 @@ from .config import ConfigError
 
 
 def parallel_map(fn: Callable[..., Any], items: Sequence[Any], jobs: int = 1,
-                 scheduler: str | None = None, tick: Callable[[], None] = lambda: None,
-                 **kwargs: Any) -> list[Any]:
-    """``[fn(item, **kwargs) for item in items]`` on ``jobs`` processes here, or on the
-    workers of the Dask scheduler at ``scheduler`` (``tcp://host:8786``), which must have
-    this package installed.
+                 scheduler: str | None = None,
+                 progress: Callable[[float], None] | None = None, **kwargs: Any) -> list[Any]:
+    """``[fn(item, **kwargs) for item in items]`` in this process (``jobs`` 1), on ``jobs``
+    processes here, or on the workers of the Dask scheduler at ``scheduler``
+    (``tcp://host:8786``), which must have this package installed.
 
     Raises
     ------
     ConfigError
         dask.distributed missing, or the scheduler out of reach.
     """
+    done = 0
+
+    def tick() -> None:
+        nonlocal done
+        done += 1
+        if progress is not None:
+            progress(done / len(items))
+
+    if scheduler is None and (jobs == 1 or len(items) == 1):
+        results = []
+        for item in items:
+            results.append(fn(item, **kwargs))
+            tick()
+        return results
     if scheduler is not None:
         try:
             from dask.distributed import Client, as_completed

@@ -716,23 +716,7 @@ def run_sweep(spec: SweepSpec | str | Path, jobs: int = 1, scheduler: str | None
         raise ConfigError(f"--jobs must be at least 1, got {jobs}")
     start = time.perf_counter()
     setup = prepare(spec)
-    todo = points(spec)
-    done = 0
-
-    def tick() -> None:
-        nonlocal done
-        done += 1
-        if progress is not None:
-            progress(done / len(todo))
-
-    rows: list[Row]
-    if scheduler is None and (jobs == 1 or len(todo) == 1):
-        rows = []
-        for p in todo:
-            rows.append(run_point(p, setup))
-            tick()
-    else:
-        rows = parallel_map(run_point, todo, jobs, scheduler, tick, setup=setup)
+    rows = parallel_map(run_point, points(spec), jobs, scheduler, progress, setup=setup)
     return SweepResult(spec, tuple(rows), aggregate(rows), time.perf_counter() - start)
 
 
