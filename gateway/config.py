@@ -57,10 +57,11 @@ PERIOD_KNEE = 2.0
 OBSERVER_RATE_FRACTION = 0.1
 #: The estimator's filter time constant at least this many loop periods.
 FILTER_PERIODS = 5.0
-#: The controller's friction smoothing velocity (rad/s) at least this times the period
+#: The control law's friction smoothing velocity (rad/s) at least this times the period
 #: (rad/s^2 x s): the smooth sign must not switch within a sample or two at the
 #: trajectory's accelerations (0.66 rad/s^2), or the model's friction jumps from sample to
-#: sample. Raises it from 5 ms on (5 ms: 5.5e-4 -> 3.2e-4 rad, four seeds).
+#: sample. Raises it from 5 ms on (5 ms: 5.5e-4 -> 3.2e-4 rad, four seeds). The
+#: estimator keeps the configured (physical) one: its regressor must be the plant's.
 FRICTION_SMOOTHING_RATE = 2.0
 
 

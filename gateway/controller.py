@@ -205,8 +205,7 @@ class Diarc:
 
     def __init__(self, cfg: GatewayConfig, actuator: Actuator) -> None:
         self.law = BacksteppingLaw(cfg, actuator)
-        self.estimator = Estimator(cfg.estimator, actuator, cfg.loop.period_s,
-                                   friction_smoothing_rad_s=self.law.eps)
+        self.estimator = Estimator(cfg.estimator, actuator, cfg.loop.period_s)
         self.spool = SpoolModel(cfg.valve, cfg.loop.period_s, actuator.u_max)
         g = tuning(cfg)
         self.dt = cfg.loop.period_s

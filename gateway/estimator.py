@@ -287,15 +287,9 @@ class Estimator:
     """Indirect parameter estimator; ``update`` once per control period."""
 
     def __init__(self, cfg: EstimatorConfig, actuator: Actuator, period_s: float,
-                 compiled: bool = True, friction_smoothing_rad_s: float | None = None) -> None:
-        """``friction_smoothing_rad_s`` replaces the actuator's for the smooth sign
-        regressor (the controller's, for its loop rate: :func:`gateway.config.tuning`)."""
+                 compiled: bool = True) -> None:
         self.cfg = cfg
         self.act = actuator
-        self._act_c = actuator.constants.copy()
-        if friction_smoothing_rad_s is not None:
-            self._act_c[EPS] = friction_smoothing_rad_s
-        self.eps = float(self._act_c[EPS])
         self.period_s = period_s
         self.compiled = compiled
         k = max(cfg.filter_time_constant_s, FILTER_PERIODS * period_s)  # slow loops
@@ -335,7 +329,7 @@ class Estimator:
         if compiled:  # compile (or load from numba's cache) now, not in the first period
             scratch = self._st.copy()
             for first in (True, False):
-                update_step(scratch, self._c, self._act_c, 0.0, 0.0, 1.0, 1.0, 0.0,
+                update_step(scratch, self._c, actuator.constants, 0.0, 0.0, 1.0, 1.0, 0.0,
                             0.0, 2.0, first)
 
     @property
@@ -352,7 +346,7 @@ class Estimator:
         act = self.act
         fl = p1 * act.s1 - p2 * act.s2
         return np.array([
-            q, fl, math.tanh(w / self.eps), act.volume_potential(kin),
+            q, fl, math.tanh(w / act.cfg.friction_smoothing_rad_s), act.volume_potential(kin),
             act.s1 / kin.v1, act.s2 / kin.v2, kin.jx * fl,
             act.load_flow(u, p1, p2, kin.v1, kin.v2), math.cos(q),
         ])
@@ -376,7 +370,7 @@ class Estimator:
         first, self._first = self._first, False
         u0 = spool_end_v if spool_start_v is None else spool_start_v
         if self.compiled:
-            if update_step(self._st, self._c, self._act_c, q, w, p1, p2, u0, spool_end_v,
+            if update_step(self._st, self._c, act.constants, q, w, p1, p2, u0, spool_end_v,
                            act.supply_pressure_pa, first):
                 self._count_change()
             return self.theta
