@@ -102,8 +102,8 @@ def _detect_change(det, cd, e1, tau1) -> bool:  # pragma: no cover - compiled
     RMS of ``e1`` above ``cd[4]`` times the long-window RMS of ``tau1`` itself. It then
     blanks ``cd[5]`` periods: the filters still hold data from before the change. After
     one the detector re-arms once the ratio has fallen below half the threshold.
-    ``cd[4] = 0`` switches it off. Returns whether ``P1``, ``Q1`` are to be emptied now
-    (at the change and through the blank).
+    ``cd[4] = 0`` switches it off. Returns whether the force block is to take no data now
+    (at the change and through the blank: see :func:`regression_step_numpy`).
     """
     det[0] += cd[2] * (e1 * e1 - det[0])
     det[1] += cd[3] * (tau1 * tau1 - det[1])
