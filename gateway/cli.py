@@ -45,7 +45,21 @@ def _progress(label: str) -> Callable[[float], None] | None:
     return show
 
 
+def _check_plot_path(path: str | None) -> None:
+    """A figure's file name must have a suffix matplotlib writes: checked before the run."""
+    if path is None:
+        return
+    from matplotlib.figure import Figure
+
+    formats = Figure().canvas.get_supported_filetypes()
+    suffix = Path(path).suffix.lstrip(".").lower()
+    if suffix not in formats:
+        raise GatewayError(f"--plot {path}: unknown figure format {suffix!r} (use one of "
+                           f"{', '.join(sorted(formats))})")
+
+
 def _cmd_simulate(args: argparse.Namespace) -> int:
+    _check_plot_path(args.plot)
     config = config_for_machine(args.config, args.plant_params)
     cfg = load_config(config)
     factory = load_plant_factory(args.plant)

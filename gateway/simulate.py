@@ -34,6 +34,8 @@ DEFAULT_PLANT = "plant_emulator.sensors:make_plant"
 #: Where the start-up ends (s): the first move, with the estimates still far off and the
 #: ramp-in of the command; reports give the largest error over the run and after this.
 STARTUP_S = 2.0
+#: The most samples one run keeps (about 0.1 kB each: 1 GB, 2.8 h at 1 kHz).
+MAX_SAMPLES = 10_000_000
 
 
 class SimulatedPlant(Protocol):
@@ -177,6 +179,10 @@ def simulate(cfg: GatewayConfig, controller: str, plant: SimulatedPlant, duratio
     if not (math.isfinite(duration_s) and duration_s >= period):
         raise ConfigError(f"duration must be finite and at least one period ({period} s), "
                           f"got {duration_s}")
+    if duration_s / period > MAX_SAMPLES:
+        raise ConfigError(f"duration must be at most {MAX_SAMPLES * period:g} s at a "
+                          f"{period * 1e3:g} ms period (the run's trace is kept in memory: "
+                          f"{MAX_SAMPLES:.0e} samples), got {duration_s:g}")
     actuator = Actuator(cfg.actuator)
     ctrl = CONTROLLERS[controller](cfg, actuator)
     observer = StateObserver(tuning(cfg).observer_hz, period)

@@ -193,3 +193,16 @@ def test_a_binary_file_as_toml_is_one_line_naming_it(tmp_path, capsys, option):
     assert main(["simulate", option, str(bad), "--duration", "0.1"]) == 2
     err = capsys.readouterr().err
     assert err == f"error: {bad}: not a TOML file (not UTF-8 text: byte 0)\n"
+
+
+def test_simulate_refuses_a_duration_it_cannot_hold_and_an_unknown_figure_format(tmp_path,
+                                                                                 capsys):
+    from gateway.cli import main
+
+    assert main(["simulate", "--duration", "1e12"]) == 2
+    assert "duration must be at most 10000 s at a 1 ms period" in capsys.readouterr().err
+    plot = tmp_path / "x.xyz"
+    assert main(["simulate", "--duration", "0.1", "--plot", str(plot)]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: --plot {plot}: unknown figure format 'xyz'")
+    assert not plot.exists()  # refused before the run, nothing written
