@@ -11,6 +11,7 @@ import math
 import tomllib
 from dataclasses import dataclass, field, fields
 from pathlib import Path
+from collections.abc import Mapping
 from typing import Any
 
 PRESET_DIR = Path(__file__).with_name("presets")
@@ -44,14 +45,21 @@ class LoopConfig:
 
 #: How the loop's gains follow its period ``T`` when it is more than ``PERIOD_KNEE`` times
 #: slower than the period they were tuned at, ``T0`` (:func:`tuning`): with
-#: ``r = PERIOD_KNEE T0 / T``, the velocity gain ``kF1`` goes as ``r`` and the force gain
-#: ``kQ1`` as ``r^0.9`` (the inner loops keep about their rate per sample, ``lambda T``:
-#: the hold's delay ``T/2`` bounds them, more than an 80 Hz spool's lag from 5 ms on),
-#: the fast compensation's gains as ``r^1.76`` (its integrators must slow first); ``k1``
-#: stays. Fitted with ``gateway sweep`` and a random search over the gains on the default
-#: plant, realistic sensing, ten seeds (README: slower loops); up to ``PERIOD_KNEE T0``
-#: the tuned gains did best (2 ms: 5.5e-5 rad against 1.9-2.4e-4 scaled).
-PERIOD_EXPONENTS = {"kq1": 0.9, "kf1": 1.0, "gamma_dc1": 3.0, "gamma_dc2": 1.76}
+#: ``r = PERIOD_KNEE T0 / T``, each gain goes as ``r`` to its exponent here. The inner
+#: loops keep about their rate per sample (the hold's delay ``T/2`` bounds them, more than
+#: an 80 Hz spool's lag from 5 ms on): the velocity gain ``kF1`` as ``r``, the force gain
+#: ``kQ1`` as ``r^0.7``; the fast compensation's integrators slow first (``r^3`` dc1,
+#: ``r^2.43`` dc2); and the position gain ``k1`` rises as ``r^-0.25`` (40 -> 60 /s at
+#: 10 ms), taking over the damping that the lower ``kF1`` gives up. Fitted with random
+#: searches over the gains at 5 and 10 ms on the default plant, realistic sensing, six
+#: and ten seeds (README: slower loops); up to ``PERIOD_KNEE T0`` the tuned gains did best
+#: (2 ms: 5.5e-5 rad against 1.9-2.4e-4 scaled).
+PERIOD_EXPONENTS = {"k1": -0.25, "kq1": 0.7, "kf1": 1.0, "gamma_dc1": 3.0, "gamma_dc2": 2.43}
+#: The rule DARC runs under: its direct adaptation adds gain, and under
+#: :data:`PERIOD_EXPONENTS` it diverges from 5 ms (1.7 rad); with ``k1`` kept and ``kQ1``
+#: as ``r^0.9`` it holds 6.3e-4 rad at 10 ms (and limit-cycles at 5 ms either way).
+DARC_PERIOD_EXPONENTS = {"k1": 0.0, "kq1": 0.9, "kf1": 1.0, "gamma_dc1": 3.0,
+                         "gamma_dc2": 1.76}
 PERIOD_KNEE = 2.0
 #: The velocity observer's bandwidth at most this fraction of the loop rate (Hz).
 OBSERVER_RATE_FRACTION = 0.1
@@ -326,14 +334,16 @@ class Tuning:
     friction_smoothing_rad_s: float
 
 
-def tuning(cfg: GatewayConfig, period_s: float | None = None) -> Tuning:
+def tuning(cfg: GatewayConfig, period_s: float | None = None,
+           exponents: Mapping[str, float] = PERIOD_EXPONENTS) -> Tuning:
     """The ``[diarc]`` gains, the observer's bandwidth and the friction smoothing for a
     loop at ``period_s`` (s; default ``[loop] period_s``), from those tuned at ``[loop]
-    tuned_period_s``."""
+    tuned_period_s``, the gains by the rule ``exponents`` (:data:`PERIOD_EXPONENTS`;
+    DARC's is :data:`DARC_PERIOD_EXPONENTS`)."""
     t = cfg.loop.period_s if period_s is None else period_s
     r = min(1.0, PERIOD_KNEE * cfg.loop.tuned_period_s / t)
-    g, e = cfg.diarc, PERIOD_EXPONENTS
-    return Tuning(t, g.k1, g.kf1 * r ** e["kf1"], g.kq1 * r ** e["kq1"],
+    g, e = cfg.diarc, exponents
+    return Tuning(t, g.k1 * r ** e["k1"], g.kf1 * r ** e["kf1"], g.kq1 * r ** e["kq1"],
                   g.gamma_dc1 * r ** e["gamma_dc1"], g.gamma_dc2 * r ** e["gamma_dc2"], min(cfg.observer.bandwidth_hz, OBSERVER_RATE_FRACTION / t),
                   max(cfg.actuator.friction_smoothing_rad_s, FRICTION_SMOOTHING_RATE * t))
 

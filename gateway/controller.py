@@ -30,13 +30,15 @@ ARC) adapts ``theta_hat`` from the tracking errors,
 from __future__ import annotations
 
 import math
+from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
 from numba import njit
 
 from .actuator import EPS, Actuator, SpoolModel, command_for_flow, kinematics
-from .config import N_MECH, N_THETA, GatewayConfig, tuning
+from .config import (DARC_PERIOD_EXPONENTS, N_MECH, N_THETA, PERIOD_EXPONENTS, GatewayConfig,
+                     tuning)
 from .estimator import Estimator
 from .trajectory import Reference
 
@@ -59,7 +61,7 @@ class ControlOutput:
     z1_rad: float
     z2_rad_s: float
     z3_n: float
-    model_accel_rad_s2: float  # under theta_hat: the observer predicts with it
+    model_accel_rad_s2: float  # under theta_hat, for the observer (predicted_accel)
 
 
 @njit(cache=True)
@@ -68,6 +70,26 @@ def model_accel(jx: float, cos_q: float, fl: float, s: float, w: float,
     """Paper eq. (1) solved for ``q''`` (rad/s^2) under ``theta``: Jacobian ``jx``
     (m/rad), ``cos q``, cylinder force ``fl`` (N), ``s = s(q')``, ``w = q'`` (rad/s)."""
     return (jx * fl - theta[4] * cos_q - theta[1] * s - theta[2] * w + theta[3]) / theta[0]
+
+
+@njit(cache=True)
+def predicted_accel(acc: float, ds: float, theta: np.ndarray,
+                    period_s: float) -> float:  # pragma: no cover - compiled
+    """The mean acceleration (rad/s^2) over the next period ``T = period_s`` (s) that
+    the velocity observer predicts with: the model's ``acc`` integrated exactly over the
+    period under its damping linearised at this velocity, ``v' = acc - c (v - v0)``::
+
+        acc (1 - exp(-T c)) / (T c),   c = (f ds + Bf) / I   (1/s, ds = s'(q'), s/rad)
+
+    The friction's smoothing makes ``c`` large near rest (``f / (I eps)``: 250 /s at
+    10 ms), and the explicit step ``v + T acc`` is unstable once ``T c > 2``: the observed
+    velocity then oscillates, growing, with the boom at rest, and the valve chatters.
+    This step is stable at any period and is the explicit one where ``T c`` is small
+    (1 ms: the same tracking, ten seeds). An implicit Euler step, ``acc / (1 + T c)``,
+    is stable too but damps more: 2 ms 9.7e-5 rad against 7.3e-5 (README: slower loops).
+    """
+    x = period_s * (theta[1] * ds + theta[2]) / theta[0]
+    return acc * (-math.expm1(-x) / x) if x > 1e-9 else acc
 
 
 @njit(cache=True)
@@ -81,7 +103,7 @@ def backstepping_law(act, gains, qd, wd, ad, jd, q, w, p1, p2, theta, dc1, dc2, 
         :attr:`gateway.actuator.Actuator.constants`.
     gains : ndarray
         ``k1`` (1/s), ``I_min kF1`` (N m s/rad), ``(1/beta)_min kQ1`` (m^2/(s N)),
-        ``w1/w2`` (m).
+        ``w1/w2`` (m), the loop's period (s).
     qd, wd, ad, jd : float
         Reference angle (rad), velocity, acceleration and jerk (rad/s^n).
     q, w, p1, p2 : float
@@ -99,7 +121,8 @@ def backstepping_law(act, gains, qd, wd, ad, jd, q, w, p1, p2, theta, dc1, dc2, 
     -------
     tuple of float
         Spool position wanted (V, saturated), ``z1`` (rad), ``z2`` (rad/s), ``z3`` (N),
-        and the model's acceleration (rad/s^2) under ``theta``.
+        and the model's acceleration (rad/s^2) under ``theta`` for the observer
+        (:func:`predicted_accel`).
     """
     k1, c1, c2, coupling = gains[0], gains[1], gains[2], gains[3]
     i_h, f_h, bf_h, d1_h, g0_h, ib_h, d21_h, d22_h = (
@@ -122,6 +145,7 @@ def backstepping_law(act, gains, qd, wd, ad, jd, q, w, p1, p2, theta, dc1, dc2, 
     z3 = fl - f_ld
 
     acc = model_accel(jx, cos_q, fl, s, w, theta)
+    acc_obs = predicted_accel(acc, ds, theta, gains[4])
     n_q = dg - c1 * k1
     n_w = -i_h * k1 + f_h * ds + bf_h - c1
     n_t = i_h * (jd + k1 * ad) + c1 * (ad + k1 * wd)
@@ -136,15 +160,16 @@ def backstepping_law(act, gains, qd, wd, ad, jd, q, w, p1, p2, theta, dc1, dc2, 
 
     psi[0], psi[1], psi[2], psi[3], psi[4] = xr_dot, s, w, -1.0, cos_q
     psi[5], psi[6], psi[7] = f_ld_dot, -f2, -f3
-    return u, z1, z2, z3, acc
+    return u, z1, z2, z3, acc_obs
 
 
 class BacksteppingLaw:
     """The shared control structure; ``compute`` is a pure function of its inputs."""
 
-    def __init__(self, cfg: GatewayConfig, actuator: Actuator) -> None:
+    def __init__(self, cfg: GatewayConfig, actuator: Actuator,
+                 exponents: Mapping[str, float] = PERIOD_EXPONENTS) -> None:
         self.act = actuator
-        g = tuning(cfg)
+        g = tuning(cfg, exponents=exponents)  # the gains at this loop's period
         #: The actuator's constants with the friction smoothing of this loop rate.
         self.constants = actuator.constants.copy()
         self.constants[EPS] = g.friction_smoothing_rad_s
@@ -152,7 +177,8 @@ class BacksteppingLaw:
         self.c1 = cfg.estimator.theta_min[0] * g.kf1  # I_min kF1 (N m s/rad)
         self.c2 = cfg.estimator.theta_min[N_MECH] * g.kq1  # (1/beta)_min kQ1 (m^2/(s N))
         self.coupling = cfg.diarc.coupling_w1_w2_m
-        self._gains = np.array([self.k1, self.c1, self.c2, self.coupling])
+        self.period_s = cfg.loop.period_s
+        self._gains = np.array([self.k1, self.c1, self.c2, self.coupling, self.period_s])
         self.theta_min = cfg.estimator.theta_min
         self.theta_max = cfg.estimator.theta_max
         self.eps = g.friction_smoothing_rad_s
@@ -181,12 +207,13 @@ class BacksteppingLaw:
         theta[3] = min(max(d1, self.theta_min[3]), self.theta_max[3])
 
     def model_accel(self, x: StateEstimate, theta: np.ndarray) -> float:
-        """The model's acceleration (rad/s^2) at state ``x`` under ``theta``, as
-        :meth:`compute` gives it; the observer predicts with it."""
+        """The model's acceleration (rad/s^2) at state ``x`` under ``theta`` for the
+        observer, as :meth:`compute` gives it (:func:`predicted_accel`)."""
         fl = x.pressure_a_pa * self.act.s1 - x.pressure_b_pa * self.act.s2
         kin = self.act.kinematics(x.angle_rad)
-        return model_accel(kin.jx, math.cos(x.angle_rad), fl,
-                           math.tanh(x.velocity_rad_s / self.eps), x.velocity_rad_s, theta)
+        s = math.tanh(x.velocity_rad_s / self.eps)
+        acc = model_accel(kin.jx, math.cos(x.angle_rad), fl, s, x.velocity_rad_s, theta)
+        return predicted_accel(acc, (1.0 - s * s) / self.eps, theta, self.period_s)
 
     def compute(self, ref: Reference, x: StateEstimate, theta: np.ndarray,
                 dc1: float, dc2: float) -> ControlOutput:
@@ -277,7 +304,7 @@ class Darc:
     name = "darc"
 
     def __init__(self, cfg: GatewayConfig, actuator: Actuator) -> None:
-        self.law = BacksteppingLaw(cfg, actuator)
+        self.law = BacksteppingLaw(cfg, actuator, DARC_PERIOD_EXPONENTS)
         self.spool = SpoolModel(cfg.valve, cfg.loop.period_s, actuator.u_max)
         dt = cfg.loop.period_s
         self.g_z2 = np.array(cfg.darc.gamma_z2) * dt

@@ -34,7 +34,9 @@ class StateObserver:
 
     State ``[q, v, b]``: angle (rad), velocity (rad/s) and the bias of the model's
     acceleration (rad/s^2). Prediction over one period ``T`` uses the acceleration ``a``
-    that the controller's model gave for the previous sample::
+    that the controller's model gave for the previous sample, its mean over the period
+    under the model's damping, so that the model's stiff friction near rest cannot make
+    the step unstable at slow loops (:func:`gateway.controller.predicted_accel`)::
 
         q- = q + T v + T^2 (a + b) / 2,   v- = v + T (a + b),   b- = b
         e  = q_meas - q-,                 x  = x- + K e

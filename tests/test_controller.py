@@ -122,6 +122,48 @@ def test_observer_velocity_noise_from_a_20_bit_encoder_is_small():
     assert obs.update(Measurement(5.0, 0.1, 0.25, 0.0, 0.0), 0.0).velocity_rad_s == 0.25
 
 
+@pytest.mark.parametrize("period_s", [1e-3, 1e-2])
+def test_observer_with_the_models_friction_stays_at_rest_at_slow_loops(period_s):
+    """A boom at rest, pressures noisy, velocity observed from a 20-bit encoder: the
+    observer predicts with the law's model, whose smoothed friction is a damping rate
+    ``f / (I eps)`` of 250 /s at 10 ms. The velocity estimate stays at rest; predicted
+    with the explicit acceleration instead it swings across the friction band each
+    sample (in closed loop the valve then chattered at +-10 V in the first second of a
+    10 ms run)."""
+    from gateway.controller import model_accel
+    from gateway.measurement import Measurement, StateObserver
+
+    cfg = load_config()
+    cfg = replace(cfg, loop=replace(cfg.loop, period_s=period_s))
+    ctrl = Diarc(cfg, Actuator(cfg.actuator))
+    law = ctrl.law
+    theta = np.array(cfg.estimator.theta_initial, dtype=float)
+    q = round(0.17 / (2 * np.pi / 2**20)) * (2 * np.pi / 2**20)
+    law.tare_static_load(StateEstimate(q, 0.0, 3.0e6, 1.0e6), theta)  # balance at rest
+    rng = np.random.default_rng(0)
+
+    def velocities(exact: bool) -> np.ndarray:
+        obs = StateObserver(min(40.0, 0.1 / period_s), period_s)
+        accel, out = 0.0, []
+        for k in range(int(1.0 / period_s)):
+            p1, p2 = 3.0e6 + rng.normal(0, 1e4), 1.0e6 + rng.normal(0, 1e4)
+            x = obs.update(Measurement(k * period_s, q, None, p1, p2), accel)
+            if exact:
+                accel = law.model_accel(x, theta)
+            else:
+                kin = law.act.kinematics(q)
+                accel = model_accel(kin.jx, np.cos(q), p1 * law.act.s1 - p2 * law.act.s2,
+                                    np.tanh(x.velocity_rad_s / law.eps), x.velocity_rad_s,
+                                    theta)
+            out.append(x.velocity_rad_s)
+        return np.abs(np.array(out))
+
+    assert velocities(exact=True).max() < 0.25 * law.eps
+    if period_s == 1e-2:
+        # a limit cycle across the friction smoothing band (eps = 0.02 rad/s)
+        assert np.median(velocities(exact=False)[50:]) > 0.5 * law.eps
+
+
 def test_compiled_control_law_equals_its_plain_python():
     """The law runs compiled; its source run as plain Python gives the same numbers."""
     cfg = load_config()
@@ -256,7 +298,8 @@ def test_the_gains_follow_the_loop_period_by_the_documented_rule():
         assert t.friction_smoothing_rad_s == cfg.actuator.friction_smoothing_rad_s
     t = tuning(cfg, 0.01)
     r = PERIOD_KNEE * cfg.loop.tuned_period_s / 0.01
-    assert t.k1 == g.k1
+    assert t.k1 == pytest.approx(g.k1 * r ** PERIOD_EXPONENTS["k1"])
+    assert t.k1 > g.k1  # the position gain rises as the inner loops slow
     assert t.kf1 == pytest.approx(g.kf1 * r ** PERIOD_EXPONENTS["kf1"])
     assert t.kq1 == pytest.approx(g.kq1 * r ** PERIOD_EXPONENTS["kq1"])
     assert t.gamma_dc1 == pytest.approx(g.gamma_dc1 * r ** PERIOD_EXPONENTS["gamma_dc1"])
@@ -268,7 +311,7 @@ def test_the_gains_follow_the_loop_period_by_the_documented_rule():
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("period_s, limit_rad", [(0.002, 1e-4), (0.005, 5e-4), (0.01, 3e-3)])
+@pytest.mark.parametrize("period_s, limit_rad", [(0.002, 1e-4), (0.005, 5e-4), (0.01, 1e-3)])
 def test_slower_loops_hold_the_benchmark(period_s, limit_rad):
     """Default plant, realistic sensing, seed 0, 20 s, at a 2, 5 and 10 ms loop."""
     from gateway.simulate import simulate
