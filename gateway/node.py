@@ -164,6 +164,10 @@ class GatewayNode:
         self.limits = CommandLimits(cfg.safety)
         self._armed_t: float | None = None  # sample time of the first cycle in control
         self.counts: Counter = Counter()
+        #: When each kind of trouble first happened (s since the first sample): the
+        #: order that :func:`gateway.verdict.verdict` reads the cause from.
+        self.first_events_s: dict[str, float] = {}
+        self._first_sample_t: float | None = None
         self.lockstep = False
         self.truth: list[float | None] = [None] * len(THETA_NAMES)
         # The gateway's own diagnostics, when the DBC has them (0: never sent).
@@ -344,6 +348,7 @@ class GatewayNode:
                   t_last: float) -> None:
         if not self.lockstep and t_last - t_first > 0.5 * self.period_s:
             self.counts["late_samples"] += 1  # sent together, one waited: stale
+            self._note("late_sample")
             return
         self._cycle(enc, prs, t_first)
 
@@ -373,6 +378,7 @@ class GatewayNode:
                                   self.supervisor.mode == MODE_RUN)
         if fault and not self._conditions & FLAG_VALVE:
             self.counts["valve_faults"] += 1
+            self._note("valve_fault")
             log.warning("valve does not follow: state %d, spool %.3f V, command %.3f V",
                         frame.state, frame.spool_position_v, self._last_u)
             if self.counts["valve_faults"] >= self.cfg.supervision.valve_fault_limit:
@@ -387,7 +393,23 @@ class GatewayNode:
         """Stop with an error: the loop ends, the valve gets the stop command."""
         if self.error is None:
             self.error = message
+            self._note("error")
             log.error("%s", message)
+
+    def _supervise(self, healthy: bool) -> int:
+        """The supervisor's mode after this judgement; a safe-state entry is noted."""
+        was_run = self.supervisor.mode == MODE_RUN
+        mode = self.supervisor.update(healthy)
+        if was_run and mode == MODE_SAFE:
+            self._note("safe_state")
+        return mode
+
+    def _note(self, kind: str) -> None:
+        """Book the first time ``kind`` of trouble happened (see ``first_events_s``)."""
+        if kind not in self.first_events_s:
+            now = self.clock()
+            t0 = self._first_sample_t
+            self.first_events_s[kind] = max(0.0, now - (now if t0 is None else t0))
 
     # -- one control cycle -----------------------------------------------------------
     def _cycle(self, enc: EncoderFrame, prs: PressureFrame, rx_t: float) -> None:
@@ -395,6 +417,7 @@ class GatewayNode:
         if self._last_sample_counter is None:
             step = 1
             self._k = 0
+            self._first_sample_t = rx_t
         else:
             step = (enc.counter - self._last_sample_counter) % 16
             gap, T = rx_t - self._last_sample_t, self.period_s
@@ -411,6 +434,7 @@ class GatewayNode:
         self._set(FLAG_INCOMPLETE, False)
         if step > 1:
             self.counts["samples_lost"] += step - 1
+            self._note("samples_lost")
         t_s = self._k * self.period_s
         ps = prs.pressure_supply_pa  # None: no supply transmitter, the nominal holds
         nominal = self.cfg.actuator.supply_pressure_pa
@@ -427,7 +451,7 @@ class GatewayNode:
         healthy = not (self._conditions & (FLAG_SENSOR | FLAG_VALVE | FLAG_VALVE_LOST)) \
             and not too_low
         was_run = self.supervisor.mode == MODE_RUN
-        mode = self.supervisor.update(healthy)
+        mode = self._supervise(healthy)
         if mode == MODE_RUN and not was_run and self.supervisor.safe_entries:
             # Back from a safe state with the boom at rest: ramp onto the reference.
             paused = self.trajectory.at(self._t_ref)
@@ -469,6 +493,7 @@ class GatewayNode:
         if tx_t is not None:
             if self.stats.on_cycle(rx_t, tx_t, compute, check_deadline=not self.lockstep):
                 self._events |= FLAG_DEADLINE
+                self._note("deadline_miss")
         tr = self._trace
         tr["t"].append(t_s)
         tr["ref"].append(ref.angle_rad)
@@ -516,12 +541,15 @@ class GatewayNode:
                 self._warned_waiting = True
                 log.warning("no sensor sample after %.0f s: waiting for the plant", give_up)
             return
+        if enc in stale or prs in stale:
+            self._note("stale")
         if now - self._last_sample_t > self._sample_timeout_s:
             if not self._conditions & FLAG_INCOMPLETE:
                 self.counts["sample_timeouts"] += 1
+                self._note("stale")
             self._set(FLAG_INCOMPLETE, True)
         if self._conditions & (FLAG_ENCODER_STALE | FLAG_PRESSURE_STALE | FLAG_INCOMPLETE):
-            self.supervisor.update(False)
+            self._supervise(False)
             give_up = self.cfg.supervision.give_up_s
             if give_up > 0 and now - self._last_sample_t > give_up:
                 self._fail(f"no sensor sample for {now - self._last_sample_t:.1f} s: stopped")
@@ -616,6 +644,14 @@ class GatewayNode:
         return self.report(time.perf_counter() - start)
 
     # -- results -----------------------------------------------------------------------
+    def progress(self) -> str:
+        """One line on the run so far: sample time, mode, deadline misses, safe states
+        (read from another thread while the loop runs: a snapshot, not a lock)."""
+        t = max(self._k, 0) * self.period_s
+        return (f"t {t:6.1f} / {self.opt.duration_s:g} s  {MODE_NAMES[self.supervisor.mode]:7s}"
+                f"  deadline misses {self.stats.deadline_misses}"
+                f"  safe states {self.supervisor.safe_entries}")
+
     def result(self, wall_s: float) -> RunResult:
         """The run as a :class:`RunResult`, for the same plots as ``gateway simulate``."""
         tr = self._trace
@@ -689,6 +725,8 @@ class GatewayNode:
                 "frames_before_start": c["frames_before_start"],
                 "frames_not_sent": c["frames_not_sent"],
                 "commands_limited": {k: c[f"limited_{k}"] for k in ("command", "angle", "ramp")},
+                "first_events_s": dict(sorted(self.first_events_s.items(),
+                                              key=lambda kv: kv[1])),
             },
             "frames": monitor,
         }

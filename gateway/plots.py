@@ -30,6 +30,25 @@ def _finish_parameter_axis(ax, i: int, truth: float | None) -> None:
         ax.legend(fontsize=7)
 
 
+def not_in_control(t_s: np.ndarray, angle_rad: np.ndarray) -> list[tuple[float, float]]:
+    """The spans ``(start, end)`` (s) of a trace where the loop was not in control (its
+    angle is NaN: a safe state, or before the first sample in control)."""
+    out = np.isnan(angle_rad)
+    if not out.any():
+        return []
+    edges = np.flatnonzero(np.diff(np.concatenate(([0], out.astype(np.int8), [0]))))
+    last = len(t_s) - 1
+    return [(float(t_s[a]), float(t_s[min(b, last)])) for a, b in zip(edges[::2], edges[1::2])]
+
+
+def _mark_not_in_control(axes, run: RunResult) -> None:
+    spans = not_in_control(run.trace.t_s, run.trace.angle_rad)
+    for ax in axes:
+        for i, (a, b) in enumerate(spans):
+            ax.axvspan(a, b, color="tab:red", alpha=0.15, lw=0,
+                       label="safe state / not in control" if i == 0 else None)
+
+
 def plot_runs(runs: Sequence[RunResult], path: str | Path) -> None:
     """Tracking error of every run on one axis (paper Fig. 4b), and each parameter
     estimate against its true value (paper Fig. 3)."""
@@ -44,6 +63,8 @@ def plot_runs(runs: Sequence[RunResult], path: str | Path) -> None:
                     label=f"{run.controller.upper()}")
         ax_err.plot(run.trace.t_s, run.error_rad, lw=0.8,
                     label=f"{run.controller.upper()} (max {np.nanmax(abs(run.error_rad)):.2e} rad)")
+    if runs[0].sensing == "can":  # on the bus: where the supervisor held the valve
+        _mark_not_in_control((ax_ref, ax_err), runs[0])
     ax_ref.set(title="Point-to-point trajectory", xlabel="t (s)", ylabel="q (rad)")
     ax_ref.legend(loc="upper right", fontsize=8)
     title = "Tracking error over CAN" if runs[0].sensing == "can" else \

@@ -1,0 +1,106 @@
+"""The run's verdict: healthy, a fault, or CPU starvation named from the order of events."""
+
+import numpy as np
+import pytest
+
+from gateway.plots import not_in_control
+from gateway.verdict import Cause, verdict
+from plant_emulator.faults import Fault
+from simrig import COMPUTE_S, SimRig
+
+
+def _report(error=None, plant_clock="realtime", first=None, **loop):
+    base = {"cycles": 10000, "deadline_misses": 0, "late_samples": 0, "stale_events": 0,
+            "samples_lost": 0, "safe_state_entries": 0,
+            "period_us": {"p50": 1000.0, "p99": 1100.0, "max": 1500.0},
+            "first_events_s": first or {}}
+    base.update(loop)
+    return {"error": error, "plant_clock": plant_clock, "loop": base,
+            "tracking": {"max_abs_error_rad": 1.3e-5}}
+
+
+def test_a_clean_run_is_healthy():
+    v = verdict(_report())
+    assert v.healthy and v.hint is None
+    assert v.line.startswith("healthy: max |e| 1.30e-05 rad, 0 deadline misses")
+
+
+def test_timing_trouble_before_a_valve_fault_is_named_cpu_starvation():
+    v = verdict(_report(error="the valve did not follow its commands 3 times: stopped",
+                        deadline_misses=2444, late_samples=31,
+                        first={"deadline_miss": 3.2, "late_sample": 3.3, "valve_fault": 3.6,
+                               "error": 4.1}))
+    assert v.cause is Cause.CPU_STARVATION
+    assert "2444 deadline misses (24.4 % of cycles)" in v.line and "from 3.20 s" in v.line
+    assert "the valve fault at 3.60 s" in v.line
+    assert "--mode lockstep" in v.hint
+
+
+def test_a_fault_with_clean_timing_before_it_is_named_as_itself():
+    v = verdict(_report(error="the valve did not follow its commands 3 times: stopped",
+                        first={"valve_fault": 3.0, "error": 3.4}))
+    assert v.cause is Cause.FAULT and "did not follow" in v.line and "clean" in v.line
+    # timing trouble only after the fault: still the fault
+    v = verdict(_report(error="stopped", deadline_misses=500,
+                        first={"valve_fault": 3.0, "deadline_miss": 3.5}))
+    assert v.cause is Cause.FAULT
+
+
+def test_lockstep_timing_is_not_judged_and_trouble_without_a_fault_is_degraded():
+    assert verdict(_report(plant_clock="lockstep", deadline_misses=5000)).healthy
+    v = verdict(_report(deadline_misses=300, first={"deadline_miss": 1.0}))
+    assert v.cause is Cause.DEGRADED and "300 deadline misses" in v.line and v.hint
+    v = verdict(_report(safe_state_entries=2, first={"stale": 1.0, "safe_state": 1.01},
+                        stale_events=2))
+    assert v.cause is Cause.CPU_STARVATION and "2 safe-state entries" in v.line
+
+
+class StarvedRig(SimRig):
+    """The rig with the gateway's compute taking 1.5 periods over a window: its
+    commands go out after their deadline, as on a starved CPU."""
+
+    def __init__(self, window_s, **kw):
+        super().__init__(**kw)
+        self.window_s = window_s
+
+    def step(self):
+        import simrig
+
+        t = self.emulator._k * self.period_s
+        slow = self.window_s[0] <= t < self.window_s[1]
+        simrig.COMPUTE_S = 1.5 * self.period_s if slow else COMPUTE_S
+        try:
+            return super().step()
+        finally:
+            simrig.COMPUTE_S = COMPUTE_S
+
+
+def test_the_node_books_when_trouble_first_came_and_the_verdict_reads_it():
+    # Late commands from 2.9 s, then the valve stops following (what missed commands do
+    # to a real valve): the verdict names the starvation, not the valve.
+    rig = StarvedRig((2.9, 3.0), faults=(Fault("ignore_commands", "", 3.0, 3.5),))
+    try:
+        report = rig.run(4.0).report()
+    finally:
+        rig.close()
+    first = report["loop"]["first_events_s"]
+    assert report["loop"]["deadline_misses"] >= 90
+    assert first["deadline_miss"] == pytest.approx(2.9, abs=2e-3)
+    assert first["deadline_miss"] < first["valve_fault"] <= first["error"]
+    v = verdict(report)
+    assert v.cause is Cause.CPU_STARVATION and "then stopped: the valve did not" in v.line
+    # The same valve fault on a loop that kept its deadlines: the valve.
+    rig = SimRig(faults=(Fault("ignore_commands", "", 3.0, 3.5),))
+    try:
+        report = rig.run(4.0).report()
+    finally:
+        rig.close()
+    assert "deadline_miss" not in report["loop"]["first_events_s"]
+    assert verdict(report).cause is Cause.FAULT
+
+
+def test_spans_out_of_control_are_found_for_the_plot():
+    t = np.arange(10) * 0.1
+    q = np.array([0, 0, np.nan, np.nan, 0, 0, 0, np.nan, 0, np.nan], dtype=float)
+    np.testing.assert_allclose(not_in_control(t, q), [(0.2, 0.4), (0.7, 0.8), (0.9, 0.9)])
+    assert not_in_control(t, np.zeros(10)) == []
