@@ -26,6 +26,13 @@ import numpy as np
 from .codec import crc_ok, decode_columns
 
 CYCLE_TOLERANCE = 0.10  # a message's mean cycle within 10 % of the DBC's
+#: A needed message's p99 jitter (of ``|period - cycle|``) at most this fraction of its
+#: cycle: the gateway takes a sample whose two frames arrive more than half a period
+#: apart as late, so a bus that jitters more loses samples although its mean holds.
+JITTER_LIMIT = 0.5
+#: A needed message's largest gap at most this many cycles: the gateway's staleness
+#: timeout (``gateway run --timeout-cycles``), past which it would go to its safe state.
+TIMEOUT_CYCLES = 10.0
 # Bits on the wire of a data frame without its payload (SOF, ID, control, CRC, ACK,
 # EOF and the 3-bit interframe space), before bit stuffing: 47 for an 11-bit ID,
 # 67 for a 29-bit one; each payload byte adds 8.
@@ -60,6 +67,7 @@ class MessageCheck:
     frames: int = 0
     cycle_ms: float | None = None  # mean time between frames
     jitter_ms: float | None = None  # p99 of |period - DBC cycle|
+    max_gap_ms: float | None = None  # the longest time between two frames
     wrong_length: int = 0
     counter_errors: int = 0  # alive counter not +1 (mod 16) from the frame before
     crc_errors: int = 0
@@ -80,6 +88,8 @@ class CheckResult:
     messages: tuple[MessageCheck, ...]
     unknown_ids: dict[int, int] = field(default_factory=dict)  # frame ID -> count
     cycle_tolerance: float = CYCLE_TOLERANCE  # the fraction a mean cycle may be off
+    jitter_limit: float = JITTER_LIMIT  # p99 jitter at most this fraction of the cycle
+    timeout_cycles: float = TIMEOUT_CYCLES  # the largest gap at most this many cycles
 
     @property
     def ok(self) -> bool:
@@ -89,7 +99,8 @@ class CheckResult:
 
     def as_dict(self) -> dict:
         return {"ok": self.ok, "duration_s": self.duration_s, "frames": self.frames,
-                "cycle_tolerance": self.cycle_tolerance,
+                "cycle_tolerance": self.cycle_tolerance, "jitter_limit": self.jitter_limit,
+                "timeout_cycles": self.timeout_cycles,
                 "link": None if self.link is None else asdict(self.link),
                 "bus_load_percent": self.bus_load_percent, "bits_per_s": self.bits_per_s,
                 "messages": [{**asdict(m), "ok": m.ok, "frame_id": f"0x{m.frame_id:03X}"}
@@ -138,11 +149,16 @@ def check_frames(frames: list[can.Message], db: cantools.database.can.Database,
                  needed: set[str], duration_s: float, link: LinkInfo | None = None,
                  cycle_tolerance: float = CYCLE_TOLERANCE,
                  integrity: dict[str, tuple[str, str | None]] | None = None,
-                 cycles_ms: dict[str, float] | None = None) -> CheckResult:
+                 cycles_ms: dict[str, float] | None = None,
+                 jitter_limit: float = JITTER_LIMIT,
+                 timeout_cycles: float = TIMEOUT_CYCLES) -> CheckResult:
     """Judge ``frames`` (received over ``duration_s`` s, time-stamped) against ``db``.
 
     A needed message fails when it is missing, its mean cycle is off the DBC's by more
-    than ``cycle_tolerance`` (a fraction of the DBC's cycle), or any of its frames has
+    than ``cycle_tolerance`` (a fraction of the DBC's cycle), the p99 of its frames'
+    ``|period - cycle|`` exceeds ``jitter_limit`` cycles, the longest time between two
+    of its frames exceeds ``timeout_cycles`` cycles (a 4-bit counter cannot see 16
+    frames lost, the clock can), or any of its frames has
     the wrong length, a counter that does not advance by one, or a bad E2E CRC (the last
     two as ``integrity`` says: message name -> (``"e2e"``, ``"counter"`` or ``"none"``,
     the counter signal), a device profile's; a message it does not name is checked
@@ -162,7 +178,8 @@ def check_frames(frames: list[can.Message], db: cantools.database.can.Database,
             continue
         by_id.setdefault(msg.arbitration_id, []).append(msg)
     integrity, cycles_ms = integrity or {}, cycles_ms or {}
-    checks = [_check_message(m, by_id.get(m.frame_id, []), m.name in needed, cycle_tolerance,
+    limits = (cycle_tolerance, jitter_limit, timeout_cycles)
+    checks = [_check_message(m, by_id.get(m.frame_id, []), m.name in needed, limits,
                              integrity.get(m.name), cycles_ms.get(m.name))
               for m in sorted(db.messages, key=lambda m: m.frame_id)]
     bits_per_s = bits / duration_s if duration_s > 0 else 0.0
@@ -170,11 +187,11 @@ def check_frames(frames: list[can.Message], db: cantools.database.can.Database,
     if link is not None and link.bitrate_bps:
         load = 100.0 * bits_per_s / link.bitrate_bps
     return CheckResult(duration_s, len(frames), link, load, bits_per_s, tuple(checks),
-                       unknown, cycle_tolerance)
+                       unknown, cycle_tolerance, jitter_limit, timeout_cycles)
 
 
 def _check_message(message: cantools.database.can.Message, msgs: list[can.Message],
-                   needed: bool, cycle_tolerance: float,
+                   needed: bool, limits: tuple[float, float, float],
                    integrity: tuple[str, str | None] | None,
                    cycle_ms: float | None) -> MessageCheck:
     dbc_ms = cycle_ms or (float(message.cycle_time) if message.cycle_time else None)
@@ -199,16 +216,22 @@ def _check_message(message: cantools.database.can.Message, msgs: list[can.Messag
         counter_errors = int(np.count_nonzero((np.diff(c.astype(np.int64)) % modulus) != 1))
     if kind == "e2e":
         crc_errors = sum(not crc_ok(message.frame_id, d) for d in good)
-    cycle = jitter = None
+    cycle = jitter = gap = None
     problems = []
+    cycle_tolerance, jitter_limit, timeout_cycles = limits
     if len(msgs) > 1:
         t = np.array([m.timestamp for m in msgs])
         periods = np.diff(t) * 1e3
         cycle = float((t[-1] - t[0]) * 1e3 / (len(t) - 1))  # mean: jitter does not move it
+        gap = float(periods.max())
         if dbc_ms:
             jitter = float(np.percentile(np.abs(periods - dbc_ms), 99))
             if abs(cycle - dbc_ms) > cycle_tolerance * dbc_ms:
                 problems.append(f"cycle {cycle:.3g} ms, DBC {dbc_ms:g} ms")
+            if jitter > jitter_limit * dbc_ms:
+                problems.append(f"jitter p99 {jitter:.3g} ms > {jitter_limit * dbc_ms:.3g} ms")
+            if gap > timeout_cycles * dbc_ms:
+                problems.append(f"gap {gap:.3g} ms > timeout {timeout_cycles * dbc_ms:.3g} ms")
     elif dbc_ms:
         problems.append("too few frames to time")
     if wrong:
@@ -218,7 +241,7 @@ def _check_message(message: cantools.database.can.Message, msgs: list[can.Messag
     if crc_errors:
         problems.append(f"{crc_errors} CRC errors")
     return MessageCheck(message.name, message.frame_id, needed, dbc_ms, len(msgs), cycle,
-                        jitter, len(wrong), counter_errors, crc_errors,
+                        jitter, gap, len(wrong), counter_errors, crc_errors,
                         tuple(problems) if needed else ())
 
 
@@ -235,7 +258,7 @@ def table(result: CheckResult) -> str:
     lines.append(f"{result.frames} frames in {result.duration_s:g} s, "
                  f"{result.bits_per_s / 1e3:.1f} kbit/s, bus load {load}")
     lines.append(f"{'message':18s} {'id':>6s} {'need':>4s} {'frames':>7s} {'cycle ms':>9s} "
-                 f"{'DBC ms':>7s} {'jitter':>7s} {'cnt':>4s} {'crc':>4s}  verdict")
+                 f"{'DBC ms':>7s} {'jitter':>7s} {'gap ms':>8s} {'cnt':>4s} {'crc':>4s}  verdict")
     def f(v: float | None) -> str:
         return "-" if v is None else f"{v:.3f}"
 
@@ -243,7 +266,8 @@ def table(result: CheckResult) -> str:
         verdict = "ok" if m.ok and m.frames else ("; ".join(m.problems) or "absent")
         lines.append(f"{m.name:18s} 0x{m.frame_id:03X} {'yes' if m.needed else '':>4s} "
                      f"{m.frames:7d} {f(m.cycle_ms):>9s} {f(m.dbc_cycle_ms):>7s} "
-                     f"{f(m.jitter_ms):>7s} {m.counter_errors:4d} {m.crc_errors:4d}  {verdict}")
+                     f"{f(m.jitter_ms):>7s} {f(m.max_gap_ms):>8s} {m.counter_errors:4d} "
+                     f"{m.crc_errors:4d}  {verdict}")
     if result.unknown_ids:
         lines.append("unknown frames: " + ", ".join(
             f"0x{k:X} x{v}" for k, v in sorted(result.unknown_ids.items())))

@@ -108,7 +108,8 @@ def test_check_command_against_the_emulator(tmp_path, fault, rc):
     out = tmp_path / "check.json"
     try:
         code = main(["check", "-i", "virtual", "-c", channel, "--duration", "1",
-                     "--cycle-tolerance", "0.5", "--json", str(out)])  # a thread: rough 1 ms
+                     "--cycle-tolerance", "0.5", "--jitter-limit", "3", "--timeout-cycles",
+                     "100", "--json", str(out)])  # a thread beside the check: rough 1 ms
     finally:
         stop.set()
         thread.join(timeout=5)
@@ -242,3 +243,30 @@ def test_a_stop_request_on_the_bus_stops_the_gateway_with_the_stop_command():
     modes = [codec.command.decode(bytes(m.data))["Mode"] for m in seen
              if m.arbitration_id == codec.command.frame_id]
     assert modes[-1] == "Stop" and "Control" in modes
+
+
+def test_a_jittery_bus_and_a_gap_fail_although_the_mean_cycle_holds():
+    db = load_dbc()
+    # The Encoder's frames bunched, six at a time every 6 ms (a sender stalled by its
+    # CPU and catching up): the mean cycle is 1 ms, the p99 jitter 5 ms.
+    traffic = frames(db)
+    for m in traffic:
+        if m.arbitration_id == 0x101:
+            k = round(m.timestamp * 1e3)
+            m.timestamp = ((k // 6) * 6 + 5) * 1e-3 + (k % 6) * 1e-6
+    traffic.sort(key=lambda m: m.timestamp)
+    m = by_name(check_frames(traffic, db, NEEDED, 1.0))["Encoder"]
+    assert m.cycle_ms == pytest.approx(1.0, rel=0.01) and m.jitter_ms > 4.9
+    assert m.counter_errors == 0 and m.max_gap_ms < 6.1
+    assert any("jitter p99" in p for p in m.problems), m.problems
+    # 16 Encoder frames lost at once: the 4-bit counter wraps and sees nothing wrong,
+    # the clock sees a 17 ms gap, past the 10-cycle timeout.
+    gap = [f for f in frames(db) if not (f.arbitration_id == 0x101 and
+                                         0.500 <= f.timestamp < 0.516 - 1e-9)]
+    m = by_name(check_frames(gap, db, NEEDED, 1.0))["Encoder"]
+    assert m.counter_errors == 0 and m.max_gap_ms == pytest.approx(17.0)
+    assert any("gap 17 ms > timeout 10 ms" in p for p in m.problems), m.problems
+    healthy = by_name(check_frames(frames(db, jitter_s=0.0004), db, NEEDED, 1.0))["Encoder"]
+    assert healthy.ok and healthy.max_gap_ms == pytest.approx(1.4)
+    loose = check_frames(gap, db, NEEDED, 1.0, timeout_cycles=20.0, jitter_limit=8.0)
+    assert loose.ok and loose.as_dict()["timeout_cycles"] == 20.0

@@ -379,8 +379,10 @@ def test_check_against_the_realtime_emulator(tmp_path, fault, rc, why):
                    *(("--fault", fault) if fault else ()))
     _first_encoder_frame()
     out = tmp_path / "check.json"
+    # TCG's stalls: jitter and gaps judged loosely here (a real bus: the defaults).
     r = subprocess.run([sys.executable, "-m", "gateway", "check", "-i", "socketcan", "-c",
-                        "vcan0", "--dbc", str(dbc), "--duration", "5", "--json", str(out)],
+                        "vcan0", "--dbc", str(dbc), "--duration", "5", "--jitter-limit", "2",
+                        "--timeout-cycles", "40", "--json", str(out)],
                        capture_output=True, text=True, timeout=300)
     stop(plant)
     print(r.stdout)
@@ -392,6 +394,7 @@ def test_check_against_the_realtime_emulator(tmp_path, fault, rc, why):
     if why is None:
         for m in needed.values():
             assert abs(m["cycle_ms"] - m["dbc_cycle_ms"]) <= 0.10 * m["dbc_cycle_ms"], m
+            assert m["jitter_ms"] is not None and m["max_gap_ms"] >= m["dbc_cycle_ms"], m
     else:
         assert any(why in p for m in needed.values() for p in m["problems"]), doc
 
