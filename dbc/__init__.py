@@ -43,3 +43,18 @@ def ensure_numba_cache() -> None:
 
 
 ensure_numba_cache()
+
+
+#: The DBC attribute of a cycle time in microseconds, for messages faster than 1 ms
+#: (``GenMsgCycleTime`` is an INT in milliseconds, as DBC tools expect).
+CYCLE_US_ATTRIBUTE = "GenMsgCycleTimeUs"
+
+
+def cycle_time_s(message) -> float | None:
+    """A cantools message's cycle time (s): its ``GenMsgCycleTimeUs`` attribute where set,
+    else ``GenMsgCycleTime`` (ms); None for a message without one."""
+    attrs = getattr(getattr(message, "dbc", None), "attributes", None) or {}
+    us = attrs.get(CYCLE_US_ATTRIBUTE)
+    if us is not None and us.value:
+        return float(us.value) / 1e6
+    return float(message.cycle_time) / 1e3 if message.cycle_time else None

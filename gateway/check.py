@@ -23,7 +23,9 @@ import can
 import cantools
 import numpy as np
 
-from .codec import crc_ok, decode_columns
+from hydraulic_hil_dbc import cycle_time_s, e2e
+
+from .codec import decode_columns
 
 CYCLE_TOLERANCE = 0.10  # a message's mean cycle within 10 % of the DBC's
 #: A needed message's p99 jitter (of ``|period - cycle|``) at most this fraction of its
@@ -194,14 +196,13 @@ def _check_message(message: cantools.database.can.Message, msgs: list[can.Messag
                    needed: bool, limits: tuple[float, float, float],
                    integrity: tuple[str, str | None] | None,
                    cycle_ms: float | None) -> MessageCheck:
-    dbc_ms = cycle_ms or (float(message.cycle_time) if message.cycle_time else None)
+    cycle_s = cycle_time_s(message)
+    dbc_ms = cycle_ms or (1e3 * cycle_s if cycle_s else None)
     if not msgs:
         return MessageCheck(message.name, message.frame_id, needed, dbc_ms,
                             problems=("missing",) if needed else ())
-    names = {s.name for s in message.signals}
     if integrity is None:
-        e2e = "E2E_Counter" in names and "E2E_CRC" in names
-        integrity = ("e2e", None) if e2e else ("none", None)
+        integrity = ("e2e", None) if e2e.is_protected(message) else ("none", None)
     kind, counter = integrity
     wrong = [m for m in msgs if m.dlc != message.length]
     good = [bytes(m.data) for m in msgs if m.dlc == message.length]
@@ -215,7 +216,8 @@ def _check_message(message: cantools.database.can.Message, msgs: list[can.Messag
             modulus = 1 << message.get_signal_by_name(counter).length
         counter_errors = int(np.count_nonzero((np.diff(c.astype(np.int64)) % modulus) != 1))
     if kind == "e2e":
-        crc_errors = sum(not crc_ok(message.frame_id, d) for d in good)
+        data_id = e2e.message_data_id(message)
+        crc_errors = sum(e2e.crc(data_id, d) != d[0] for d in good)
     cycle = jitter = gap = None
     problems = []
     cycle_tolerance, jitter_limit, timeout_cycles = limits

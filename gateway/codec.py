@@ -1,10 +1,11 @@
 """The gateway's only place where CAN frames are built and parsed, from the DBC.
 
-Every cyclic frame of ``dbc/hydraulic_hil.dbc`` is E2E-protected after AUTOSAR profile 2:
-byte 0 is CRC-8/AUTOSAR (polynomial 0x2F, the CRC of profile 2, computed by the
-``fastcrc`` library: 0.1 us against 6 us for crccheck) over bytes 1..7 and a data ID, and the low nibble of byte 1 is an alive counter. The data ID
-of counter value ``c`` is ``(frame_id + 16 c) mod 256``, so a frame replayed under another
-ID or counter fails its CRC. Decoding is pure: bytes in, a frozen record or a
+Every cyclic frame of ``dbc/hydraulic_hil.dbc`` is E2E-protected after AUTOSAR profile 2
+(:mod:`hydraulic_hil_dbc.e2e`, the rule both processes share): byte 0 is CRC-8/AUTOSAR
+over bytes 1..7 and the message's data-ID list at the alive counter in the low nibble
+of byte 1; each message has its own data ID (the DBC's ``E2EDataID``), so a frame
+replayed under another ID or counter fails its CRC, and a DBC where two messages share
+one is refused when it is loaded. Decoding is pure: bytes in, a frozen record or a
 :class:`FrameError` out; checking counters over time is :mod:`gateway.timing`'s job.
 """
 
@@ -19,9 +20,9 @@ from typing import TYPE_CHECKING, Callable
 
 import cantools
 import numpy as np
-from fastcrc import crc8
 
-from hydraulic_hil_dbc import DBC_DIR
+from hydraulic_hil_dbc import DBC_DIR, cycle_time_s
+from hydraulic_hil_dbc import e2e
 
 from .config import THETA_NAMES, ConfigError, GatewayError
 
@@ -72,54 +73,27 @@ class CounterError(FrameError):
     kind = "counter"
 
 
-_BYTES = [bytes((b,)) for b in range(256)]
-
-
 def e2e_crc(frame_id: int, data: bytes | bytearray) -> int:
-    """CRC-8/AUTOSAR (0x2F, the CRC of E2E profile 2) over bytes 1..7 and the data ID."""
-    return crc8.autosar(bytes(data[1:8]) + _BYTES[(frame_id + 16 * (data[1] & 0x0F)) & 0xFF])
-
-
-def data_id(frame_id: int, counter: int) -> int:
-    """E2E data ID of ``frame_id`` at alive-counter value ``counter``."""
-    return (frame_id + 16 * counter) & 0xFF
+    """The E2E CRC of an 8-byte frame under ``frame_id``'s default data ID (the folded
+    ID, which the project's DBCs keep); a codec uses its DBC's (:attr:`GatewayCodec.e2e`)."""
+    return e2e.crc(e2e.folded_data_id(frame_id), data)
 
 
 def protect(frame_id: int, payload: bytearray, counter: int) -> bytes:
-    """Set the alive counter and the CRC of an 8-byte payload, in place; return bytes."""
-    payload[1] = (payload[1] & 0xF0) | (counter & 0x0F)
-    payload[0] = e2e_crc(frame_id, payload)
-    return bytes(payload)
+    """Set the alive counter and the CRC of an 8-byte payload, in place, under the
+    default data ID (:func:`e2e_crc`); return bytes."""
+    return e2e.protect(e2e.folded_data_id(frame_id), payload, counter)
 
 
 def crc_ok(frame_id: int, data: bytes) -> bool:
-    """Whether byte 0 is the E2E CRC of the rest, under the frame's data ID."""
-    return e2e_crc(frame_id, data) == data[0]
-
-
-def _crc8_table(poly: int = 0x2F) -> np.ndarray:
-    """The byte-wise table of the CRC-8 register update for ``poly`` (MSB first)."""
-    table = np.empty(256, dtype=np.uint8)
-    for b in range(256):
-        c = b
-        for _ in range(8):
-            c = ((c << 1) ^ poly) & 0xFF if c & 0x80 else (c << 1) & 0xFF
-        table[b] = c
-    return table
-
-
-_CRC8_TABLE = _crc8_table()
+    """Whether byte 0 is the E2E CRC of the rest, under the default data ID."""
+    return e2e.crc(e2e.folded_data_id(frame_id), data) == data[0]
 
 
 def crc_ok_columns(frame_id: int, data: np.ndarray) -> np.ndarray:
     """:func:`crc_ok` for many frames at once: ``data`` is ``(n, 8)`` uint8, one frame a
     row; returns a boolean array (the same CRC-8/AUTOSAR, table-driven in numpy)."""
-    crc = np.full(len(data), 0xFF, dtype=np.uint8)
-    for i in range(1, 8):
-        crc = _CRC8_TABLE[crc ^ data[:, i]]
-    ids = ((frame_id + 16 * (data[:, 1].astype(np.int64) & 0x0F)) & 0xFF).astype(np.uint8)
-    crc = _CRC8_TABLE[crc ^ ids] ^ 0xFF
-    return crc == data[:, 0]
+    return e2e.ok_columns(e2e.folded_data_id(frame_id), data)
 
 
 def decode_columns(message: cantools.database.can.Message, data: np.ndarray,
@@ -273,8 +247,12 @@ def load_dbc(path: str | Path | None = None,
                 raise ConfigError(f"{path}: message {name} has no signal {sig!r}")
         if msg.length != 8:
             raise ConfigError(f"{path}: message {name} must be 8 bytes long")
-        if not msg.cycle_time:
+        if not cycle_time_s(msg):
             raise ConfigError(f"{path}: message {name} has no GenMsgCycleTime")
+    try:
+        e2e.E2EConfig.from_dbc(db)
+    except e2e.E2EConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from exc
     return db
 
 
@@ -319,6 +297,43 @@ class StopRequestFrame:
 Decoded = EncoderFrame | PressureFrame | ValveStatusFrame | TruthFrame | StopRequestFrame
 
 
+@dataclass(frozen=True)
+class CommandFrame:
+    """The gateway's valve command as another listener reads it (``gateway monitor``);
+    ``mode`` is COMMAND_NULL/CONTROL/STOP (None when the profile maps no mode or the
+    value is none of the three), ``source_counter`` None when not mapped."""
+
+    counter: int | None
+    mode: int | None
+    command_v: float
+    source_counter: int | None
+
+
+@dataclass(frozen=True)
+class GatewayStatusFrame:
+    """The gateway's GatewayStatus: mode (``timing.MODE_*``), fault flags
+    (``timing.FLAG_*``), counters since start and the largest compute time."""
+
+    counter: int
+    mode: int
+    fault_flags: int
+    safe_state_entries: int
+    deadline_misses: int
+    compute_time_max_s: float
+
+
+@dataclass(frozen=True)
+class EstimateFrame:
+    """One online estimate: ``value`` of theta[``index``] (``config.THETA_NAMES``)."""
+
+    counter: int
+    index: int
+    value: float
+
+
+OwnDecoded = CommandFrame | GatewayStatusFrame | EstimateFrame
+
+
 class GatewayCodec:
     """Decode what the devices send; encode what the gateway sends (dispatch by CAN ID).
 
@@ -346,13 +361,20 @@ class GatewayCodec:
         self.status = opt("GatewayStatus")
         self.estimate = opt("ParameterEstimate")
         self.truth = opt("PlantTruth")
+        self._status_max = {} if self.status is None else {
+            n: self.status.get_signal_by_name(n).maximum
+            for n in ("SafeStateEntries", "DeadlineMisses", "ComputeTimeMax")}
         #: The optional StopRequest message (None when the DBC has none).
         self.stop_request = opt("StopRequest")
         self.sync = opt(p.sync) if p.sync else None
         self._sync_count = 0
         self._layouts = {msg.frame_id: FrameLayout(msg) for msg in db.messages}
-        self._cycles = {msg.frame_id: msg.cycle_time / 1000.0 for msg in db.messages
-                        if msg.cycle_time}
+        try:  # each protected message's data ID (load_dbc checked them already)
+            self.e2e = e2e.E2EConfig.from_dbc(db)
+        except e2e.E2EConfigError as exc:
+            raise ConfigError(str(exc)) from exc
+        self._cycles = {msg.frame_id: cycle_time_s(msg) for msg in db.messages
+                        if cycle_time_s(msg)}
         for spec in p.messages.values():
             if spec.cycle_ms is not None:
                 self._cycles[m(spec.name).frame_id] = spec.cycle_ms / 1000.0
@@ -381,6 +403,7 @@ class GatewayCodec:
             self._decoders[self.sync.frame_id] = self._on_sync
         self._own = {msg.frame_id for msg in (self.command, self.status, self.estimate)
                      if msg is not None}
+        self._own_decoders: dict | None = None  # decode_own's, built when first used
         self._cmd = cmd = out["valve_command"]
         sig = self.command.get_signal_by_name(cmd.signal)
         # The command's range in volts: the DBC signal's, mapped through the profile.
@@ -424,7 +447,7 @@ class GatewayCodec:
         def run(data: bytes) -> Decoded:
             if len(data) != length:
                 raise LengthError(f"frame 0x{fid:03X} has {len(data)} bytes, expected {length}")
-            if e2e and not crc_ok(fid, data):
+            if e2e and not self.e2e.ok(fid, data):
                 raise CrcError(f"frame 0x{fid:03X} fails its E2E CRC")
             raw = decode(data)
             if e2e:
@@ -526,7 +549,7 @@ class GatewayCodec:
     def _checked(self, frame_id: int, data: bytes) -> None:
         if len(data) != 8:
             raise LengthError(f"frame 0x{frame_id:03X} has {len(data)} bytes, expected 8")
-        if not crc_ok(frame_id, data):
+        if not self.e2e.ok(frame_id, data):
             raise CrcError(f"frame 0x{frame_id:03X} fails its E2E CRC")
 
     def _stop(self, data: bytes) -> StopRequestFrame:
@@ -540,10 +563,77 @@ class GatewayCodec:
             raise FrameError(f"PlantTruth index {index} out of range")
         return TruthFrame(data[1] & 0x0F, index, self._dec_truth_value[index](data)[0])
 
+    def decode_own(self, frame_id: int, data: bytes) -> OwnDecoded:
+        """Check and decode a frame the gateway sends (:meth:`is_own`), as a listener
+        beside it (``gateway monitor``) reads them; the same checks as :meth:`decode`.
+
+        Raises
+        ------
+        UnknownFrameError, LengthError, CrcError, FrameError
+        """
+        if self._own_decoders is None:
+            self._own_decoders = self._make_own_decoders()
+        fn = self._own_decoders.get(frame_id)
+        if fn is None:
+            raise UnknownFrameError(f"frame 0x{frame_id:03X} is not one the gateway sends")
+        return fn(data)
+
+    def _make_own_decoders(self) -> dict[int, Callable[[bytes], OwnDecoded]]:
+        out: dict[int, Callable[[bytes], OwnDecoded]] = {}
+        if self.status is not None:
+            fid = self.status.frame_id
+            dec = self._layouts[fid].decoder("Mode", "FaultFlags", "SafeStateEntries",
+                                             "DeadlineMisses", "ComputeTimeMax")
+
+            def status(data: bytes) -> GatewayStatusFrame:
+                self._checked(fid, data)
+                mode, flags, safe, misses, compute = dec(data)
+                return GatewayStatusFrame(data[1] & 0x0F, int(mode), int(flags), int(safe),
+                                          int(misses), compute)
+
+            out[fid] = status
+        if self.estimate is not None:
+            efid = self.estimate.frame_id
+            lay = self._layouts[efid]
+            dec_index = lay.decoder("Index")
+            dec_value = [lay.decoder(f"Estimate_{n}") for n in THETA_NAMES]
+
+            def estimate(data: bytes) -> EstimateFrame:
+                self._checked(efid, data)
+                index = int(dec_index(data)[0])
+                if not 0 <= index < len(THETA_NAMES):
+                    raise FrameError(f"ParameterEstimate index {index} out of range")
+                return EstimateFrame(data[1] & 0x0F, index, dec_value[index](data)[0])
+
+            out[efid] = estimate
+        msg, cmd = self.command, self._cmd
+        cfid, integrity = msg.frame_id, self.profile.integrity(msg.name)
+        names = [cmd.signal, *([self._cmd_mode] if self._cmd_mode else []),
+                 *([self._cmd_source] if self._cmd_source else [])]
+        counter = self._cmd_counter if integrity == "counter" else None
+        dec_cmd = self._layouts[cfid].decoder(*names, *([counter] if counter else []))
+        modes = {v: i for i, v in enumerate(self._mode_values)}
+        has_mode, has_source = self._cmd_mode is not None, self._cmd_source is not None
+
+        def command(data: bytes) -> CommandFrame:
+            if len(data) != msg.length:
+                raise LengthError(f"frame 0x{cfid:03X} has {len(data)} bytes, "
+                                  f"expected {msg.length}")
+            if integrity == "e2e" and not self.e2e.ok(cfid, data):
+                raise CrcError(f"frame 0x{cfid:03X} fails its E2E CRC")
+            r = dec_cmd(data)
+            c = (data[1] & 0x0F if integrity == "e2e" else
+                 int(r[-1]) if counter is not None else None)
+            return CommandFrame(c, modes.get(int(r[1])) if has_mode else None,
+                                cmd.to_si(r[0]), int(r[1 + has_mode]) if has_source else None)
+
+        out[cfid] = command
+        return out
+
     # -- frames the gateway sends ------------------------------------------------------
     def _build(self, msg, counter: int, values: dict) -> bytes:
         values["E2E_Counter"] = counter & 0x0F
-        return protect(msg.frame_id, self._layouts[msg.frame_id].encode(values), counter)
+        return self.e2e.protect(msg.frame_id, self._layouts[msg.frame_id].encode(values), counter)
 
     def command_as_sent(self, command_v: float) -> float:
         """The command (V) the valve command frame carries for ``command_v``: saturated
@@ -573,11 +663,14 @@ class GatewayCodec:
 
     def encode_status(self, counter: int, mode: int, fault_flags: int, safe_entries: int,
                       deadline_misses: int, compute_time_max_s: float) -> bytes:
+        """GatewayStatus; ``deadline_misses`` and ``compute_time_max_s`` over the status
+        period (the DBC's comments), each held at its signal's maximum."""
+        top = self._status_max
         return self._build(self.status, counter, {
             "Mode": mode, "FaultFlags": fault_flags & 0xFFFF,
-            "SafeStateEntries": min(safe_entries, 255),
-            "DeadlineMisses": min(deadline_misses, 65535),
-            "ComputeTimeMax": min(max(compute_time_max_s, 0.0), 0.00255)})
+            "SafeStateEntries": min(safe_entries, top["SafeStateEntries"]),
+            "DeadlineMisses": min(deadline_misses, top["DeadlineMisses"]),
+            "ComputeTimeMax": min(max(compute_time_max_s, 0.0), top["ComputeTimeMax"])})
 
     def encode_stop_request(self, counter: int, reason: int) -> bytes:
         """StopRequest, for ``gateway stop`` (an operator's panel sends the same)."""

@@ -50,7 +50,7 @@ from pathlib import Path
 from typing import Any
 import cantools
 
-from hydraulic_hil_dbc import DBC_DIR
+from hydraulic_hil_dbc import DBC_DIR, cycle_time_s
 
 from .config import ConfigError, read_toml
 
@@ -313,7 +313,7 @@ def _check_layout(p: DeviceProfile, names: dict, fail) -> None:
                                              "[device] sync (a SYNC message that numbers samples)")
     for name in (enc, prs, *status):
         spec = p.messages[name]
-        if spec.cycle_ms is None and not names[name].cycle_time:
+        if spec.cycle_ms is None and not cycle_time_s(names[name]):
             raise fail(f"[messages.{name}]", "the DBC gives no GenMsgCycleTime: set cycle_ms")
 
 

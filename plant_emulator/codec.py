@@ -3,9 +3,9 @@
 The mirror of the gateway's codec: it encodes what a valve and its sensors send
 (Encoder, Pressures, ValveStatus, PlantTruth) and decodes the ValveCommand (or, with a
 CiA 408 DBC, the valve's TPDO1 and RPDO1). E2E
-protection is AUTOSAR profile 2 style as the DBC's comment states: CRC8 (0x2F) in byte 0
-over bytes 1..7 and the data ID ``(frame_id + 16 counter) mod 256``, alive counter in the
-low nibble of byte 1.
+protection is AUTOSAR profile 2 by the rule both processes share
+(:mod:`hydraulic_hil_dbc.e2e`): CRC8 (0x2F) in byte 0 over bytes 1..7 and the message's
+data-ID list at the alive counter in the low nibble of byte 1.
 """
 
 from __future__ import annotations
@@ -16,9 +16,9 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import cantools
-from fastcrc import crc8
 
-from hydraulic_hil_dbc import DBC_DIR
+from hydraulic_hil_dbc import DBC_DIR, cycle_time_s
+from hydraulic_hil_dbc import e2e
 
 from .params import ConfigError, PlantEmulatorError
 
@@ -46,21 +46,11 @@ class CommandCrcError(CommandError):
     kind = "crc"
 
 
-def e2e_crc(frame_id: int, data: bytes | bytearray) -> int:
-    """CRC-8/AUTOSAR (0x2F, the CRC of E2E profile 2) over bytes 1..7 and the data ID."""
-    return crc8.autosar(bytes(data[1:8]) + bytes((data_id(frame_id, data[1] & 0x0F),)))
-
-
-def data_id(frame_id: int, counter: int) -> int:
-    return (frame_id + 16 * counter) & 0xFF
-
-
 def protect(frame_id: int, data: bytes, counter: int) -> bytes:
-    """``data`` with alive counter ``counter`` and the CRC that goes with it."""
-    payload = bytearray(data)
-    payload[1] = (payload[1] & 0xF0) | (counter & 0x0F)
-    payload[0] = e2e_crc(frame_id, payload)
-    return bytes(payload)
+    """``data`` with alive counter ``counter`` and the CRC that goes with it, under the
+    frame's default data ID (the folded ID, which the project's DBCs keep); a codec uses
+    its DBC's (:meth:`PlantCodec.protect`)."""
+    return e2e.protect(e2e.folded_data_id(frame_id), bytearray(data), counter)
 
 
 def load_dbc(path: str | Path | None = None) -> cantools.database.can.Database:
@@ -79,6 +69,10 @@ def load_dbc(path: str | Path | None = None) -> cantools.database.can.Database:
             db.get_message_by_name(name)
         except KeyError:
             raise ConfigError(f"{path}: DBC has no message {name!r}") from None
+    try:
+        e2e.E2EConfig.from_dbc(db)
+    except e2e.E2EConfigError as exc:
+        raise ConfigError(f"{path}: {exc}") from exc
     return db
 
 
@@ -108,21 +102,29 @@ class PlantCodec:
         self.valve_status = m(CIA408_TPDO if self.cia408 else "ValveStatus")
         self.truth = m("PlantTruth")
         self.gateway_status_id = m("GatewayStatus").frame_id
+        try:
+            self.e2e = e2e.E2EConfig.from_dbc(db)
+        except e2e.E2EConfigError as exc:
+            raise ConfigError(str(exc)) from exc
         self._p_max = self.pressures.get_signal_by_name("PressureA").maximum
         self._angle_lim = self.encoder.get_signal_by_name("Angle").maximum
 
     def cycle_s(self, name: str) -> float:
-        return self.db.get_message_by_name(name).cycle_time / 1000.0
+        return cycle_time_s(self.db.get_message_by_name(name))
 
     @property
     def status_cycle_s(self) -> float:
         """The valve status frame's cycle (ValveStatus, or the CiA 408 TPDO1's)."""
-        return self.valve_status.cycle_time / 1000.0
+        return cycle_time_s(self.valve_status)
+
+    def protect(self, frame_id: int, data: bytes, counter: int) -> bytes:
+        """``data`` with alive counter ``counter`` and its CRC under the DBC's data ID."""
+        return self.e2e.protect(frame_id, bytearray(data), counter)
 
     def _build(self, msg, counter: int, values: dict) -> bytes:
         values["E2E_CRC"] = 0
         values["E2E_Counter"] = counter & 0x0F
-        return protect(msg.frame_id, msg.encode(values, scaling=True, strict=False), counter)
+        return self.protect(msg.frame_id, msg.encode(values, scaling=True, strict=False), counter)
 
     def encode_encoder(self, counter: int, angle_rad: float, velocity_rad_s: float | None) -> bytes:
         lim = self._angle_lim
@@ -167,7 +169,7 @@ class PlantCodec:
         fid = self.command.frame_id
         if len(data) != 8:
             raise CommandLengthError(f"valve command has {len(data)} bytes, expected 8")
-        if e2e_crc(fid, data) != data[0]:
+        if not self.e2e.ok(fid, data):
             raise CommandCrcError("valve command fails its E2E CRC")
         s = self.command.decode(data, decode_choices=False)
         u = s["Command"]

@@ -39,7 +39,7 @@ import can
 import numpy as np
 
 from .codec import (MODE_CONTROL, MODE_STOP, STATE_FOLLOWING, STATE_NULL, TRUTH_NAMES, CommandError,
-                    PlantCodec, protect)
+                    PlantCodec)
 from .cia408 import Cia408Valve
 from .faults import FaultInjector, ParameterSchedule, Scenario
 from .params import PlantEmulatorError, PlantParams
@@ -149,7 +149,7 @@ class Emulator:
         self._ps_nominal = plant.params.supply.supply_pressure_pa
         ids = {m.name: m.frame_id for m in (codec.encoder, codec.pressures, codec.valve_status,
                                              codec.truth)}
-        self.faults = FaultInjector(faults or Scenario(), ids, protect)
+        self.faults = FaultInjector(faults or Scenario(), ids, self.codec.protect)
         schedule = ParameterSchedule.from_scenario(self.faults.scenario)
         if schedule:  # payload and load_torque change the plant: its business
             plant.follow(schedule)

@@ -172,8 +172,10 @@ def test_arming_needs_a_passing_preflight_check(tmp_path, capsys):
     assert code == 1 and "pre-flight check failed" in capsys.readouterr().err
     assert not seen  # nothing sent
     # An emulator thread beside the gateway in one process keeps its 1 ms only roughly on
-    # a busy machine: the pre-flight here is lenient on cycle time, strict on the rest.
-    code, seen, _ = run_gateway(tmp_path, "arm-plant", "--arm", "--cycle-tolerance", "0.5")
+    # a busy machine: the pre-flight here is lenient on cycle time, jitter and gaps (its
+    # start-up stalls it), strict on the rest.
+    code, seen, _ = run_gateway(tmp_path, "arm-plant", "--arm", "--cycle-tolerance", "0.5",
+                                 "--jitter-limit", "3", "--timeout-cycles", "300")
     assert code == 0
     assert len([m for m in seen if m.arbitration_id == 0x080]) >= 100
     assert main(["run", "-i", "virtual", "-c", "x", "--arm", "--dry-run"]) == 2

@@ -35,9 +35,11 @@ def test_dbc_loads_strict_with_cycle_times_and_resolutions():
 
 
 def _crc(frame_id, data):
-    """Independent CRC: CRC8 AUTOSAR (0x2F) over bytes 1..7 and the data ID."""
+    """Independent CRC: CRC8 AUTOSAR (0x2F) over bytes 1..7 and the data ID of the
+    message's list at the frame's counter (E2EDataID, the folded ID, + 16 c)."""
     counter = data[1] & 0x0F
-    return Crc8Autosar.calc(bytes(data[1:]) + bytes([(frame_id + 16 * counter) & 0xFF]))
+    data_id = ((frame_id & 0xFF) ^ ((frame_id >> 8) << 5)) + 16 * counter
+    return Crc8Autosar.calc(bytes(data[1:]) + bytes([data_id & 0xFF]))
 
 
 @pytest.mark.parametrize("frame_id, data", [
@@ -49,9 +51,9 @@ def _crc(frame_id, data):
 def test_frames_are_byte_exact(frame_id, data):
     expected = {
         0x080: "ea132dfb05000000",  # counter 3, mode 1, -1.235 V (0xFB2D), source 5
-        0x101: "be17d0f4173040f4",  # counter 7, velocity valid, 1.570000, -0.770000
-        0x102: "c60feb08da09581b",  # counter 15, 2283, 2522, 7000 kPa
-        0x301: "a00204005f708930",  # counter 2, index 4, float32(1e-9)
+        0x101: "c817d0f4173040f4",  # counter 7, velocity valid, 1.570000, -0.770000
+        0x102: "b00feb08da09581b",  # counter 15, 2283, 2522, 7000 kPa
+        0x301: "300204005f708930",  # counter 2, index 4, float32(1e-9)
     }[frame_id]
     assert data.hex() == expected
     assert data[0] == _crc(frame_id, data)
@@ -183,3 +185,125 @@ def test_frame_layout_encodes_and_decodes_as_cantools_byte_for_byte():
             got = dict(zip(names, decode(ref)))
             for k, v in expect.items():
                 assert got[k] == v or abs(got[k] - v) <= 1e-9 * abs(v), (msg.name, k)
+
+
+# -- E2E data IDs: one per message (dbc/e2e.py) ---------------------------------------
+def _protected(db):
+    from hydraulic_hil_dbc import e2e
+
+    return [m for m in db.messages if e2e.is_protected(m)]
+
+
+@pytest.mark.parametrize("dbc", ["hydraulic_hil.dbc", "hydraulic_hil_2khz.dbc"])
+def test_no_frame_passes_under_another_messages_data_id(dbc):
+    """Every message's frames, at each of the 16 counter values, replayed under every
+    other message's ID: none passes (with the data ID taken from the ID's low byte,
+    0x101, 0x201 and 0x301 shared one list, and 0x102, 0x202, 0x302 another)."""
+    import numpy as np
+
+    from hydraulic_hil_dbc import e2e
+
+    db = load_dbc(DEFAULT_DBC.with_name(dbc))
+    cfg = e2e.E2EConfig.from_dbc(db)
+    ids = [m.frame_id for m in _protected(db)]
+    assert len(ids) == 8 and len(set(cfg.data_ids.values())) == 8
+    rng = np.random.default_rng(7)
+    accepted = tried = 0
+    for a in ids:
+        frames = [cfg.protect(a, bytearray(rng.integers(0, 256, 8, dtype=np.uint8).tobytes()), c)
+                  for c in range(16) for _ in range(8)]
+        assert all(cfg.ok(a, f) for f in frames)
+        for b in ids:
+            if b != a:
+                accepted += sum(cfg.ok(b, f) for f in frames)
+                tried += len(frames)
+    assert tried == 8 * 7 * 128 and accepted == 0
+
+
+def test_an_encoder_frame_presented_as_valve_status_fails_its_crc():
+    frame = PL.encode_encoder(5, 1.57, -0.77)
+    assert isinstance(GW.decode(0x101, frame), EncoderFrame)
+    with pytest.raises(CrcError):
+        GW.decode(0x201, frame)  # it decoded as ValveStatus "following", -26.6 V
+
+
+def test_every_frame_is_autosar_e2e_profile_2():
+    """The frames both codecs build pass ``autosar-e2e``'s Profile 2 check (a C
+    implementation nobody here wrote) under their message's DataIDList, and fail it
+    under any other message's list and with any single bit flipped."""
+    from e2e.p02 import e2e_p02_check
+
+    from hydraulic_hil_dbc import e2e
+
+    cfg = GW.e2e
+    built = [(0x080, GW.encode_command(c, 1, 0.1 * c - 0.7, c)) for c in range(16)]
+    built += [(0x101, PL.encode_encoder(c, 0.1 * c, -0.05 * c)) for c in range(16)]
+    built += [(0x102, PL.encode_pressures(c, 1e6 + c, 2e6, 7e6)) for c in range(16)]
+    built += [(0x301, GW.encode_estimate(c, c % 8, 1.0 + c)) for c in range(16)]
+    lists = {m.frame_id: cfg.data_id_list(m.frame_id) for m in _protected(GW.db)}
+    for fid, frame in built:
+        assert e2e_p02_check(frame, lists[fid])
+        assert lists[fid] == e2e.data_id_list(e2e.folded_data_id(fid))
+        assert not any(e2e_p02_check(frame, lists[o]) for o in lists if o != fid)
+        for bit in range(64):
+            flipped = bytearray(frame)
+            flipped[bit // 8] ^= 1 << (bit % 8)
+            assert not e2e_p02_check(bytes(flipped), lists[fid])
+
+
+def test_a_dbc_whose_messages_share_a_data_id_is_refused(tmp_path):
+    text = DEFAULT_DBC.read_text()
+    shared = text.replace('BA_ "E2EDataID" BO_ 258 34;', 'BA_ "E2EDataID" BO_ 258 33;')
+    assert shared != text
+    path = tmp_path / "shared.dbc"
+    path.write_text(shared)
+    from plant_emulator.params import ConfigError as PlantConfigError
+
+    for load, error in ((load_dbc, ConfigError), (load_plant_dbc, PlantConfigError)):
+        with pytest.raises(error, match="Encoder and Pressures share the E2E data ID 0x21"):
+            load(path)
+    # A data ID of its own, set by the attribute, is used on both sides.
+    own = text.replace('BA_ "E2EDataID" BO_ 258 34;', 'BA_ "E2EDataID" BO_ 258 200;')
+    path.write_text(own)
+    gw, pl = GatewayCodec(load_dbc(path)), PlantCodec(load_plant_dbc(path))
+    frame = pl.encode_pressures(3, 2e6, 1e6, 7e6)
+    assert gw.e2e.data_id(0x102) == 200 and gw.decode(0x102, frame).pressure_a_pa == 2e6
+    with pytest.raises(CrcError):
+        GW.decode(0x102, frame)  # the project's DBC: another data ID
+
+
+def test_cycle_times_are_whole_milliseconds_and_the_2khz_ones_microseconds():
+    """GenMsgCycleTime is an INT in ms everywhere (canmatrix and cantools' C generator
+    take it so); the 2 kHz contract's 0.5 ms is GenMsgCycleTimeUs."""
+    import re
+
+    from hydraulic_hil_dbc import cycle_time_s
+
+    for name in ("hydraulic_hil.dbc", "hydraulic_hil_2khz.dbc"):
+        text = DEFAULT_DBC.with_name(name).read_text()
+        assert 'BA_DEF_ BO_  "GenMsgCycleTime" INT' in text
+        assert all(v.isdigit() for v in
+                   re.findall(r'BA_ "GenMsgCycleTime" BO_ \d+ ([^;]+);', text))
+        db = cantools.database.load_file(str(DEFAULT_DBC.with_name(name)))
+        from cantools.database.can.c_source import generate
+
+        header = generate(db, "hil", "hil.h", "hil.c", "f.c")[0]
+        macros = re.findall(r"_CYCLE_TIME_MS \((.+)\)", header)
+        assert macros and all(re.fullmatch(r"\d+u", m) for m in macros), macros
+    fast = load_dbc(DEFAULT_DBC.with_name("hydraulic_hil_2khz.dbc"))
+    assert cycle_time_s(fast.get_message_by_name("Encoder")) == 5e-4
+    assert cycle_time_s(fast.get_message_by_name("ValveStatus")) == 1e-2
+
+
+def test_enumerated_signals_have_value_tables():
+    db = load_dbc()
+    for msg, sig in [("StopRequest", "Reason"), ("ValveCommand", "Mode"),
+                     ("Encoder", "VelocityValid"), ("ValveStatus", "State"),
+                     ("ValveStatus", "Lockstep"), ("GatewayStatus", "Mode"),
+                     ("GatewayStatus", "FaultFlags"), ("ParameterEstimate", "Index"),
+                     ("PlantTruth", "Index")]:
+        assert db.get_message_by_name(msg).get_signal_by_name(sig).choices, (msg, sig)
+    index = db.get_message_by_name("ParameterEstimate").get_signal_by_name("Index").choices
+    from gateway.config import THETA_NAMES
+
+    assert [str(index[i]) for i in range(8)] == list(THETA_NAMES)
