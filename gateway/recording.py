@@ -4,7 +4,7 @@ A log is read with python-can's :class:`can.LogReader` (the format by suffix: .b
 .asc, .log from ``candump -l``, .csv, .trc, .mf4, and .gz of the text ones) into
 columns, one row per frame in file order. Each message of the DBC is then decoded in
 one go (:func:`gateway.codec.decode_columns`) and CRC-checked
-(:func:`gateway.codec.crc_ok_columns`); frames of other IDs, extended, remote and error
+(:func:`hydraulic_hil_dbc.e2e.ok_columns`, under each message's data ID); frames of other IDs, extended, remote and error
 frames are other traffic, counted and left out.
 
 The samples are rebuilt as the online gateway builds them (:mod:`gateway.node`): the
@@ -41,7 +41,9 @@ from typing import Callable
 import can
 import numpy as np
 
-from .codec import COMMAND_CONTROL, GatewayCodec, crc_ok_columns, decode_columns
+from hydraulic_hil_dbc import cycle_time_s, e2e
+
+from .codec import COMMAND_CONTROL, GatewayCodec, decode_columns
 from .config import THETA_NAMES, GatewayConfig, GatewayError
 from .timing import FRAME_OLD, FRAME_REPEAT, MAX_DELTA_COUNTER, FrameMonitor
 
@@ -164,6 +166,17 @@ class Run:
         ``THETA_NAMES``, value (float32 on the bus).
     truth : tuple
         The plant's true parameters where the emulator sent them (PlantTruth), else None.
+    sample_t_s, command_t_s : ndarray
+        Log time (s) of the frame that completed each sample, and of the command that
+        answered it (NaN where none did): the command's latency, for deadline misses.
+    status_row, status_mode, status_flags : ndarray
+        The gateway's GatewayStatus frames (where the DBC has them): the sample row each
+        was sent after, its ``Mode`` and ``FaultFlags``.
+    pressures_held : ndarray of bool
+        Whether the sample's pressures are older ones held in for a lost Pressures frame.
+    resolution : dict
+        The DBC's resolution (signal scale) of ``angle_rad``, ``velocity_rad_s``,
+        ``pressure_a_pa``, ``pressure_b_pa``, ``pressure_supply_pa`` and ``command_v``.
     """
 
     source: str
@@ -185,6 +198,13 @@ class Run:
     estimate_value: np.ndarray
     truth: tuple[float | None, ...]
     counts: dict[str, int] = field(default_factory=dict)
+    sample_t_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    command_t_s: np.ndarray = field(default_factory=lambda: np.zeros(0))
+    status_row: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    status_mode: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    status_flags: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    pressures_held: np.ndarray = field(default_factory=lambda: np.zeros(0, dtype=bool))
+    resolution: dict[str, float] = field(default_factory=dict)
 
     @property
     def t_s(self) -> np.ndarray:
@@ -222,7 +242,7 @@ class _Message:
         bad_len = frames.dlc[pos] != message.length
         counts["wrong_dlc"] += int(bad_len.sum())
         pos = pos[~bad_len]
-        crc = crc_ok_columns(message.frame_id, frames.data[pos])
+        crc = e2e.ok_columns(e2e.message_data_id(message), frames.data[pos])
         counts["crc_errors"] += int((~crc).sum())
         self.discarded = pos[~crc]  # positions of frames rejected for their CRC
         self.pos = pos[crc]
@@ -236,7 +256,7 @@ class _Message:
         """Drop frames the alive counter calls repeats or older ones (an echo, a second
         logger), as the gateway's FrameMonitor judges them; return how many."""
         m = self.message
-        monitor = FrameMonitor({m.frame_id: (m.name, m.cycle_time / 1000.0)}, timeout_cycles)
+        monitor = FrameMonitor({m.frame_id: (m.name, cycle_time_s(m))}, timeout_cycles)
         keep = np.array([monitor.on_frame(m.frame_id, t, c) not in (FRAME_REPEAT, FRAME_OLD)
                          for t, c in zip(self.t.tolist(), self.counter.tolist())], dtype=bool)
         self.pos, self.t, self.counter = self.pos[keep], self.t[keep], self.counter[keep]
@@ -285,6 +305,10 @@ def _build_run(frames: Frames, codec: GatewayCodec, cfg: GatewayConfig,
     counts["repeated_gateway_frames"] = cmd.keep_fresh(timeout_cycles) + \
         est.keep_fresh(timeout_cycles)
     tru = _Message(frames, codec.truth, counts)
+    sts = _Message(frames, codec.status, counts, ("E2E_Counter", "Mode", "FaultFlags")) \
+        if codec.status is not None else None
+    if sts is not None:
+        counts["repeated_gateway_frames"] += sts.keep_fresh(timeout_cycles)
     if len(cmd.pos) == 0:
         raise LogError(f"{frames.path}: no {codec.command.name} frame (0x"
                        f"{codec.command.frame_id:03X}) in {source}: the estimator needs "
@@ -413,6 +437,21 @@ def _build_run(frames: Frames, codec: GatewayCodec, cfg: GatewayConfig,
     before = np.searchsorted(cmd_row, np.arange(n_rows), side="left") - 1
     held_u = np.where(before >= 0, value[np.maximum(before, 0)], 0.0)
 
+    # When each sample completed, and when its answer went out (deadline misses).
+    sample_t = frames.timestamp_s[rp]
+    command_t = np.full(n_rows, np.nan)
+    command_t[cmd_row[first]] = cmd.t[first]
+    # The gateway's status frames: sent after the command of their cycle, like estimates.
+    if sts is not None and len(sts.pos):
+        prev_cmd = np.searchsorted(cmd.pos, sts.pos) - 1
+        s_row = np.where(prev_cmd >= 0, cmd_row[np.maximum(prev_cmd, 0)], -1)
+        keep = s_row >= 0
+        s_row = s_row[keep]
+        s_mode = sts.s["Mode"][keep].astype(np.int64)
+        s_flags = sts.s["FaultFlags"][keep].astype(np.int64)
+    else:
+        s_row = s_mode = s_flags = np.zeros(0, dtype=np.int64)
+
     # Online estimates: sent right after the command of their cycle.
     if len(est.pos):
         e_idx = est.s["Index"].astype(np.int64)
@@ -446,7 +485,30 @@ def _build_run(frames: Frames, codec: GatewayCodec, cfg: GatewayConfig,
     return Run(source, period, lockstep_from <= len(frames), np.array(ks, dtype=np.int64),
                np.array(steps, dtype=np.int64), enc.t[ri], enc.s["Angle"][ri], vel,
                prs.s["PressureA"][rj], prs.s["PressureB"][rj], prs.s["PressureSupply"][rj],
-               held_u, command, in_control, e_row, e_idx, e_val, tuple(truth), counts)
+               held_u, command, in_control, e_row, e_idx, e_val, tuple(truth), counts,
+               sample_t, command_t, s_row, s_mode, s_flags,
+               prs.counter[rj] != enc.counter[ri], resolution(codec))
+
+
+def resolution(codec: GatewayCodec) -> dict[str, float]:
+    """The DBC's resolution of each recorded quantity, in SI units: the signal's scale
+    (times the profile's unit factor and scale), keyed by :class:`Run`'s attribute."""
+    out: dict[str, float] = {}
+    p = codec.profile
+    for key, quantity in (("angle_rad", "angle"), ("velocity_rad_s", "velocity"),
+                          ("pressure_a_pa", "pressure_a"), ("pressure_b_pa", "pressure_b"),
+                          ("pressure_supply_pa", "pressure_supply"),
+                          ("command_v", "valve_command")):
+        spec = p.inputs.get(quantity) or p.outputs.get(quantity)
+        if spec is None:
+            continue
+        try:
+            sig = codec.db.get_message_by_name(spec.message).get_signal_by_name(spec.signal)
+        except KeyError:
+            continue
+        if not sig.is_float:
+            out[key] = abs(spec.gain * sig.scale)
+    return out
 
 
 def read_runs(path: str | Path, codec: GatewayCodec, cfg: GatewayConfig,

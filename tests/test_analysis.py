@@ -240,3 +240,24 @@ def test_rebuilt_samples_match_the_log(logs):
     # The command held over a period is the one that answered the sample before.
     np.testing.assert_array_equal(run.held_command_v[1:], run.command_v[:-1])
     assert run.truth[0] == pytest.approx(1.3867, abs=1e-4)
+
+
+def test_clean_log_truth_inside_a_band_that_holds_the_quantisation(logs):
+    """Noise-free, the DBC's resolution (1 kPa) leaves a bias that follows the motion
+    (the statistical band alone misses it): the band now holds a bound of it, and the
+    truth lies inside for every parameter, the band staying well inside the 2 % the
+    estimates are held to. A clean log has no disturbed span."""
+    p, s = params(analyze_log(str(logs / "short.blf")))
+    assert s["disturbances"]["spans"] == [] and s["usable_samples"] > 9600
+    assert s["quantisation"]["resolution"] == {"angle_rad": 1e-6, "pressure_a_pa": 1000.0,
+                                               "pressure_b_pa": 1000.0}
+    for name in THETA_NAMES:
+        q = p[name]
+        assert q["true_within_uncertainty"], (name, q)
+        assert q["uncertainty_95"] == pytest.approx(
+            q["uncertainty_95_statistical"] + q["uncertainty_95_quantisation"])
+        if q["true"]:
+            assert q["uncertainty_95"] < 0.015 * abs(q["true"]), (name, q)
+    # Without the quantisation's share the band misses the truth (the old figure).
+    assert any(abs(p[n]["batch"] - p[n]["true"]) > p[n]["uncertainty_95_statistical"]
+               for n in ACCURACY)
