@@ -23,13 +23,15 @@ from typing import TYPE_CHECKING, Callable, Sequence
 import can
 import can.cli
 
-from . import sweep
+from . import monitor, sweep
 from .config import GatewayError, config_for_machine, load_config
 from .simulate import DEFAULT_PLANT, load_plant_factory, make_plant, simulate
+from .verdict import verdict
 
 if TYPE_CHECKING:
     from .check import CheckResult
     from .codec import GatewayCodec
+    from .node import GatewayNode
 
 
 def _progress(label: str) -> Callable[[float], None] | None:
@@ -58,8 +60,109 @@ def _check_plot_path(path: str | None) -> None:
                            f"{', '.join(sorted(formats))})")
 
 
+#: The longest a bus command may wait or run for (s): ``--give-up``, a plant emulator's
+#: ``--duration``; beyond it a deadline no longer fits the machine's clock (11.6 days).
+MAX_WAIT_S = 1e6
+#: The longest ``gateway check`` (and ``run --preflight``) may listen (s): every frame
+#: heard is kept in memory, some 3000 a second on the project's bus (an hour: 4 GB).
+MAX_LISTEN_S = 3600.0
+
+
+def _check_seconds(option: str, value: float | None, zero: bool = False,
+                   most: float = MAX_WAIT_S) -> None:
+    """A time option: finite, > 0 (``zero``: >= 0), at most ``most`` seconds."""
+    if value is None:
+        return
+    if not (math.isfinite(value) and (value >= 0 if zero else value > 0)):
+        raise GatewayError(f"{option} must be {'>= 0' if zero else 'a positive number of'} "
+                           f"seconds, got {value}")
+    if value > most:
+        raise GatewayError(f"{option} must be at most {most:g} s, got {value:g}")
+
+
+def _check_run_duration(args: argparse.Namespace, codec: "GatewayCodec") -> None:
+    """A bus run's ``--duration``: at least one sample period of the DBC's, at most what
+    the run's trace (kept in memory, as ``simulate``'s) holds."""
+    from .simulate import MAX_SAMPLES
+
+    period = codec.cycle_s(codec.encoder.frame_id)
+    if args.duration < period * (1 - 1e-9):
+        raise GatewayError(f"--duration must be at least one sample period ({period:g} s), "
+                           f"got {args.duration:g}")
+    if args.duration / period > MAX_SAMPLES:
+        raise GatewayError(f"--duration must be at most {MAX_SAMPLES * period:g} s at a "
+                           f"{period * 1e3:g} ms period (the run's trace is kept in memory: "
+                           f"{MAX_SAMPLES:.0e} samples), got {args.duration:g}")
+
+
+def _log_format_problem(path: str) -> str | None:
+    """Why python-can cannot write a log named ``path`` (its suffix), or None."""
+    writers = {s.lower() for s in can.io.MESSAGE_WRITERS}
+    suffixes = [s.lower() for s in Path(path).suffixes]
+    suffix = suffixes[-1] if suffixes else ""
+    if suffix == ".gz":  # a text format only (a binary one seeks back while it writes)
+        real = suffixes[-2] if len(suffixes) > 1 else ""
+        cls = can.io.MESSAGE_WRITERS.get(real)
+        if cls is not None and issubclass(cls, can.io.generic.TextIOMessageWriter):
+            return None
+    elif suffix in writers:
+        return None
+    return (f"unknown log format {''.join(suffixes[-2:]) or '(no suffix)'!r} (python-can "
+            f"writes {', '.join(sorted(writers))}, and the text ones .gz-compressed)")
+
+
+#: Options that name a file a command writes, by attribute.
+OUTPUT_OPTIONS = {"json": "--json", "plot": "--plot", "report": "--report", "log": "--log"}
+
+
+def _check_outputs(args: argparse.Namespace) -> None:
+    """Every output file's folder exists (nothing is created on the way: a typo in a
+    path is refused before the run, not a folder tree), the figure and log formats are
+    known."""
+    for attr, option in OUTPUT_OPTIONS.items():
+        path = getattr(args, attr, None)
+        if not path or not isinstance(path, str):
+            continue
+        p = Path(path)
+        if p.is_dir():
+            raise GatewayError(f"{option} {path}: is a folder, not a file")
+        if not p.parent.is_dir():
+            raise GatewayError(f"{option} {path}: no folder {p.parent} (create it first)")
+        if attr == "plot":
+            _check_plot_path(path)
+        elif attr == "log" and (why := _log_format_problem(path)):
+            raise GatewayError(f"--log {path}: cannot log to it: {why}")
+
+
+def _check_dbc_file(path: str | None) -> None:
+    """A binary file as the DBC is named as such (the parser would quote its bytes)."""
+    path = path or os.environ.get("HIL_DBC")
+    if not path:
+        return
+    try:
+        data = Path(path).read_bytes()
+    except OSError:
+        return  # the DBC loader names the file and the reason
+    import re
+
+    # Control codes, not text: cantools reads any byte (cp1252, undecodable ones replaced).
+    bad = re.search(rb"[\x00-\x08\x0e-\x1f\x7f]", data)
+    if bad is not None:
+        raise GatewayError(f"{path}: not a DBC file (binary data at byte {bad.start()})")
+
+
+def _one_line(text: str) -> str:
+    """An error message as one line of printable text: whatever a parser quoted from a
+    bad file cannot spread over lines or reach the terminal as control codes."""
+    text = " ".join(part.strip() for part in text.splitlines() if part.strip())
+    return "".join(c if c.isprintable() else f"\\x{ord(c):02x}" if ord(c) < 256
+                   else f"\\u{ord(c):04x}" for c in text)
+
+
 def _cmd_simulate(args: argparse.Namespace) -> int:
     _check_plot_path(args.plot)
+    if args.seed < 0:
+        raise GatewayError(f"--seed must be >= 0, got {args.seed}")
     config = config_for_machine(args.config, args.plant_params)
     cfg = load_config(config)
     factory = load_plant_factory(args.plant)
@@ -187,17 +290,21 @@ def _summary_table(report: dict) -> str:
 
 
 def _run_gateway(args: argparse.Namespace, bus: can.BusABC, stop: threading.Event,
-                 start_peer: Callable[[], None] | None = None) -> dict:
+                 start_peer: Callable[[], None] | None = None,
+                 codec: "GatewayCodec | None" = None) -> dict:
     from .node import GatewayNode, GatewayOptions
 
     cfg = load_config(args.config)
     if args.give_up is not None:
         cfg = replace(cfg, supervision=replace(cfg.supervision, give_up_s=args.give_up))
-    codec = _codec(args)
+    codec = _codec(args) if codec is None else codec
+    # An explicit --give-up also holds before the first sample; without it (the
+    # config's give_up_s) the gateway waits for a plant that starts after it.
     options = GatewayOptions(controller=args.controller, duration_s=args.duration,
                              timeout_cycles=args.timeout_cycles,
                              busy_poll=getattr(args, "busy_poll", False),
-                             dry_run=not getattr(args, "arm", True))
+                             dry_run=not getattr(args, "arm", True),
+                             first_sample_s=args.give_up or 0.0)
     link = None
     if codec.profile.canopen is not None:
         from .cia408 import ValveLink
@@ -214,13 +321,18 @@ def _run_gateway(args: argparse.Namespace, bus: can.BusABC, stop: threading.Even
             raise
     if start_peer is not None:  # start the plant only now that the gateway is ready
         start_peer()
+    shown = _show_progress(node)
     try:
         report = node.run(stop)
     finally:
+        if shown is not None:
+            shown()
         if link is not None:
             link.stop()  # after the last command (DISABLED): NMT stop
         if traffic is not None:
             traffic.stop()  # flushes and closes: the file is complete after any clean stop
+    judged = verdict(report)
+    report["verdict"] = {"cause": judged.cause.value, "line": judged.line, "hint": judged.hint}
     if args.report:
         Path(args.report).parent.mkdir(parents=True, exist_ok=True)
         Path(args.report).write_text(json.dumps(report, indent=2) + "\n")
@@ -232,18 +344,43 @@ def _run_gateway(args: argparse.Namespace, bus: can.BusABC, stop: threading.Even
     print(_summary_table(report))
     if report["error"]:
         print(f"error: {report['error']}", file=sys.stderr)
+    print(f"verdict: {judged.line}")
+    if judged.hint:
+        print(f"hint: {judged.hint}")
     return report
+
+
+def _show_progress(node: "GatewayNode") -> Callable[[], None] | None:
+    """On a terminal, the run's progress line (:meth:`GatewayNode.progress`) on stderr
+    every second while the loop runs; returns the call that ends it. Nothing when
+    stderr is not a terminal."""
+    if not sys.stderr.isatty():
+        return None
+    done = threading.Event()
+
+    def show() -> None:
+        while not done.wait(1.0):
+            sys.stderr.write(f"\r{node.progress()}")
+            sys.stderr.flush()
+
+    thread = threading.Thread(target=show, name="progress", daemon=True)
+    thread.start()
+
+    def end() -> None:
+        done.set()
+        thread.join()
+        sys.stderr.write("\n")
+
+    return end
 
 
 def _check_run_args(args: argparse.Namespace) -> None:
     if args.controller not in ("diarc", "darc"):
         raise GatewayError(f"unknown controller {args.controller!r} (choose from diarc, darc)")
-    if not (math.isfinite(args.duration) and args.duration > 0):
-        raise GatewayError(f"--duration must be a positive number of seconds, got {args.duration}")
-    if not args.timeout_cycles >= 1:
+    _check_seconds("--duration", args.duration, most=math.inf)  # bounds: _check_run_duration
+    if not (math.isfinite(args.timeout_cycles) and args.timeout_cycles >= 1):
         raise GatewayError(f"--timeout-cycles must be >= 1, got {args.timeout_cycles}")
-    if args.give_up is not None and not (math.isfinite(args.give_up) and args.give_up >= 0):
-        raise GatewayError(f"--give-up must be >= 0 seconds, got {args.give_up}")
+    _check_seconds("--give-up", args.give_up, zero=True)
 
 
 def _stop_on_signals() -> threading.Event:
@@ -293,7 +430,8 @@ def _check_bus(args: argparse.Namespace, duration_s: float,
     result = check_frames(frames, codec.db, needed, duration_s, link, args.cycle_tolerance,
                           integrity=codec.integrity(),
                           cycles_ms={m.name: 1e3 * codec.cycle_s(m.frame_id)
-                                     for m in codec.db.messages if codec.has_cycle(m.frame_id)})
+                                     for m in codec.db.messages if codec.has_cycle(m.frame_id)},
+                          jitter_limit=args.jitter_limit, timeout_cycles=args.timeout_cycles)
     print(table(result))
     return result
 
@@ -302,14 +440,27 @@ def _check_tolerance(args: argparse.Namespace) -> None:
     if not (math.isfinite(args.cycle_tolerance) and 0 < args.cycle_tolerance < 1):
         raise GatewayError("--cycle-tolerance must be a fraction between 0 and 1, got "
                            f"{args.cycle_tolerance}")
+    if not (math.isfinite(args.jitter_limit) and args.jitter_limit > 0):
+        raise GatewayError(f"--jitter-limit must be a positive fraction of the cycle, got "
+                           f"{args.jitter_limit}")
+    if not (math.isfinite(args.timeout_cycles) and args.timeout_cycles >= 1):
+        raise GatewayError(f"--timeout-cycles must be >= 1, got {args.timeout_cycles}")
 
 
-def _add_tolerance_argument(p: argparse.ArgumentParser) -> None:
-    from .check import CYCLE_TOLERANCE
+def _add_tolerance_argument(p: argparse.ArgumentParser, timeout: bool = True) -> None:
+    from .check import CYCLE_TOLERANCE, JITTER_LIMIT, TIMEOUT_CYCLES
 
     p.add_argument("--cycle-tolerance", type=float, default=CYCLE_TOLERANCE, metavar="F",
                    help="a needed message's mean cycle may be off the DBC's by this "
                         f"fraction (default {CYCLE_TOLERANCE:g})")
+    p.add_argument("--jitter-limit", type=float, default=JITTER_LIMIT, metavar="F",
+                   help="a needed message's p99 jitter may be at most this fraction of "
+                        f"its cycle (default {JITTER_LIMIT:g})")
+    if timeout:  # gateway run has its own --timeout-cycles, which the check then uses
+        p.add_argument("--timeout-cycles", type=float, default=TIMEOUT_CYCLES, metavar="N",
+                       help="a needed message's largest gap may be at most this many "
+                            f"cycles (default {TIMEOUT_CYCLES:g}, the gateway's "
+                            "staleness timeout)")
 
 
 def _cmd_run(args: argparse.Namespace) -> int:
@@ -317,8 +468,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
     _check_tolerance(args)
     if args.arm and args.dry_run:
         raise GatewayError("--arm and --dry-run exclude each other")
-    if args.arm and not (math.isfinite(args.preflight_s) and args.preflight_s >= 0):
-        raise GatewayError(f"--preflight must be >= 0 seconds, got {args.preflight_s}")
+    _check_seconds("--preflight", args.preflight_s, zero=True, most=MAX_LISTEN_S)
+    codec = _codec(args)  # the DBC or profile is checked before the bus is opened
+    _check_run_duration(args, codec)
     stop = _stop_on_signals()
     bus = open_bus(args)
     try:
@@ -328,7 +480,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
             print("error: the pre-flight check failed: not armed, nothing was sent",
                   file=sys.stderr)
             return 1
-        report = _run_gateway(args, bus, stop)
+        report = _run_gateway(args, bus, stop, codec=codec)
     finally:
         bus.shutdown()
     return 1 if report["error"] else 0
@@ -336,12 +488,20 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 def _cmd_demo(args: argparse.Namespace) -> int:
     _check_run_args(args)
+    fmt = args.log_format if args.log_format.startswith(".") else f".{args.log_format}"
+    why = _log_format_problem(f"traffic{fmt}") if "/" not in fmt else "not a suffix"
+    if why:
+        raise GatewayError(f"--log-format {args.log_format}: {why}")
+    args.dbc = None
+    codec = _codec(args)
+    _check_run_duration(args, codec)
     out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    args.log = str(out / f"traffic{args.log_format}")
+    if out.exists() and not out.is_dir():
+        raise GatewayError(f"--out {out}: not a folder")
+    out.mkdir(parents=True, exist_ok=True)  # the one output folder that is created
+    args.log = str(out / f"traffic{fmt}")
     args.report = str(out / "report.json")
     args.plot = str(out / "demo.png")
-    args.dbc = None
     stop = _stop_on_signals()
     emulator_args = ["--mode", args.mode, "--duration", str(args.duration + 1.0),
                      "--sensing", args.sensing]
@@ -353,7 +513,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         ns = argparse.Namespace(interface="socketcan", channel=args.channel)
         bus = open_bus(ns)
         try:
-            report = _run_gateway(args, bus, stop)
+            report = _run_gateway(args, bus, stop, codec=codec)
         finally:
             bus.shutdown()
             proc.send_signal(signal.SIGINT)
@@ -364,7 +524,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     else:
         print(f"{args.channel} is not up: running both on python-can's in-process virtual bus")
         start = load_plant_factory("plant_emulator.node:start_in_thread")
-        channel = f"hil-demo-{os.getpid()}"
+        # Not ending in digits: an .mf4 log takes those as the bus number (one byte).
+        channel = f"hil-demo-{os.getpid()}-virtual"
         plant_bus = can.Bus(interface="virtual", channel=channel)
         bus = can.Bus(interface="virtual", channel=channel)
         peer: dict = {}
@@ -374,7 +535,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
                 plant_bus, mode=args.mode, duration_s=args.duration + 1.0, sensing=args.sensing)
 
         try:
-            report = _run_gateway(args, bus, stop, start_peer)
+            report = _run_gateway(args, bus, stop, start_peer, codec=codec)
         finally:
             if peer:
                 peer["stop"].set()
@@ -386,8 +547,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
 
 
 def _cmd_check(args: argparse.Namespace) -> int:
-    if not (math.isfinite(args.duration) and args.duration > 0):
-        raise GatewayError(f"--duration must be a positive number of seconds, got {args.duration}")
+    _check_seconds("--duration", args.duration, most=MAX_LISTEN_S)
     _check_tolerance(args)
     result = _check_bus(args, args.duration)
     if args.json:
@@ -399,9 +559,20 @@ def _cmd_check(args: argparse.Namespace) -> int:
 def _cmd_stop(args: argparse.Namespace) -> int:
     from .codec import GatewayCodec, load_dbc
 
-    if not 0 <= args.reason <= 255:
-        raise GatewayError(f"--reason must be 0..255, got {args.reason}")
     codec = GatewayCodec(load_dbc(args.dbc))
+    if codec.stop_request is not None:  # the reasons the DBC's StopRequest.Reason takes
+        sig = codec.stop_request.get_signal_by_name("Reason")
+        if sig.choices:
+            if args.reason not in {int(k) for k in sig.choices}:
+                table = ", ".join(f"{int(k)} {v}" for k, v in sig.choices.items())
+                raise GatewayError(f"--reason {args.reason}: not in the DBC's table of "
+                                   f"StopRequest.Reason ({table})")
+        else:
+            lo = 0 if sig.minimum is None else sig.minimum
+            hi = min(255 if sig.maximum is None else sig.maximum, 255)
+            if not lo <= args.reason <= hi:
+                raise GatewayError(f"--reason {args.reason}: outside the DBC's range of "
+                                   f"StopRequest.Reason, {lo:g}..{hi:g}")
     data = codec.encode_stop_request(0, args.reason)
     bus = open_bus(args)
     try:
@@ -425,14 +596,20 @@ def _output_per_run(path: str, source: str, several: bool) -> Path:
 
 
 def _cmd_analyze(args: argparse.Namespace) -> int:
-    from .analysis import analyze_logs, markdown_report, table
+    from .analysis import LogResult, analyze_logs, markdown_report, table
     from .config import ConfigError
 
-    for p in args.logs:
-        if not Path(p).is_file():
-            raise ConfigError(f"no such log file: {p}")
+    missing = {p: f"no such log file: {p}" if not Path(p).exists() else f"{p}: not a file"
+               for p in args.logs if not Path(p).is_file()}
+    if missing and len(args.logs) == 1:
+        raise ConfigError(missing[args.logs[0]])
+    # Among several logs a missing one is a row with its error, as an unreadable one is.
+    readable = [p for p in args.logs if p not in missing]
     bar = _progress("analyze")
-    results = analyze_logs(args.logs, args.dbc, args.config, args.jobs, args.scheduler, bar)
+    found = iter(analyze_logs(readable, args.dbc, args.config, args.jobs, args.scheduler, bar)
+                 if readable else [])
+    results = [LogResult(p, error=missing[p]) if p in missing else next(found)
+               for p in args.logs]
     if bar is not None:
         bar(1.0)
         sys.stderr.write("\n")
@@ -479,8 +656,10 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--timeout-cycles", type=float, default=10.0,
                    help="a sensor message is stale after this many DBC cycle times (default 10)")
     p.add_argument("--give-up", type=float, default=None, metavar="S",
-                   help="stop with an error after S s without a sensor sample "
-                        "(default: the config's give_up_s; 0: wait for ever)")
+                   help="stop with an error after S s without a sensor sample, also "
+                        "when none came yet (default: the config's give_up_s, counted "
+                        "from the last sample, the first one awaited for ever; 0: wait "
+                        "for ever)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -534,7 +713,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--preflight", dest="preflight_s", type=float, default=1.0, metavar="S",
                    help="seconds of pre-flight check before arming (default 1; 0 skips "
                         "it, for a lockstep emulator, which waits for the gateway)")
-    _add_tolerance_argument(r)
+    _add_tolerance_argument(r, timeout=False)
     r.add_argument("--busy-poll", action="store_true",
                    help="poll the bus instead of sleeping between frames: lowest latency "
                         "and fewest deadline misses, for one CPU core (a machine with a "
@@ -602,6 +781,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "be able to read the log paths")
     a.set_defaults(func=_cmd_analyze)
     sweep.add_parser(sub)
+    monitor.add_parser(sub)
     return parser
 
 
@@ -609,11 +789,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
+        _check_outputs(args)  # before anything runs: nothing is written on bad input
+        if hasattr(args, "dbc"):
+            _check_dbc_file(args.dbc)
         return args.func(args)
     except (GatewayError, ValueError, OSError) as exc:
         if args.debug:
             raise
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"error: {_one_line(str(exc))}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("error: interrupted", file=sys.stderr)

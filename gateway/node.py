@@ -124,6 +124,9 @@ class GatewayOptions:
     # Compute, check and log every frame the gateway would send, and send none of them
     # (an unarmed gateway): the traffic log shows them as sent, the bus never sees them.
     dry_run: bool = False
+    # Stop with an error when no sensor sample at all came in this many wall seconds
+    # (``gateway run --give-up``); 0 waits for ever: a plant may start after the gateway.
+    first_sample_s: float = 0.0
 
 
 class GatewayNode:
@@ -197,7 +200,8 @@ class GatewayNode:
         self._tx_counter = Counter()
         self._accel = 0.0
         self._last_status_t = 0.0
-        self._compute_max_s = 0.0
+        self._compute_max_s = 0.0  # the longest cycle since the last status frame
+        self._misses_reported = 0  # deadline misses up to the last status frame
         self._trace: dict[str, array] = {n: array("d") for n in ("t", "ref", "q", "u")}
         self._theta_trace: list[np.ndarray] = []
         self._channel = None  # the bus's channel name, as received frames carry it
@@ -254,11 +258,16 @@ class GatewayNode:
         if self.codec.status is None:
             return
         fid = self.codec.status.frame_id
+        misses = self.stats.deadline_misses
         self._send(fid, self.codec.encode_status(
             self._next_counter(fid), self.supervisor.mode, self._events | self._conditions,
-            self.supervisor.safe_entries, self.stats.deadline_misses, self._compute_max_s))
+            self.supervisor.safe_entries, misses - self._misses_reported, self._compute_max_s))
         self._last_status_t = self.clock()
         self._events = 0  # events are reported once, conditions while they last
+        # DeadlineMisses and ComputeTimeMax are over the status period: a maximum since
+        # the start was pinned at the top of its range on a loaded machine.
+        self._misses_reported = misses
+        self._compute_max_s = 0.0
 
     def _send_estimate(self) -> None:
         fid = self.codec.estimate.frame_id
@@ -536,6 +545,10 @@ class GatewayNode:
         if self._k < 0:  # before the first sample: wait (the plant may start later)
             if self._waiting_since is None:
                 self._waiting_since = now
+            first = self.opt.first_sample_s
+            if first > 0 and now - self._waiting_since > first:
+                self._fail(f"no sensor sample in {first:g} s: is the plant running?")
+                return
             give_up = self.cfg.supervision.give_up_s
             if not self._warned_waiting and give_up > 0 and now - self._waiting_since > give_up:
                 self._warned_waiting = True

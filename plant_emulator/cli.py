@@ -9,16 +9,27 @@ from __future__ import annotations
 import argparse
 import csv
 import math
+import os
+import re
+import signal
 import sys
+import threading
 from pathlib import Path
-from typing import Any, Sequence
+from typing import TYPE_CHECKING, Any, Sequence
 
-import can
-import can.cli
-import numpy as np
-
-from .dynamics import Plant
+# Light imports only up here: python-can, numpy and the plant (numba) take seconds to
+# import and compile on a slow machine, and main() catches SIGINT/SIGTERM before them.
 from .params import PRESET_DIR, PlantEmulatorError, load_params
+
+if TYPE_CHECKING:
+    import can
+    import numpy as np
+
+    from .dynamics import Plant
+
+#: The longest ``run --duration``, ``--lockstep-timeout`` and an open-loop command
+#: file may span (s): beyond it a deadline no longer fits the machine's clock.
+MAX_TIME_S = 1e6
 
 
 class InputError(PlantEmulatorError, ValueError):
@@ -72,6 +83,10 @@ def _parse_command_rows(reader: Any, path: str | Path) -> tuple[np.ndarray, np.n
         commands.append(u)
     if not times:
         raise InputError(f"{path}: no data rows")
+    if times[-1] > MAX_TIME_S:
+        raise InputError(f"{path}: t must be at most {MAX_TIME_S:g} s, got {times[-1]:g}")
+    import numpy as np
+
     return np.array(times), np.array(commands)
 
 
@@ -80,6 +95,8 @@ def run_open_loop(plant: Plant, t: np.ndarray, u: np.ndarray) -> np.ndarray:
 
     Returns an array with columns ``t, angle_rad, velocity_rad_s, p1_pa, p2_pa``.
     """
+    import numpy as np
+
     out = np.empty((len(t), 5))
     for i in range(len(t)):
         if i > 0:
@@ -88,9 +105,31 @@ def run_open_loop(plant: Plant, t: np.ndarray, u: np.ndarray) -> np.ndarray:
     return out
 
 
+def _command_range() -> tuple[float, float]:
+    """The valve command's range (V): the DBC's ValveCommand.Command (a CiA 408 valve's
+    setpoint: +-100 % = +-10 V)."""
+    from .codec import load_dbc
+
+    try:
+        sig = load_dbc().get_message_by_name("ValveCommand").get_signal_by_name("Command")
+    except KeyError:
+        return -10.0, 10.0
+    return (-10.0 if sig.minimum is None else sig.minimum,
+            10.0 if sig.maximum is None else sig.maximum)
+
+
 def _cmd_open_loop(args: argparse.Namespace) -> int:
+    from .dynamics import Plant
+
     params = load_params(args.params)
     t, u = read_command_csv(args.input)
+    lo, hi = _command_range()
+    outside = (u < lo - 1e-9) | (u > hi + 1e-9)
+    if outside.any():
+        i = int(outside.argmax())
+        raise InputError(f"{args.input}: u = {u[i]:g} V at t = {t[i]:g} s is outside the "
+                         f"valve command's range, {lo:g}..{hi:g} V (the DBC's "
+                         "ValveCommand.Command)")
     states = run_open_loop(Plant.at_rest(params), t, u)
     with open(args.output, "w", newline="") as fh:
         w = csv.writer(fh)
@@ -114,6 +153,9 @@ def interface_down(interface: str | None, channel: str | None) -> str | None:
 
 def open_bus(args: argparse.Namespace, **kwargs) -> can.BusABC:
     """The bus named by python-can's standard options, config file or environment."""
+    import can
+    import can.cli
+
     why = interface_down(getattr(args, "interface", None), getattr(args, "channel", None))
     if why:
         raise BusError(f"cannot open CAN bus: {why}")
@@ -131,30 +173,77 @@ class BusError(PlantEmulatorError):
     """The CAN bus cannot be opened or used."""
 
 
+class Interrupted(Exception):
+    """SIGINT or SIGTERM came before the emulator's loop started."""
+
+    def __init__(self, signum: int) -> None:
+        super().__init__(signal.Signals(signum).name)
+        self.signum = signum
+
+
+class _Signals:
+    """SIGINT and SIGTERM, caught from the first thing :func:`main` does: one that comes
+    while the process still imports and compiles (seconds on a slow machine) is kept,
+    and ``run`` ends where its loop would start; during the loop it ends the run."""
+
+    def __init__(self) -> None:
+        self.stop = threading.Event()
+        self.received: int | None = None
+        self._previous: dict[int, Any] = {}
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self._previous[sig] = signal.signal(sig, self._on_signal)
+
+    def _on_signal(self, signum: int, _frame: Any) -> None:
+        if self.received is None:
+            self.received = signum
+        self.stop.set()
+
+    def check(self) -> None:
+        """Raise :class:`Interrupted` if a signal came."""
+        if self.received is not None:
+            raise Interrupted(self.received)
+
+    def restore(self) -> None:
+        """The handlers from before (Ctrl-C interrupts as usual)."""
+        for sig, handler in self._previous.items():
+            if handler is not None:
+                signal.signal(sig, handler)
+        self._previous = {}
+
+
 def _cmd_run(args: argparse.Namespace) -> int:
     import json
-    import signal
-    import threading
 
     from .codec import PlantCodec, load_dbc
     from .faults import Scenario, load_scenario, parse_fault
     from .node import BusDown, Emulator, EmulatorOptions
     from .sensors import make_plant
 
-    if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
-        raise InputError(f"--duration must be a positive number of seconds, got {args.duration}")
+    signals = getattr(args, "signals", None) or _Signals()
+    signals.check()  # a signal that came while this process imported: stop now
+    for option, value in (("--duration", args.duration),
+                          ("--lockstep-timeout", args.lockstep_timeout)):
+        if value is not None and not (math.isfinite(value) and value > 0):
+            raise InputError(f"{option} must be a positive number of seconds, got {value}")
+        if value is not None and value > MAX_TIME_S:
+            raise InputError(f"{option} must be at most {MAX_TIME_S:g} s, got {value:g}")
     if args.null_after < 1:
         raise InputError(f"--null-after must be >= 1 period, got {args.null_after}")
+    if args.seed < 0:
+        raise InputError(f"--seed must be >= 0, got {args.seed}")
     codec = PlantCodec(load_dbc(args.dbc))
+    for name in ("Encoder", codec.valve_status.name, "PlantTruth"):  # what it sends, paced
+        if not codec.cycle_s(name):
+            raise InputError(f"{args.dbc or 'the DBC'}: message {name} has no cycle time "
+                             "(GenMsgCycleTime)")
     plant = make_plant(args.sensing, args.seed, args.params)
     scenario = load_scenario(args.faults) if args.faults else Scenario(seed=args.seed)
     scenario = Scenario(scenario.faults + tuple(parse_fault(f) for f in args.fault),
                         scenario.seed)
     options = EmulatorOptions(mode=args.mode, null_after_periods=args.null_after,
                               lockstep_timeout_s=args.lockstep_timeout, duration_s=args.duration)
-    stop = threading.Event()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        signal.signal(sig, lambda *_: stop.set())
+    stop = signals.stop  # SIGINT/SIGTERM end the loop (caught since main() started)
     # A valve listens to its command and the gateway's status only: on SocketCAN the
     # kernel drops the rest, so other traffic (a flood) costs this process nothing.
     if getattr(args, "can_filters", None) is None:  # can.cli's --filter, if given, wins
@@ -169,6 +258,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
     emulator = Emulator(bus, codec, plant, options, faults=scenario)
     error = None
     try:
+        signals.check()  # one that came while it started up: no loop at all
         print(f"plant emulator: {args.mode}, sensing {args.sensing}, "
               f"period {codec.cycle_s('Encoder') * 1e3:g} ms, "
               f"{len(scenario.faults)} faults scheduled"
@@ -189,6 +279,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    import can.cli
+
     presets = ", ".join(sorted(p.stem for p in PRESET_DIR.glob("*.toml")))
     parser = argparse.ArgumentParser(
         prog="plant-emulator",
@@ -239,16 +331,62 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def _check_inputs(args: argparse.Namespace) -> None:
+    """Before anything runs: each output file's folder exists (none is created), a
+    binary file as the DBC is named as such (the parser would quote its bytes)."""
+    for attr, option in (("output", "--output"), ("stats_json", "--stats-json")):
+        path = getattr(args, attr, None)
+        if path and Path(path).is_dir():
+            raise InputError(f"{option} {path}: is a folder, not a file")
+        if path and not Path(path).parent.is_dir():
+            raise InputError(f"{option} {path}: no folder {Path(path).parent} "
+                             "(create it first)")
+    dbc = getattr(args, "dbc", None) or (os.environ.get("HIL_DBC") if hasattr(args, "dbc")
+                                         else None)
+    if dbc:
+        try:
+            data = Path(dbc).read_bytes()
+        except OSError:
+            return  # the DBC loader names the file and the reason
+        bad = re.search(rb"[\x00-\x08\x0e-\x1f\x7f]", data)
+        if bad is not None:
+            raise InputError(f"{dbc}: not a DBC file (binary data at byte {bad.start()})")
+
+
+def _one_line(text: str) -> str:
+    """An error message as one line of printable text: whatever a parser quoted from a
+    bad file cannot spread over lines or reach the terminal as control codes."""
+    text = " ".join(part.strip() for part in text.splitlines() if part.strip())
+    return "".join(c if c.isprintable() else f"\\x{ord(c):02x}" if ord(c) < 256
+                   else f"\\u{ord(c):04x}" for c in text)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
+    signals = _Signals()  # the first thing: a signal while importing and compiling is kept
+    try:
+        return _main(argv, signals)
+    finally:
+        signals.restore()
+
+
+def _main(argv: Sequence[str] | None, signals: _Signals) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    args.signals = signals
+    if args.func is not _cmd_run:  # only run has a loop that a signal ends cleanly
+        signals.restore()
     try:
+        _check_inputs(args)
+        signals.check()
         return args.func(args)
     except (PlantEmulatorError, OSError, ValueError) as exc:
         if args.debug:
             raise
-        print(f"error: {exc}", file=sys.stderr)
+        print(f"error: {_one_line(str(exc))}", file=sys.stderr)
         return 2
+    except Interrupted as exc:
+        print(f"error: interrupted ({exc}) before the start", file=sys.stderr)
+        return 128 + exc.signum
     except KeyboardInterrupt:
         print("error: interrupted", file=sys.stderr)
         return 130

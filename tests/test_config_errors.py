@@ -206,3 +206,238 @@ def test_simulate_refuses_a_duration_it_cannot_hold_and_an_unknown_figure_format
     err = capsys.readouterr().err
     assert err.startswith(f"error: --plot {plot}: unknown figure format 'xyz'")
     assert not plot.exists()  # refused before the run, nothing written
+
+
+# -- bad input (issue 16): bounded times, known formats, existing folders, no lost signal
+def _cli(name):
+    from gateway.cli import main as gateway_main
+    from plant_emulator.cli import main as plant_main
+
+    return gateway_main if name == "gw" else plant_main
+
+
+@pytest.mark.parametrize("cli, argv, message", [
+    ("gw", ["check", "-i", "virtual", "-c", "b16", "--duration", "1e12"],
+     "--duration must be at most 3600 s, got 1e+12"),
+    ("gw", ["run", "-i", "virtual", "-c", "b16", "--duration", "1e12"],
+     "--duration must be at most 10000 s at a 1 ms period"),
+    ("gw", ["run", "-i", "virtual", "-c", "b16", "--give-up", "1e12"],
+     "--give-up must be at most 1e+06 s, got 1e+12"),
+    ("gw", ["run", "-i", "virtual", "-c", "b16", "--arm", "--preflight", "1e12"],
+     "--preflight must be at most 3600 s"),
+    ("gw", ["run", "-i", "virtual", "-c", "b16", "--preflight", "nan"],
+     "--preflight must be >= 0 seconds, got nan"),
+    ("gw", ["demo", "--duration", "1e12", "--out", "{tmp}/d"],
+     "--duration must be at most 10000 s at a 1 ms period"),
+    ("gw", ["demo", "--duration", "0.0001", "--out", "{tmp}/d"],
+     "--duration must be at least one sample period (0.001 s), got 0.0001"),
+    ("gw", ["demo", "--timeout-cycles", "inf", "--out", "{tmp}/d"],
+     "--timeout-cycles must be >= 1"),
+    ("pe", ["run", "-i", "virtual", "-c", "b16", "--duration", "1e12"],
+     "--duration must be at most 1e+06 s, got 1e+12"),
+    ("pe", ["run", "-i", "virtual", "-c", "b16", "--lockstep-timeout", "1e12"],
+     "--lockstep-timeout must be at most 1e+06 s"),
+    ("pe", ["run", "-i", "virtual", "-c", "b16", "--lockstep-timeout", "-1"],
+     "--lockstep-timeout must be a positive number of seconds, got -1.0"),
+    ("pe", ["run", "-i", "virtual", "-c", "b16", "--lockstep-timeout", "0"],
+     "--lockstep-timeout must be a positive number of seconds"),
+])
+def test_time_options_are_bounded_before_anything_runs(tmp_path, capsys, cli, argv, message):
+    assert _cli(cli)([a.format(tmp=tmp_path) for a in argv]) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("error: ") and message in err and err.count("\n") == 1, err
+    assert not (tmp_path / "d").exists()  # demo: its folder not even created
+
+
+@pytest.mark.parametrize("cli, argv", [
+    ("gw", ["check", "-i", "virtual", "-c", "b16", "--duration", "0.01"]),
+    ("gw", ["run", "-i", "virtual", "-c", "b16", "--duration", "0.01"]),
+    ("gw", ["stop", "-i", "virtual", "-c", "b16"]),
+    ("gw", ["analyze", "{dbc}"]),
+    ("gw", ["monitor", "-i", "virtual", "-c", "b16", "--once", "--duration", "0.01",
+            "--nice", "0"]),
+    ("pe", ["run", "-i", "virtual", "-c", "b16", "--duration", "0.01"]),
+])
+def test_a_binary_file_as_dbc_is_one_line_naming_it(tmp_path, capsys, cli, argv):
+    bad = tmp_path / "x.dbc"
+    bad.write_bytes(b"\x1b[2J\r\n" + bytes(range(256)) * 2)  # a terminal's clear-screen
+    assert _cli(cli)([a.format(dbc=bad) for a in argv] + ["--dbc", str(bad)]) == 2
+    assert capsys.readouterr().err == f"error: {bad}: not a DBC file (binary data at byte 0)\n"
+
+
+def test_an_error_quoting_a_file_is_one_printable_line(tmp_path, capsys):
+    from gateway.cli import main
+
+    dbc = tmp_path / "x.dbc"  # named by a profile, so read by the DBC parser itself
+    dbc.write_bytes(b'VERSION ""\n\x1b[31mred\x07\n')
+    profile = tmp_path / "p.toml"
+    profile.write_text((GW_PRESETS.parent.parent / "dbc" / "hydraulic_hil.profile.toml")
+                       .read_text().replace('"hydraulic_hil.dbc"', '"x.dbc"'))
+    assert main(["check", "-i", "virtual", "-c", "b16", "--profile", str(profile)]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and err.startswith("error: ") and "x.dbc" in err
+    assert "\x1b" not in err and "\x07" not in err and "\\x1b[31mred\\x07" in err
+
+
+def test_give_up_stops_a_run_that_never_gets_a_sample(tmp_path, capsys):
+    import json
+
+    from gateway.cli import main
+
+    log, report = tmp_path / "t.asc", tmp_path / "r.json"
+    assert main(["run", "-i", "virtual", "-c", "b16-give-up", "--duration", "1",
+                 "--give-up", "0.3", "--log", str(log), "--report", str(report)]) == 1
+    why = "no sensor sample in 0.3 s: is the plant running?"
+    assert f"error: {why}" in capsys.readouterr().err.splitlines()
+    assert json.loads(report.read_text())["error"] == why
+    assert log.read_text().endswith("End TriggerBlock\n")  # flushed and closed
+
+
+def test_without_give_up_the_gateway_waits_for_a_plant_that_starts_later():
+    import can
+
+    from gateway.codec import GatewayCodec, load_dbc
+    from gateway.config import load_config
+    from gateway.node import GatewayNode, GatewayOptions
+
+    cfg = load_config("default")
+    assert cfg.supervision.give_up_s == 5.0  # counts from the last sample, not the first
+    bus = can.Bus(interface="virtual", channel="b16-wait")
+    try:
+        node = GatewayNode(bus, GatewayCodec(load_dbc()), cfg, GatewayOptions())
+        node.check_health(100.0)
+        node.check_health(160.0)
+        assert node.error is None  # still waiting
+        node = GatewayNode(bus, GatewayCodec(load_dbc()), cfg,
+                           GatewayOptions(first_sample_s=2.0))  # gateway run --give-up 2
+        node.check_health(100.0)
+        node.check_health(101.9)
+        assert node.error is None
+        node.check_health(102.1)
+        assert node.error == "no sensor sample in 2 s: is the plant running?"
+    finally:
+        bus.shutdown()
+
+
+def test_a_log_format_without_its_dot_is_taken_and_an_unknown_one_refused(tmp_path, capsys):
+    from unittest import mock
+
+    from gateway.cli import main
+
+    with mock.patch("gateway.plots.plot_runs"):  # the figure is not what is tested
+        assert main(["demo", "--mode", "lockstep", "--duration", "0.01",
+                     "--out", str(tmp_path / "a"), "--log-format", "asc"]) == 0
+    assert (tmp_path / "a" / "traffic.asc").read_text().endswith("End TriggerBlock\n")
+    capsys.readouterr()
+    assert main(["demo", "--out", str(tmp_path / "b"), "--log-format", "xyz"]) == 2
+    assert capsys.readouterr().err.startswith(
+        "error: --log-format xyz: unknown log format '.xyz' (python-can writes .asc, .blf")
+    assert not (tmp_path / "b").exists()
+    log = tmp_path / "traffic"
+    assert main(["run", "-i", "virtual", "-c", "b16", "--log", str(log)]) == 2
+    assert capsys.readouterr().err.startswith(
+        f"error: --log {log}: cannot log to it: unknown log format '(no suffix)'")
+
+
+@pytest.mark.parametrize("cli, argv, option", [
+    ("gw", ["simulate", "--duration", "0.01", "--json", "{m}/x.json"], "--json"),
+    ("gw", ["simulate", "--duration", "0.01", "--plot", "{m}/x.png"], "--plot"),
+    ("gw", ["check", "-i", "virtual", "-c", "b16", "--duration", "0.01", "--json", "{m}/x.json"],
+     "--json"),
+    ("gw", ["run", "-i", "virtual", "-c", "b16", "--report", "{m}/r.json"], "--report"),
+    ("gw", ["run", "-i", "virtual", "-c", "b16", "--log", "{m}/t.blf"], "--log"),
+    ("gw", ["run", "-i", "virtual", "-c", "b16", "--plot", "{m}/p.png"], "--plot"),
+    ("gw", ["analyze", "{csv}", "--json", "{m}/a.json"], "--json"),
+    ("gw", ["analyze", "{csv}", "--report", "{m}/a.md"], "--report"),
+    ("gw", ["sweep", "{csv}", "--json", "{m}/s.json"], "--json"),
+    ("pe", ["run", "-i", "virtual", "-c", "b16", "--duration", "0.01",
+            "--stats-json", "{m}/s.json"], "--stats-json"),
+    ("pe", ["open-loop", "--input", "{csv}", "--output", "{m}/o.csv"], "--output"),
+])
+def test_an_output_in_a_missing_folder_is_refused_before_the_run(tmp_path, capsys, cli, argv,
+                                                                 option):
+    missing = tmp_path / "no" / "such"
+    csv = tmp_path / "u.csv"
+    csv.write_text("t,u\n0,0\n0.01,0\n")
+    argv = [a.format(m=missing, csv=csv) for a in argv]
+    assert _cli(cli)(argv) == 2
+    path = argv[argv.index(option) + 1]
+    assert capsys.readouterr().err == \
+        f"error: {option} {path}: no folder {missing} (create it first)\n"
+    assert not (tmp_path / "no").exists()
+
+
+@pytest.mark.parametrize("argv", [["run", "-i", "virtual", "-c", "b16"], ["analyze", "{csv}"],
+                                  ["sweep", "{csv}"]])
+def test_an_unknown_figure_format_is_refused_before_the_run(tmp_path, capsys, argv):
+    from gateway.cli import main
+
+    csv = tmp_path / "u.csv"
+    csv.write_text("t,u\n")
+    plot = tmp_path / "x.xyz"
+    assert main([a.format(csv=csv) for a in argv] + ["--plot", str(plot)]) == 2
+    assert capsys.readouterr().err.startswith(
+        f"error: --plot {plot}: unknown figure format 'xyz' (use one of ")
+
+
+def test_open_loop_refuses_a_command_beyond_the_dbc_range_and_endless_times(tmp_path, capsys):
+    from plant_emulator.cli import main
+
+    csv, out = tmp_path / "u.csv", tmp_path / "o.csv"
+    csv.write_text("t,u\n0,0\n0.01,1e9\n0.02,0\n")
+    assert main(["open-loop", "--input", str(csv), "--output", str(out)]) == 2
+    assert capsys.readouterr().err == (
+        f"error: {csv}: u = 1e+09 V at t = 0.01 s is outside the valve command's range, "
+        "-10..10 V (the DBC's ValveCommand.Command)\n")
+    csv.write_text("t,u\n0,0\n1e12,0\n")
+    assert main(["open-loop", "--input", str(csv), "--output", str(out)]) == 2
+    assert capsys.readouterr().err == f"error: {csv}: t must be at most 1e+06 s, got 1e+12\n"
+    assert not out.exists()
+
+
+def test_stop_refuses_a_reason_the_dbc_does_not_define(capsys):
+    from gateway.cli import main
+
+    for reason in ("99", "300", "-1"):
+        assert main(["stop", "-i", "virtual", "-c", "b16", "--reason", reason]) == 2
+        err = capsys.readouterr().err
+        assert err.startswith(f"error: --reason {reason}: ") and "StopRequest.Reason" in err
+    assert main(["stop", "-i", "virtual", "-c", "b16", "--reason", "1"]) == 0
+
+
+def test_analyze_a_missing_log_among_several_is_a_row(tmp_path, capsys):
+    from gateway.cli import main
+
+    bad, missing = tmp_path / "bad.blf", tmp_path / "missing.blf"
+    bad.write_bytes(b"\0" * 64)
+    assert main(["analyze", str(bad), str(missing)]) == 1
+    out, err = capsys.readouterr()
+    assert f"error: no such log file: {missing}\n" in err
+    rows = [line.split()[0] for line in out.splitlines()[1:] if line.strip()]
+    assert rows[:2] == ["bad.blf", "missing.blf"]  # both rows, in the order given
+    assert main(["analyze", str(missing)]) == 2
+    assert capsys.readouterr().err == f"error: no such log file: {missing}\n"
+
+
+@pytest.mark.parametrize("delay_s, ignored", [(0.3, False), (0.3, True), (1.0, True)])
+def test_sigint_while_the_emulator_starts_up_is_not_lost(delay_s, ignored):
+    """``ignored``: started as ``plant-emulator run &`` from a script is, with SIGINT
+    ignored until the emulator installs its own handler (a signal before it was lost)."""
+    import signal
+    import time
+
+    proc = subprocess.Popen([sys.executable, "-m", "plant_emulator", "run", "-i", "virtual",
+                             "-c", "b16-sigint"], stdout=subprocess.PIPE,
+                            stderr=subprocess.PIPE, text=True,
+                            preexec_fn=(lambda: signal.signal(signal.SIGINT, signal.SIG_IGN))
+                            if ignored else None)
+    time.sleep(delay_s)  # while it imports and compiles
+    proc.send_signal(signal.SIGINT)
+    try:
+        out, err = proc.communicate(timeout=5)
+    except subprocess.TimeoutExpired:
+        proc.kill()
+        proc.communicate()
+        pytest.fail("the emulator still ran 5 s after SIGINT")
+    assert proc.returncode == 130, err
+    assert err == "error: interrupted (SIGINT) before the start\n" and out == ""

@@ -104,3 +104,34 @@ def test_spans_out_of_control_are_found_for_the_plot():
     q = np.array([0, 0, np.nan, np.nan, 0, 0, 0, np.nan, 0, np.nan], dtype=float)
     np.testing.assert_allclose(not_in_control(t, q), [(0.2, 0.4), (0.7, 0.8), (0.9, 0.9)])
     assert not_in_control(t, np.zeros(10)) == []
+
+
+def test_status_frames_carry_the_misses_and_compute_time_of_their_period_only():
+    """GatewayStatus' DeadlineMisses and ComputeTimeMax are over the status period (a
+    maximum since the start was pinned at the top of its range on a loaded machine)."""
+    from gateway.codec import GatewayCodec, load_dbc
+
+    rig = StarvedRig((2.9, 3.0))
+    sent = []
+    encode = rig.node.codec.encode_status
+
+    def spy(counter, mode, flags, safe, misses, compute_s):
+        sent.append((rig.clock.t, misses, compute_s))
+        return encode(counter, mode, flags, safe, misses, compute_s)
+
+    rig.node.codec.encode_status = spy
+    try:
+        rig.run(4.0)
+    finally:
+        rig.close()
+    in_window = [m for t, m, _ in sent if 2.9 <= t < 3.02]
+    outside = [m for t, m, _ in sent if t < 2.9 or t >= 3.02]
+    assert sum(m for _, m, _ in sent) == rig.report()["loop"]["deadline_misses"] >= 90
+    assert max(in_window) <= 11 and sum(in_window) >= 90 and not any(outside)
+    computes = [c for _, _, c in sent[5:]]
+    assert 0 < min(computes) and max(computes) < 0.065  # a window's, not the run's
+    codec = GatewayCodec(load_dbc())
+    status = codec.status.decode(codec.encode_status(0, 1, 0, 300, 400, 0.1),
+                                 decode_choices=False)
+    assert (status["SafeStateEntries"], status["DeadlineMisses"]) == (255, 255)
+    assert status["ComputeTimeMax"] == pytest.approx(0.065535)
