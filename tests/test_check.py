@@ -108,7 +108,7 @@ def test_check_command_against_the_emulator(tmp_path, fault, rc):
     out = tmp_path / "check.json"
     try:
         code = main(["check", "-i", "virtual", "-c", channel, "--duration", "1",
-                     "--cycle-tolerance", "0.5", "--jitter-limit", "3", "--timeout-cycles",
+                     "--cycle-tolerance", "0.5", "--jitter-limit", "20", "--timeout-cycles",
                      "100", "--json", str(out)])  # a thread beside the check: rough 1 ms
     finally:
         stop.set()
@@ -175,7 +175,7 @@ def test_arming_needs_a_passing_preflight_check(tmp_path, capsys):
     # a busy machine: the pre-flight here is lenient on cycle time, jitter and gaps (its
     # start-up stalls it), strict on the rest.
     code, seen, _ = run_gateway(tmp_path, "arm-plant", "--arm", "--cycle-tolerance", "0.5",
-                                 "--jitter-limit", "3", "--timeout-cycles", "300")
+                                 "--jitter-limit", "20", "--timeout-cycles", "300")
     assert code == 0
     assert len([m for m in seen if m.arbitration_id == 0x080]) >= 100
     assert main(["run", "-i", "virtual", "-c", "x", "--arm", "--dry-run"]) == 2

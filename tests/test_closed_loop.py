@@ -67,6 +67,7 @@ def test_realistic_noise_is_seeded_and_reproducible():
 
 def test_simulate_cli_writes_json_and_plot(tmp_path):
     js, png = tmp_path / "out" / "r.json", tmp_path / "out" / "r.png"
+    js.parent.mkdir()  # an output's folder must exist (a typo is refused, not created)
     r = subprocess.run([sys.executable, "-m", "gateway", "simulate", "--controller", "diarc,darc",
                         "--sensing", "ideal", "--duration", "2", "--seed", "0", "--json", str(js),
                         "--plot", str(png)], capture_output=True, text=True, timeout=300)
