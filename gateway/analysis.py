@@ -379,6 +379,12 @@ def _newey_west(g: np.ndarray, lags: int) -> np.ndarray:
     return s
 
 
+def _unexcited(source: str, rows: int, equation: str) -> str:
+    return (f"{source}: the {equation} equation's regressors are not excited in its "
+            f"{rows} usable samples (their matrix is singular): the boom hardly moved; "
+            f"record a longer run or one with more motion")
+
+
 def batch_fit(a: np.ndarray, b: np.ndarray, lower: np.ndarray, upper: np.ndarray,
               lags: int, noise_cov: np.ndarray | None = None) -> Fit:
     """``min ||a theta - b||`` subject to ``lower <= theta <= upper``, with uncertainty.
@@ -388,6 +394,11 @@ def batch_fit(a: np.ndarray, b: np.ndarray, lower: np.ndarray, upper: np.ndarray
     works on a p x p system whatever the number of rows. ``noise_cov`` (p x p, units of
     ``a``'s columns squared) is the covariance of noise in each row of ``a``; it is taken
     out of ``a^T a`` (corrected least squares).
+
+    Raises
+    ------
+    numpy.linalg.LinAlgError
+        When ``a^T a`` (less the noise) is not positive definite: a column not excited.
     """
     scale = np.sqrt(np.mean(a * a, axis=0))
     scale[scale == 0.0] = 1.0
@@ -1002,7 +1013,10 @@ def analyze_run(run: Run, cfg: GatewayConfig,
     if moving.sum() < 10 * len(THETA_NAMES):
         moving = np.ones(len(u_rows), dtype=bool)
     u_moving = u_rows[moving]
-    fit1 = batch_fit(reg[u_moving, :5], reg[u_moving, 8], lo[:N_MECH], hi[:N_MECH], lags)
+    try:
+        fit1 = batch_fit(reg[u_moving, :5], reg[u_moving, 8], lo[:N_MECH], hi[:N_MECH], lags)
+    except np.linalg.LinAlgError:
+        raise ValueError(_unexcited(run.source, len(u_moving), "motion")) from None
     gain = derivative_noise_gain(est)
     contiguous = np.concatenate([[False], np.diff(u_rows) == 1])
 
@@ -1011,7 +1025,10 @@ def analyze_run(run: Run, cfg: GatewayConfig,
     noise = np.zeros((N_THETA - N_MECH, N_THETA - N_MECH))
     noise[0, 0] = ((act.s1 * sigma[0]) ** 2 + (act.s2 * sigma[1]) ** 2) * gain
     a2, b2 = reg[u_rows, 5:8], reg[u_rows, 9]
-    raw2 = batch_fit(a2, b2, lo[N_MECH:], hi[N_MECH:], lags)
+    try:
+        raw2 = batch_fit(a2, b2, lo[N_MECH:], hi[N_MECH:], lags)
+    except np.linalg.LinAlgError:
+        raise ValueError(_unexcited(run.source, len(u_rows), "pressure")) from None
     try:
         full2 = batch_fit(a2, b2, lo[N_MECH:], hi[N_MECH:], lags, noise)
     except np.linalg.LinAlgError:  # the bound exceeds the regressor's own spread

@@ -304,7 +304,8 @@ def _run_gateway(args: argparse.Namespace, bus: can.BusABC, stop: threading.Even
                              timeout_cycles=args.timeout_cycles,
                              busy_poll=getattr(args, "busy_poll", False),
                              dry_run=not getattr(args, "arm", True),
-                             first_sample_s=args.give_up or 0.0)
+                             first_sample_s=args.give_up or 0.0,
+                             kernel_filters=getattr(args, "kernel_filters", True))
     link = None
     if codec.profile.canopen is not None:
         from .cia408 import ValveLink
@@ -718,6 +719,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="poll the bus instead of sleeping between frames: lowest latency "
                         "and fewest deadline misses, for one CPU core (a machine with a "
                         "core to spare; with chrt/taskset for a real-time setup)")
+    r.add_argument("--no-kernel-filters", dest="kernel_filters", action="store_false",
+                   help="on SocketCAN, read every frame on the bus (and log it) instead of "
+                        "having the kernel keep the others off the loop's socket and "
+                        "count them (the default)")
     r.set_defaults(func=_cmd_run)
 
     c = sub.add_parser("check", help="pre-flight check of a bus before arming",

@@ -482,6 +482,12 @@ class GatewayCodec:
         """Whether the message is cyclic (the DBC or the profile gives its cycle time)."""
         return frame_id in self._cycles
 
+    @property
+    def received_ids(self) -> frozenset[int]:
+        """The IDs of the frames the gateway reads (sensors, valve status, truth, stop
+        request, SYNC): what its receive filters pass."""
+        return frozenset(self._decoders)
+
     def is_own(self, frame_id: int) -> bool:
         """Frames this gateway sends itself (echoes on the bus are not foreign)."""
         return frame_id in self._own

@@ -22,6 +22,7 @@ import gc
 import logging
 import math
 import queue
+import socket
 import threading
 import time
 from array import array
@@ -41,6 +42,7 @@ from .config import THETA_NAMES, ConfigError, GatewayConfig, tuning
 from .controller import CONTROLLERS
 from .measurement import Measurement, SampleFeed, StateObserver
 from .simulate import RunResult, Trace, changes_detected
+from .socketcan import ForeignFrames, kernel_drops, loop_filters
 from .timing import (FLAG_BUS, FLAG_COUNTER, FLAG_CRC, FLAG_DEADLINE, FLAG_ENCODER_STALE,
                      FLAG_INCOMPLETE, FLAG_PRESSURE_STALE, FLAG_SENSOR, FLAG_SUPPLY_LOW,
                      FLAG_VALVE, FLAG_VALVE_LOST, FLAG_VALVE_STATUS_STALE, FRAME_OK,
@@ -127,6 +129,10 @@ class GatewayOptions:
     # Stop with an error when no sensor sample at all came in this many wall seconds
     # (``gateway run --give-up``); 0 waits for ever: a plant may start after the gateway.
     first_sample_s: float = 0.0
+    # On SocketCAN, receive filters keep every frame the gateway does not read off its
+    # socket, and a second socket counts them (gateway.socketcan): a flood costs the
+    # loop nothing. Off: the loop's socket gets (and the traffic log holds) every frame.
+    kernel_filters: bool = True
 
 
 class GatewayNode:
@@ -141,6 +147,10 @@ class GatewayNode:
         self.bus, self.codec, self.cfg, self.opt = bus, codec, cfg, options
         self.valve_link = valve_link
         self._link_ids = valve_link.ids if valve_link is not None else frozenset()
+        self._foreign: ForeignFrames | None = None
+        self._foreign_count = 0  # counted by the watch, once closed
+        if options.kernel_filters:
+            self._filter_bus()
         if options.busy_poll and isinstance(bus, VirtualBus):
             raise ConfigError("busy polling needs the plant in another process: the "
                               "in-process virtual bus shares one interpreter with it")
@@ -276,6 +286,28 @@ class GatewayNode:
                                                    float(self.controller.theta[index])))
 
     # -- receive path ----------------------------------------------------------------
+    def _filter_bus(self) -> None:
+        """On SocketCAN, unless the bus already has filters (python-can's ``--filter``):
+        receive filters for the frames the loop reads, and the watch that counts the
+        rest (:mod:`gateway.socketcan`)."""
+        sock = getattr(self.bus, "socket", None)
+        if not isinstance(sock, socket.socket) or sock.family != socket.AF_CAN \
+                or self.bus.filters:
+            return
+        read = self.codec.received_ids | self._link_ids
+        known = {m.frame_id for m in self.codec.db.messages if not m.is_extended_frame}
+        self.bus.set_filters(loop_filters(read))
+        try:
+            self._foreign = ForeignFrames(self.bus.channel, known | read)
+        except OSError as exc:  # the loop is filtered all the same; the count is not kept
+            log.warning("cannot count the frames the filters keep out: %s", exc)
+
+    def _close_watch(self) -> None:
+        if self._foreign is not None:
+            self._foreign_count = self._foreign.poll()
+            self._foreign.close()
+            self._foreign = None
+
     def on_message(self, msg: can.Message) -> None:
         """Dispatch one received frame by CAN ID; bad frames are counted, never raised."""
         if self.traffic_log is not None:
@@ -649,6 +681,7 @@ class GatewayNode:
                     young += 1
                     gc.collect(1 if young % GC_MIDDLE_EVERY == 0 else 0)
         finally:
+            self._close_watch()
             if automatic:
                 gc.enable()
         self.supervisor.stop()
@@ -664,6 +697,16 @@ class GatewayNode:
         return (f"t {t:6.1f} / {self.opt.duration_s:g} s  {MODE_NAMES[self.supervisor.mode]:7s}"
                 f"  deadline misses {self.stats.deadline_misses}"
                 f"  safe states {self.supervisor.safe_entries}")
+
+    def _rx_drops(self) -> int | None:
+        """The kernel's drop counter of the loop's socket (SocketCAN only, else None)."""
+        sock = getattr(self.bus, "socket", None)
+        if not isinstance(sock, socket.socket) or sock.family != socket.AF_CAN:
+            return None
+        try:
+            return kernel_drops(sock)
+        except OSError:  # closed, or a kernel without SO_MEMINFO
+            return None
 
     def result(self, wall_s: float) -> RunResult:
         """The run as a :class:`RunResult`, for the same plots as ``gateway simulate``."""
@@ -729,7 +772,12 @@ class GatewayNode:
                 "supply_low_events": c["supply_low_events"],
                 "valve_faults": c["valve_faults"],
                 "valve_lost_events": c["valve_lost_events"],  # CANopen heartbeat or NMT
-                "unknown_frames": c["unknown_frames"],
+                # Frames of no DBC message: read by the loop, or kept off its socket by
+                # the kernel's filters and counted beside it (of those, ...).
+                "unknown_frames": c["unknown_frames"] + self._foreign_count,
+                "unknown_frames_filtered": self._foreign_count,
+                # The loop's own frames dropped by the kernel for a full receive queue.
+                "rx_dropped_by_kernel": self._rx_drops(),
                 "wrong_dlc": c["wrong_dlc"],
                 "malformed_frames": c["malformed_frames"],
                 "error_frames": c["error_frames"],

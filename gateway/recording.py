@@ -58,6 +58,11 @@ class LogError(GatewayError):
     """A log that cannot be read, or that holds nothing to analyse."""
 
 
+class NoCommandError(LogError):
+    """A run of sensor frames without a single valve command: the plant alone on the bus
+    (before the gateway started, after it stopped, or with nobody in control)."""
+
+
 @dataclass(frozen=True)
 class Frames:
     """The frames of a log file as columns, in file order."""
@@ -271,7 +276,9 @@ def build_runs(frames: Frames, codec: GatewayCodec, cfg: GatewayConfig,
     Raises
     ------
     LogError
-        When the log holds none of the DBC's sensor frames, or no valve command.
+        When the log holds none of the DBC's sensor frames, or no valve command. A run
+        of sensor frames without commands beside runs with them is left out (the count
+        ``runs_without_command`` of each run says how many).
     """
     enc_id, prs_id = codec.encoder.frame_id, codec.pressures.frame_id
     spans = _split_runs(frames, (enc_id, prs_id))
@@ -280,9 +287,18 @@ def build_runs(frames: Frames, codec: GatewayCodec, cfg: GatewayConfig,
         raise LogError(f"{frames.path}: none of the DBC's sensor frames in {len(frames)} "
                        f"frames (the DBC has {known})")
     multi = len(spans) > 1
-    runs = [_build_run(frames.slice(lo, hi), codec, cfg, timeout_cycles,
-                       f"{Path(frames.path).name}" + (f"#{i + 1}" if multi else ""))
-            for i, (lo, hi) in enumerate(spans)]
+    runs: list[Run] = []
+    plant_alone: list[NoCommandError] = []
+    for i, (lo, hi) in enumerate(spans):
+        try:
+            runs.append(_build_run(frames.slice(lo, hi), codec, cfg, timeout_cycles,
+                                   f"{Path(frames.path).name}" + (f"#{i + 1}" if multi else "")))
+        except NoCommandError as exc:  # the plant alone: nothing to estimate from
+            plant_alone.append(exc)
+    if not runs and plant_alone:
+        raise plant_alone[0]
+    for run in runs:  # what was left out is said in every run's counts
+        run.counts["runs_without_command"] = len(plant_alone)
     runs = [r for r in runs if len(r) > 0]
     if not runs:
         raise LogError(f"{frames.path}: no complete sensor sample (Encoder with Pressures "
@@ -310,7 +326,7 @@ def _build_run(frames: Frames, codec: GatewayCodec, cfg: GatewayConfig,
     if sts is not None:
         counts["repeated_gateway_frames"] += sts.keep_fresh(timeout_cycles)
     if len(cmd.pos) == 0:
-        raise LogError(f"{frames.path}: no {codec.command.name} frame (0x"
+        raise NoCommandError(f"{frames.path}: no {codec.command.name} frame (0x"
                        f"{codec.command.frame_id:03X}) in {source}: the estimator needs "
                        f"the valve command")
     period = codec.cycle_s(enc_id := codec.encoder.frame_id)

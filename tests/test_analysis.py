@@ -126,6 +126,46 @@ def test_several_runs_gaps_duplicates_and_other_traffic(logs, tmp_path):
         assert abs(p["I"]["batch_error_rel"]) < 0.05
 
 
+def test_the_plant_alone_before_and_after_the_gateway_is_left_out_and_counted(logs, tmp_path):
+    """A bus log (candump's view): the plant's sensor frames for 3 s before the gateway
+    started and 2 s after it stopped, each a run of its own without a valve command.
+    Those two are left out and counted; the run between is analysed as on its own. A
+    log of the plant alone is still an error that says why."""
+    msgs = _frames(logs / "short.blf")
+    codec = GatewayCodec(load_dbc())
+    sensor = {codec.encoder.frame_id, codec.pressures.frame_id}
+    first = [m for m in msgs[:40] if m.arbitration_id in sensor][:2]
+    t0, t1 = msgs[0].timestamp, msgs[-1].timestamp
+    out, alone = tmp_path / "bus.log", tmp_path / "alone.log"
+    with can.Logger(str(out)) as w, can.Logger(str(alone)) as a:
+        for k in range(3):  # the plant repeating its first sample, once a second
+            for m in first:
+                for writer in (w, a):
+                    writer(can.Message(timestamp=t0 - 6.0 + 2.0 * k, channel="can0",
+                                       arbitration_id=m.arbitration_id, data=m.data,
+                                       is_extended_id=False))
+        for m in msgs:
+            w(m)
+        for m in first:
+            w(can.Message(timestamp=t1 + 2.0, arbitration_id=m.arbitration_id, data=m.data,
+                          is_extended_id=False, channel="can0"))
+    res, ref = analyze_log(str(out)), analyze_log(str(logs / "short.blf"))
+    assert res.error is None, res.error
+    (a,) = res.analyses
+    s, r = a.summary(), ref.analyses[0].summary()
+    assert s["counts"]["runs_without_command"] == 4 and s["samples"] == r["samples"]
+    assert [p["batch"] for p in s["parameters"]] == [p["batch"] for p in r["parameters"]]
+    res = analyze_log(str(alone))
+    assert res.analyses == () and "no ValveCommand frame (0x080)" in res.error
+
+
+def test_a_run_too_short_to_excite_the_regressors_is_a_clear_error(tmp_path):
+    record(tmp_path / "blip.blf", 0.5)
+    res = analyze_log(str(tmp_path / "blip.blf"))
+    assert res.analyses == ()
+    assert "regressors are not excited" in res.error and "record a longer run" in res.error
+
+
 def test_jobs_and_a_dask_cluster_give_the_same_table(logs, tmp_path):
     distributed = pytest.importorskip("dask.distributed")
     paths = [str(logs / "short.blf"), str(tmp_path / "copy.log")]

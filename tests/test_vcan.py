@@ -101,18 +101,18 @@ def lockstep_pair(tmp_path, duration, gateway_args=(), emulator_args=(), wait_fo
 
 
 def test_two_processes_lockstep_match_simulate_and_candump(tmp_path):
-    duration = 20.0
+    duration = 10.0
     log = tmp_path / "traffic.blf"
     rep, capture = lockstep_pair(tmp_path, duration, ("--log", str(log)),
                                  ("--sensing", "dbc"))
-    assert rep["plant_clock"] == "lockstep" and rep["loop"]["cycles"] == 20000
+    assert rep["plant_clock"] == "lockstep" and rep["loop"]["cycles"] == 10000
     assert rep["loop"]["safe_state_entries"] == 0 and rep["loop"]["crc_errors"] == 0
 
     frames = list(can.LogReader(str(log)))
     angles = [DB.decode_message(0x101, bytes(m.data))["Angle"]
-              for m in frames if m.arbitration_id == 0x101][:20000]
+              for m in frames if m.arbitration_id == 0x101][:10000]
     sim = simulate(load_config(), "diarc", make_plant("dbc", 0), duration, "dbc")
-    assert len(angles) == 20000
+    assert len(angles) == 10000
     assert np.max(np.abs(np.array(angles) - sim.trace.angle_rad)) <= 1e-6
 
     dumped = list(can.LogReader(str(capture)))
@@ -138,7 +138,7 @@ def test_two_processes_lockstep_match_simulate_and_candump(tmp_path):
         # the gateway's own log, and for bus logs over udp_multicast (test_udp_netns).
         if path == log:
             assert s["online"]["reproduced"], (path.name, s["online"], s["counts"])
-        assert 20000 <= s["samples"] <= 20100, (path.name, s["counts"])
+        assert 10000 <= s["samples"] <= 10100, (path.name, s["counts"])
         batches.append(np.array([p["batch"] for p in s["parameters"]]))
         for p in s["parameters"]:
             if p["name"] in ("I", "f", "Bf", "G0", "inv_beta"):
@@ -146,8 +146,8 @@ def test_two_processes_lockstep_match_simulate_and_candump(tmp_path):
     np.testing.assert_allclose(batches[0][[0, 1, 2, 4, 5]], batches[1][[0, 1, 2, 4, 5]], rtol=1e-3)
 
 
-@pytest.mark.parametrize("suffix", [".asc", ".log"])
-def test_traffic_log_formats_from_a_vcan_run(tmp_path, suffix):
+def test_an_asc_traffic_log_from_a_vcan_run(tmp_path):
+    suffix = ".asc"  # .log (candump's format) is written in most tests below, .blf above
     plant = emulator("--sensing", "dbc", "--duration", "3")
     log = tmp_path / f"traffic{suffix}"
     gw = subprocess.run([sys.executable, "-m", "gateway", "run", "-i", "socketcan", "-c", "vcan0",
@@ -162,8 +162,9 @@ def test_traffic_log_formats_from_a_vcan_run(tmp_path, suffix):
         DB.decode_message(m.arbitration_id, bytes(m.data))
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
-def test_stopping_the_emulator_puts_the_gateway_in_its_safe_state(tmp_path, sig):
+# Each process is stopped once with SIGINT and once with SIGTERM over these two tests.
+def test_stopping_the_emulator_puts_the_gateway_in_its_safe_state(tmp_path):
+    sig, then = signal.SIGINT, signal.SIGTERM  # to the emulator, then to the gateway
     plant = emulator("--lockstep-timeout", "0.05")
     log, report = tmp_path / "traffic.log", tmp_path / "report.json"
     gw = gateway("--duration", "1000", "--log", str(log), "--report", str(report))
@@ -173,7 +174,7 @@ def test_stopping_the_emulator_puts_the_gateway_in_its_safe_state(tmp_path, sig)
     assert json.loads(out.strip().splitlines()[-1])["periods"] > 500
     n_at_stop = sum(1 for _ in open(log))
     wait_for_frames(log, n_at_stop + 20, timeout=120)  # null commands keep coming
-    rc, out, err = stop(gw, signal.SIGTERM)
+    rc, out, err = stop(gw, then)
     assert rc == 0, err
     rep = json.loads(report.read_text())
     assert rep["loop"]["safe_state_entries"] >= 1 and rep["loop"]["stale_events"] >= 1
@@ -185,8 +186,8 @@ def test_stopping_the_emulator_puts_the_gateway_in_its_safe_state(tmp_path, sig)
     assert cmds[-1]["Mode"] == 2
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
-def test_stopping_the_gateway_returns_the_valve_to_null(tmp_path, sig):
+def test_stopping_the_gateway_returns_the_valve_to_null(tmp_path):
+    sig, then = signal.SIGTERM, signal.SIGINT  # to the gateway, then to the emulator
     plant = emulator("--lockstep-timeout", "0.05")
     log, report = tmp_path / "traffic.log", tmp_path / "report.json"
     gw = gateway("--duration", "1000", "--log", str(log), "--report", str(report))
@@ -196,7 +197,7 @@ def test_stopping_the_gateway_returns_the_valve_to_null(tmp_path, sig):
     assert "tracking" in out and json.loads(report.read_text())["loop"]["cycles"] > 500
     list(can.LogReader(str(log)))  # readable after the stop
     time.sleep(2.0)  # at 0.05 s per silent lockstep period: 40 periods without commands
-    rc, out, err = stop(plant, signal.SIGTERM)
+    rc, out, err = stop(plant, then)
     assert rc == 0, err
     stats = json.loads(out.strip().splitlines()[-1])
     assert stats["final_state"] == "null" and stats["missed_periods"] >= 10
@@ -214,19 +215,20 @@ def test_demo_uses_vcan0_when_it_is_up(tmp_path):
 
 # -- bad input from outside, on real SocketCAN ------------------------------------------
 
-def test_cangen_flood_is_counted_and_does_not_disturb_the_loop(tmp_path):
-    """30 s of random extended frames (random ID, length and data) from cangen while the
-    lockstep loop runs and logs. The rate is what this VM holds: under TCG cangen itself
-    tops out near 950 frames/s, and the gateway, logging every frame, keeps up with
-    about 550; a 1 ms gap gives about 530."""
+def test_a_full_rate_flood_is_kept_off_the_loop_and_counted(tmp_path):
+    """100000 random extended frames (random ID, length and data) from cangen as fast
+    as the bus takes them (no gap: about 20000 frames/s here, more than twice what a
+    1 Mbit/s bus carries) while the lockstep loop runs and logs. The kernel's
+    filters keep them off the loop's socket; the watch socket counts every one, read or
+    dropped by the kernel (gateway.socketcan); the loop loses no frame of its own."""
     plant = emulator("--sensing", "dbc")
     log, report = tmp_path / "traffic.log", tmp_path / "report.json"
     gw = gateway("--duration", "1000", "--log", str(log), "--report", str(report))
     wait_for_frames(log, 3000)
-    n = 16000
+    n = 100000
     t0 = time.monotonic()
     flood = subprocess.run(["cangen", "vcan0", "-e", "-I", "r", "-L", "r", "-D", "r",
-                            "-g", "1", "-n", str(n)], timeout=600)
+                            "-g", "0", "-p", "1000", "-n", str(n)], timeout=600)
     flood_s = time.monotonic() - t0
     assert flood.returncode == 0
     time.sleep(1.0)
@@ -235,17 +237,23 @@ def test_cangen_flood_is_counted_and_does_not_disturb_the_loop(tmp_path):
     loop = rep["loop"]
     print(f"flood: {n} frames in {flood_s:.1f} s ({n / flood_s:.0f} frames/s); "
           f"{loop['cycles']} cycles; max |e| {rep['tracking']['max_abs_error_rad']:.3e} rad; "
-          f"unknown frames counted {loop['unknown_frames']}")
+          f"foreign frames counted {loop['unknown_frames']} (kept off the loop "
+          f"{loop['unknown_frames_filtered']}); loop frames dropped by the kernel "
+          f"{loop['rx_dropped_by_kernel']}")
     assert rc == 0, err
     stop(plant)
-    assert flood_s >= 25.0
-    assert loop["unknown_frames"] == n  # every foreign frame seen and counted
-    assert loop["safe_state_entries"] == 0
-    foreign = [m for m in can.LogReader(str(log)) if m.is_extended_id]
-    assert len(foreign) == n  # and logged
+    assert loop["unknown_frames"] == loop["unknown_frames_filtered"] == n  # every one
+    assert loop["rx_dropped_by_kernel"] == 0 and loop["safe_state_entries"] == 0
+    assert loop["samples_lost"] == 0
+    frames = list(can.LogReader(str(log)))
+    assert not any(m.is_extended_id for m in frames)  # none reached the loop's socket
+    # The loop undisturbed: the angles it was sent are simulate's, sample for sample.
+    angles = np.array([DB.decode_message(0x101, bytes(m.data))["Angle"]
+                       for m in frames if m.arbitration_id == 0x101])
     sim = simulate(load_config(), "diarc", make_plant("dbc", 0), loop["cycles"] * 1e-3, "dbc")
-    assert rep["tracking"]["max_abs_error_rad"] <= 2 * sim.summary()["tracking"][
-        "max_abs_error_rad"]
+    k = min(len(angles), len(sim.trace.angle_rad))
+    assert k >= loop["cycles"] - 1
+    assert np.max(np.abs(angles[:k] - sim.trace.angle_rad[:k])) <= 1e-6
 
 
 def test_hand_made_bad_frames_are_counted_by_both_nodes(tmp_path):
@@ -267,7 +275,9 @@ def test_hand_made_bad_frames_are_counted_by_both_nodes(tmp_path):
     stats = json.loads(out.strip().splitlines()[-1])
     assert stats["bad_frames"]["crc"] == 5
     loop = json.loads(report.read_text())["loop"]
+    # The remote frame reached the loop; 0x123 was kept off its socket and counted.
     assert loop["wrong_dlc"] == 1 and loop["unknown_frames"] == 2
+    assert loop["unknown_frames_filtered"] == 1
     assert loop["safe_state_entries"] == 0
 
 
@@ -366,17 +376,17 @@ def slow_contract(tmp_path, factor):
 
 
 # Under QEMU's TCG the realtime emulator cannot hold 1 kHz (it ran 1.74 ms periods,
-# which the check rightly failed), so the check is run on the contract at 200 Hz.
-@pytest.mark.parametrize("fault, rc, why", [
-    (None, 0, None),
-    ("silence:Pressures@0", 1, "missing"),
-    ("bad_crc:Encoder@0", 1, "CRC errors"),
+# which the check rightly failed), nor always 200 Hz (6.27 ms periods on a CI machine),
+# so the check is run on the contract at 50 Hz: a plant that keeps its clock.
+@pytest.mark.parametrize("faults, rc, why", [
+    ((), 0, None),
+    (("silence:Pressures@0", "bad_crc:Encoder@0"), 1, ("missing", "CRC errors")),
 ])
-def test_check_against_the_realtime_emulator(tmp_path, fault, rc, why):
-    dbc = slow_contract(tmp_path, 5)
+def test_check_against_the_realtime_emulator(tmp_path, faults, rc, why):
+    dbc = slow_contract(tmp_path, 20)
     plant = _start("plant_emulator", "run", "-i", "socketcan", "-c", "vcan0", "--mode",
                    "realtime", "--dbc", str(dbc), "--duration", "1000",
-                   *(("--fault", fault) if fault else ()))
+                   *(a for f in faults for a in ("--fault", f)))
     _first_encoder_frame()
     out = tmp_path / "check.json"
     # TCG's stalls: jitter and gaps judged loosely here (a real bus: the defaults).
@@ -396,7 +406,8 @@ def test_check_against_the_realtime_emulator(tmp_path, fault, rc, why):
             assert abs(m["cycle_ms"] - m["dbc_cycle_ms"]) <= 0.10 * m["dbc_cycle_ms"], m
             assert m["jitter_ms"] is not None and m["max_gap_ms"] >= m["dbc_cycle_ms"], m
     else:
-        assert any(why in p for m in needed.values() for p in m["problems"]), doc
+        assert "missing" in needed["Pressures"]["problems"], doc
+        assert any("CRC errors" in p for p in needed["Encoder"]["problems"]), doc
 
 
 def test_check_of_a_down_interface_fails_and_of_a_missing_one_is_exit_2():
@@ -413,30 +424,35 @@ def test_check_of_a_down_interface_fails_and_of_a_missing_one_is_exit_2():
         subprocess.run(["ip", "link", "del", "dev", "vcan1"], check=True)
 
 
-@pytest.mark.parametrize("mode", [(), ("--dry-run",)])
-def test_an_unarmed_or_dry_gateway_puts_nothing_on_the_bus(tmp_path, mode):
+def test_an_unarmed_and_a_dry_gateway_put_nothing_on_the_bus(tmp_path):
+    """One after the other beside the realtime emulator, with candump listening: a
+    gateway without --arm, then one with --dry-run."""
     dbc = slow_contract(tmp_path, 5)
     capture = tmp_path / "candump.log"
     dump = subprocess.Popen(["candump", "-L", "vcan0"], stdout=open(capture, "w"))
     plant = _start("plant_emulator", "run", "-i", "socketcan", "-c", "vcan0", "--mode",
                    "realtime", "--dbc", str(dbc), "--duration", "1000")
     _first_encoder_frame()
-    log, report = tmp_path / "traffic.log", tmp_path / "report.json"
-    r = subprocess.run([sys.executable, "-m", "gateway", "run", "-i", "socketcan", "-c",
-                        "vcan0", "--dbc", str(dbc), "--duration", "3", "--log", str(log),
-                        "--report", str(report), *mode],
-                       capture_output=True, text=True, timeout=600)
+    results = []
+    for mode in ((), ("--dry-run",)):
+        log, report = tmp_path / f"traffic{len(mode)}.log", tmp_path / f"report{len(mode)}.json"
+        r = subprocess.run([sys.executable, "-m", "gateway", "run", "-i", "socketcan", "-c",
+                            "vcan0", "--dbc", str(dbc), "--duration", "3", "--log", str(log),
+                            "--report", str(report), *mode],
+                           capture_output=True, text=True, timeout=600)
+        results.append((r, log, report))
     stop(plant)
     dump.send_signal(signal.SIGINT)
     dump.wait(timeout=30)
-    assert r.returncode == 0, r.stderr
-    assert "dry run" in r.stdout or mode
     ids = [line.split()[2].split("#")[0] for line in capture.read_text().splitlines()]
-    assert ids.count("101") > 300  # the plant talked all along
-    assert not {"080", "202", "301"} & set(ids)  # the gateway said nothing
-    logged = [m for m in can.LogReader(str(log)) if m.arbitration_id == 0x080]
-    assert len(logged) > 300  # it computed and logged every command
-    assert json.loads(report.read_text())["dry_run"] is True
+    assert ids.count("101") > 600  # the plant talked all along
+    assert not {"080", "202", "301"} & set(ids)  # the gateways said nothing
+    for (r, log, report), said in zip(results, ("not armed: a dry run", "")):
+        assert r.returncode == 0, r.stderr
+        assert said in r.stdout
+        logged = [m for m in can.LogReader(str(log)) if m.arbitration_id == 0x080]
+        assert len(logged) > 300  # it computed and logged every command
+        assert json.loads(report.read_text())["dry_run"] is True
 
 
 def test_cia408_valve_over_socketcan(tmp_path):

@@ -26,6 +26,16 @@ if [ ${#need[@]} -gt 0 ]; then
   DEBIAN_FRONTEND=noninteractive apt-get install -y -qq "${need[@]}" >/dev/null
 fi
 "$py" -m pip install --quiet virtme-ng
+# numba compiles its kernels for the CPU it runs on, and QEMU's emulated CPU is not this
+# one: the guest would compile every kernel again, under emulation (minutes). Both sides
+# compile for a generic x86-64 instead (guest.sh sets the same) and share numba's cache,
+# filled here by a short closed loop and its analysis.
+warm=$(mktemp -d)
+NUMBA_CPU_NAME=generic "$py" -m gateway demo --duration 2 --mode lockstep --out "$warm" \
+  >/dev/null
+NUMBA_CPU_NAME=generic "$py" -m gateway analyze "$warm/traffic.blf" --json "$warm/a.json" \
+  >/dev/null
+rm -rf "$warm"
 kernel=$(ls -1 /boot/vmlinuz-* | sort -V | tail -n 1)
 echo "booting $kernel under QEMU (TCG) for the vcan tests"
 # Through a pipe: something in the VM start-up reopens stdout/stderr by path, which
