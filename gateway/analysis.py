@@ -84,7 +84,7 @@ from .estimator import _COS, _F2, _F3, _FL, _LAM, _NS, _Q, _QL, _SGN, _TAU1, Est
 from .measurement import Measurement, SampleFeed, StateObserver
 from .parallel import parallel_map
 from .recording import Run
-from .timing import MAX_DELTA_COUNTER, MODE_RUN, SampleChecks
+from .timing import MAX_DELTA_COUNTER, MODE_SAFE, SampleChecks
 
 MOVING_FRICTION_WIDTHS = 4.0  # force-regression rows: |H[q']| >= this x the smoothing
 WARMUP_FILTER_CONSTANTS = 10.0  # rows dropped from the batch fit after a filter start
@@ -521,6 +521,9 @@ FLAG_NAMES = ("encoder stale", "pressures stale", "CRC error", "counter anomaly"
 _FLAG_DEADLINE = 1 << 4
 _FLAGS_IGNORED = 1 << 5
 _FLAGS_FRAMES = (1 << 2) | (1 << 3)  # a frame rejected or lost: as lost samples
+#: Encoder, pressures stale and no complete sample: in the first status frame (sent with
+#: the first command) they tell of the wait for the first sample, not of a sample.
+_FLAGS_WAITING = (1 << 0) | (1 << 1) | (1 << 6)
 SETTLE_FILTER_CONSTANTS = WARMUP_FILTER_CONSTANTS  # rows left out after a span
 MARGIN_FILTER_CONSTANTS = 2.0  # and before it: the onset may precede what shows
 BURST_WINDOW = 20  # samples: the local rms of the 2nd difference
@@ -660,7 +663,7 @@ def find_disturbances(run: Run, rep: Replay, cfg: GatewayConfig) -> list[Span]:
         status_lo = np.concatenate([[0], run.status_row[:-1] + 1])
         for lo, hi, mode in zip(status_lo.tolist(), run.status_row.tolist(),
                                 run.status_mode.tolist()):
-            if mode != MODE_RUN:
+            if mode == MODE_SAFE:  # (init: no command in control yet; stopped: the end)
                 safe[lo:hi + 1] = True
     add_mask(safe, "safe")
     for i in np.flatnonzero(run.steps > 1).tolist():
@@ -688,8 +691,10 @@ def find_disturbances(run: Run, rep: Replay, cfg: GatewayConfig) -> list[Span]:
     with np.errstate(invalid="ignore"):
         add_mask(np.abs(run.pressure_supply_pa - nominal) > SUPPLY_TOLERANCE * nominal,
                  "supply")
-    for lo, hi, flags in zip(status_lo.tolist(), run.status_row.tolist(),
-                             run.status_flags.tolist()):
+    for i, (lo, hi, flags) in enumerate(zip(status_lo.tolist(), run.status_row.tolist(),
+                                            run.status_flags.tolist())):
+        if i == 0 and hi == 0:
+            flags &= ~_FLAGS_WAITING
         if flags & _FLAG_DEADLINE and not run.lockstep:
             events.append((float(t[lo]), float(t[hi]), "deadline", 1, 0))
         if flags & _FLAGS_FRAMES:

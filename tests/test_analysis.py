@@ -166,6 +166,17 @@ def test_a_run_too_short_to_excite_the_regressors_is_a_clear_error(tmp_path):
     assert "regressors are not excited" in res.error and "record a longer run" in res.error
 
 
+def test_an_undisturbed_demo_has_no_disturbed_span_at_its_start_or_stop(tmp_path):
+    """The first status frame tells of the wait for the first sample (encoder and
+    pressures stale), the last one says the gateway stopped: neither is a disturbance."""
+    assert main(["demo", "--duration", "3", "--mode", "lockstep", "--out", str(tmp_path)]) == 0
+    res = analyze_log(str(tmp_path / "traffic.blf"))
+    assert res.error is None, res.error
+    (a,) = res.analyses
+    s = a.summary()
+    assert s["disturbances"]["spans"] == [] and s["samples"] == 3000
+
+
 def test_jobs_and_a_dask_cluster_give_the_same_table(logs, tmp_path):
     distributed = pytest.importorskip("dask.distributed")
     paths = [str(logs / "short.blf"), str(tmp_path / "copy.log")]

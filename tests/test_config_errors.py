@@ -160,6 +160,8 @@ def test_missing_bus_is_one_line_and_exit_2(cmd, monkeypatch):
     assert r.returncode == 2, r.stderr
     assert r.stderr.startswith("error: cannot open CAN bus") and "Traceback" not in r.stderr
     assert r.stderr.strip().count("\n") == 0
+    if "socketcan" in cmd:  # (a down interface: tests/test_vcan.py, on a real one)
+        assert "no such CAN interface 'nosuch0'" in r.stderr
 
 
 def test_gateway_run_rejects_bad_options_before_touching_the_bus(tmp_path):

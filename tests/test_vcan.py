@@ -146,22 +146,6 @@ def test_two_processes_lockstep_match_simulate_and_candump(tmp_path):
     np.testing.assert_allclose(batches[0][[0, 1, 2, 4, 5]], batches[1][[0, 1, 2, 4, 5]], rtol=1e-3)
 
 
-def test_an_asc_traffic_log_from_a_vcan_run(tmp_path):
-    suffix = ".asc"  # .log (candump's format) is written in most tests below, .blf above
-    plant = emulator("--sensing", "dbc", "--duration", "3")
-    log = tmp_path / f"traffic{suffix}"
-    gw = subprocess.run([sys.executable, "-m", "gateway", "run", "-i", "socketcan", "-c", "vcan0",
-                         *ARMED, "--duration", "2", "--log", str(log)],
-                        capture_output=True, text=True, timeout=900)
-    assert gw.returncode == 0, gw.stderr
-    stop(plant)
-    frames = list(can.LogReader(str(log)))
-    ids = [m.arbitration_id for m in frames]
-    assert ids.count(0x101) == 2000 and ids.count(0x080) >= 2000
-    for m in frames:
-        DB.decode_message(m.arbitration_id, bytes(m.data))
-
-
 # Each process is stopped once with SIGINT and once with SIGTERM over these two tests.
 def test_stopping_the_emulator_puts_the_gateway_in_its_safe_state(tmp_path):
     sig, then = signal.SIGINT, signal.SIGTERM  # to the emulator, then to the gateway
@@ -189,13 +173,19 @@ def test_stopping_the_emulator_puts_the_gateway_in_its_safe_state(tmp_path):
 def test_stopping_the_gateway_returns_the_valve_to_null(tmp_path):
     sig, then = signal.SIGTERM, signal.SIGINT  # to the gateway, then to the emulator
     plant = emulator("--lockstep-timeout", "0.05")
-    log, report = tmp_path / "traffic.log", tmp_path / "report.json"
+    # An .asc log here (.log, candump's format, in the tests around, .blf in the first).
+    log, report = tmp_path / "traffic.asc", tmp_path / "report.json"
     gw = gateway("--duration", "1000", "--log", str(log), "--report", str(report))
-    wait_for_frames(log, 3000)
+    wait_for_frames(log, 2000, pattern=" Rx ")
     rc, out, err = stop(gw, sig)
     assert rc == 0, err
-    assert "tracking" in out and json.loads(report.read_text())["loop"]["cycles"] > 500
-    list(can.LogReader(str(log)))  # readable after the stop
+    cycles = json.loads(report.read_text())["loop"]["cycles"]
+    assert "tracking" in out and cycles > 500
+    frames = list(can.LogReader(str(log)))  # readable after the stop, every frame decoded
+    for m in frames:
+        DB.decode_message(m.arbitration_id, bytes(m.data))
+    ids = [m.arbitration_id for m in frames]
+    assert ids.count(0x101) >= cycles and ids.count(0x080) >= cycles
     time.sleep(2.0)  # at 0.05 s per silent lockstep period: 40 periods without commands
     rc, out, err = stop(plant, then)
     assert rc == 0, err
@@ -337,7 +327,9 @@ def test_sigkill_of_the_gateway_nulls_the_valve_and_leaves_a_readable_log(tmp_pa
     assert stats["final_state"] == "null" and stats["missed_periods"] >= 10
 
 
-def test_a_down_or_missing_interface_at_start_is_one_line_and_exit_2():
+def test_a_down_interface_is_one_line_and_exit_2_and_fails_the_check():
+    """A missing interface is refused on any machine (tests/test_config_errors.py,
+    tests/test_check.py); a down one needs a real one."""
     subprocess.run(["ip", "link", "add", "dev", "vcan1", "type", "vcan"], check=True)
     try:  # a new interface starts down
         for cmd in (["gateway", "run"], ["plant_emulator", "run"]):
@@ -345,9 +337,10 @@ def test_a_down_or_missing_interface_at_start_is_one_line_and_exit_2():
                                 "--duration", "1"], capture_output=True, text=True, timeout=300)
             assert r.returncode == 2 and r.stderr.strip() == \
                 "error: cannot open CAN bus: CAN interface vcan1 is down (ip link set up vcan1)"
-            r = subprocess.run([sys.executable, "-m", *cmd, "-i", "socketcan", "-c", "vcan7",
-                                "--duration", "1"], capture_output=True, text=True, timeout=300)
-            assert r.returncode == 2 and "no such CAN interface 'vcan7'" in r.stderr
+        r = subprocess.run([sys.executable, "-m", "gateway", "check", "-i", "socketcan", "-c",
+                            "vcan1", "--duration", "0.5"], capture_output=True, text=True,
+                           timeout=300)
+        assert r.returncode == 1 and "DOWN" in r.stdout and "FAIL" in r.stdout
     finally:
         subprocess.run(["ip", "link", "del", "dev", "vcan1"], check=True)
 
@@ -378,15 +371,12 @@ def slow_contract(tmp_path, factor):
 # Under QEMU's TCG the realtime emulator cannot hold 1 kHz (it ran 1.74 ms periods,
 # which the check rightly failed), nor always 200 Hz (6.27 ms periods on a CI machine),
 # so the check is run on the contract at 50 Hz: a plant that keeps its clock.
-@pytest.mark.parametrize("faults, rc, why", [
-    ((), 0, None),
-    (("silence:Pressures@0", "bad_crc:Encoder@0"), 1, ("missing", "CRC errors")),
-])
-def test_check_against_the_realtime_emulator(tmp_path, faults, rc, why):
+# A faulty plant's verdicts (Pressures silenced, Encoder's CRC broken) are tested in
+# process (tests/test_check.py); here the check listens on a real socket.
+def test_check_against_the_realtime_emulator(tmp_path):
     dbc = slow_contract(tmp_path, 20)
     plant = _start("plant_emulator", "run", "-i", "socketcan", "-c", "vcan0", "--mode",
-                   "realtime", "--dbc", str(dbc), "--duration", "1000",
-                   *(a for f in faults for a in ("--fault", f)))
+                   "realtime", "--dbc", str(dbc), "--duration", "1000")
     _first_encoder_frame()
     out = tmp_path / "check.json"
     # TCG's stalls: jitter and gaps judged loosely here (a real bus: the defaults).
@@ -396,32 +386,14 @@ def test_check_against_the_realtime_emulator(tmp_path, faults, rc, why):
                        capture_output=True, text=True, timeout=300)
     stop(plant)
     print(r.stdout)
-    assert r.returncode == rc, r.stdout + r.stderr
+    assert r.returncode == 0, r.stdout + r.stderr
     doc = json.loads(out.read_text())
     assert doc["link"]["kind"] == "vcan" and doc["link"]["up"] is True
     needed = {m["name"]: m for m in doc["messages"] if m["needed"]}
     assert set(needed) == {"Encoder", "Pressures", "ValveStatus"}
-    if why is None:
-        for m in needed.values():
-            assert abs(m["cycle_ms"] - m["dbc_cycle_ms"]) <= 0.10 * m["dbc_cycle_ms"], m
-            assert m["jitter_ms"] is not None and m["max_gap_ms"] >= m["dbc_cycle_ms"], m
-    else:
-        assert "missing" in needed["Pressures"]["problems"], doc
-        assert any("CRC errors" in p for p in needed["Encoder"]["problems"]), doc
-
-
-def test_check_of_a_down_interface_fails_and_of_a_missing_one_is_exit_2():
-    subprocess.run(["ip", "link", "add", "dev", "vcan1", "type", "vcan"], check=True)
-    try:
-        r = subprocess.run([sys.executable, "-m", "gateway", "check", "-i", "socketcan", "-c",
-                            "vcan1", "--duration", "0.5"], capture_output=True, text=True,
-                           timeout=300)
-        assert r.returncode == 1 and "DOWN" in r.stdout and "FAIL" in r.stdout
-        r = subprocess.run([sys.executable, "-m", "gateway", "check", "-i", "socketcan", "-c",
-                            "vcan7"], capture_output=True, text=True, timeout=300)
-        assert r.returncode == 2 and "no such CAN interface 'vcan7'" in r.stderr
-    finally:
-        subprocess.run(["ip", "link", "del", "dev", "vcan1"], check=True)
+    for m in needed.values():
+        assert abs(m["cycle_ms"] - m["dbc_cycle_ms"]) <= 0.10 * m["dbc_cycle_ms"], m
+        assert m["jitter_ms"] is not None and m["max_gap_ms"] >= m["dbc_cycle_ms"], m
 
 
 def test_an_unarmed_and_a_dry_gateway_put_nothing_on_the_bus(tmp_path):
