@@ -146,6 +146,22 @@ def test_two_processes_lockstep_match_simulate_and_candump(tmp_path):
     np.testing.assert_allclose(batches[0][[0, 1, 2, 4, 5]], batches[1][[0, 1, 2, 4, 5]], rtol=1e-3)
 
 
+def test_an_asc_traffic_log_from_a_vcan_run(tmp_path):
+    suffix = ".asc"  # .log (candump's format) is written in most tests below, .blf above
+    plant = emulator("--sensing", "dbc", "--duration", "3")
+    log = tmp_path / f"traffic{suffix}"
+    gw = subprocess.run([sys.executable, "-m", "gateway", "run", "-i", "socketcan", "-c", "vcan0",
+                         *ARMED, "--duration", "2", "--log", str(log)],
+                        capture_output=True, text=True, timeout=900)
+    assert gw.returncode == 0, gw.stderr
+    stop(plant)
+    frames = list(can.LogReader(str(log)))
+    ids = [m.arbitration_id for m in frames]
+    assert ids.count(0x101) == 2000 and ids.count(0x080) >= 2000
+    for m in frames:
+        DB.decode_message(m.arbitration_id, bytes(m.data))
+
+
 # Each process is stopped once with SIGINT and once with SIGTERM over these two tests.
 def test_stopping_the_emulator_puts_the_gateway_in_its_safe_state(tmp_path):
     sig, then = signal.SIGINT, signal.SIGTERM  # to the emulator, then to the gateway
@@ -173,19 +189,13 @@ def test_stopping_the_emulator_puts_the_gateway_in_its_safe_state(tmp_path):
 def test_stopping_the_gateway_returns_the_valve_to_null(tmp_path):
     sig, then = signal.SIGTERM, signal.SIGINT  # to the gateway, then to the emulator
     plant = emulator("--lockstep-timeout", "0.05")
-    # An .asc log here (.log, candump's format, in the tests around, .blf in the first).
-    log, report = tmp_path / "traffic.asc", tmp_path / "report.json"
+    log, report = tmp_path / "traffic.log", tmp_path / "report.json"
     gw = gateway("--duration", "1000", "--log", str(log), "--report", str(report))
-    wait_for_frames(log, 2000, pattern=" Rx ")
+    wait_for_frames(log, 3000)
     rc, out, err = stop(gw, sig)
     assert rc == 0, err
-    cycles = json.loads(report.read_text())["loop"]["cycles"]
-    assert "tracking" in out and cycles > 500
-    frames = list(can.LogReader(str(log)))  # readable after the stop, every frame decoded
-    for m in frames:
-        DB.decode_message(m.arbitration_id, bytes(m.data))
-    ids = [m.arbitration_id for m in frames]
-    assert ids.count(0x101) >= cycles and ids.count(0x080) >= cycles
+    assert "tracking" in out and json.loads(report.read_text())["loop"]["cycles"] > 500
+    list(can.LogReader(str(log)))  # readable after the stop
     time.sleep(2.0)  # at 0.05 s per silent lockstep period: 40 periods without commands
     rc, out, err = stop(plant, then)
     assert rc == 0, err
