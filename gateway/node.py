@@ -290,9 +290,7 @@ class GatewayNode:
         """On SocketCAN, unless the bus already has filters (python-can's ``--filter``):
         receive filters for the frames the loop reads, and the watch that counts the
         rest (:mod:`gateway.socketcan`)."""
-        sock = getattr(self.bus, "socket", None)
-        if not isinstance(sock, socket.socket) or sock.family != socket.AF_CAN \
-                or self.bus.filters:
+        if self._can_socket() is None or self.bus.filters:
             return
         read = self.codec.received_ids | self._link_ids
         known = {m.frame_id for m in self.codec.db.messages if not m.is_extended_frame}
@@ -301,6 +299,12 @@ class GatewayNode:
             self._foreign = ForeignFrames(self.bus.channel, known | read)
         except OSError as exc:  # the loop is filtered all the same; the count is not kept
             log.warning("cannot count the frames the filters keep out: %s", exc)
+
+    def _can_socket(self) -> socket.socket | None:
+        """The bus's SocketCAN socket, or None on any other interface."""
+        sock = getattr(self.bus, "socket", None)
+        return sock if isinstance(sock, socket.socket) and sock.family == socket.AF_CAN \
+            else None
 
     def _close_watch(self) -> None:
         if self._foreign is not None:
@@ -700,8 +704,8 @@ class GatewayNode:
 
     def _rx_drops(self) -> int | None:
         """The kernel's drop counter of the loop's socket (SocketCAN only, else None)."""
-        sock = getattr(self.bus, "socket", None)
-        if not isinstance(sock, socket.socket) or sock.family != socket.AF_CAN:
+        sock = self._can_socket()
+        if sock is None:
             return None
         try:
             return kernel_drops(sock)
@@ -773,7 +777,7 @@ class GatewayNode:
                 "valve_faults": c["valve_faults"],
                 "valve_lost_events": c["valve_lost_events"],  # CANopen heartbeat or NMT
                 # Frames of no DBC message: read by the loop, or kept off its socket by
-                # the kernel's filters and counted beside it (of those, ...).
+                # the kernel's filters and counted by the watch (the second figure).
                 "unknown_frames": c["unknown_frames"] + self._foreign_count,
                 "unknown_frames_filtered": self._foreign_count,
                 # The loop's own frames dropped by the kernel for a full receive queue.

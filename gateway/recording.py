@@ -327,8 +327,8 @@ def _build_run(frames: Frames, codec: GatewayCodec, cfg: GatewayConfig,
         counts["repeated_gateway_frames"] += sts.keep_fresh(timeout_cycles)
     if len(cmd.pos) == 0:
         raise NoCommandError(f"{frames.path}: no {codec.command.name} frame (0x"
-                       f"{codec.command.frame_id:03X}) in {source}: the estimator needs "
-                       f"the valve command")
+                             f"{codec.command.frame_id:03X}) in {source}: the estimator "
+                             f"needs the valve command")
     period = codec.cycle_s(enc_id := codec.encoder.frame_id)
     prs_id = codec.pressures.frame_id
     lockstep_from = int(vst.pos[np.flatnonzero(vst.s["Lockstep"] > 0)[0]]) \

@@ -15,8 +15,8 @@ overflows and the kernel drops the loop's own sensor frames with the rest. So:
   receive buffer is the kernel's minimum, so under a flood the kernel drops nearly all
   of them, and **counts** each drop (the socket's ``sk_drops``, read with
   ``SO_MEMINFO``, the counter that ``SO_RXQ_OVFL`` reports). Frames read plus frames
-  dropped is every foreign frame on the bus, at any rate, for a few system calls each
-  status period;
+  dropped is every foreign frame on the bus, at any rate, for a few system calls when
+  the run ends;
 - the loop socket's own drop counter (:func:`kernel_drops`) says when the process fell
   so far behind that the kernel dropped the loop's frames.
 
@@ -83,8 +83,9 @@ def kernel_drops(sock: socket.socket) -> int:
 class ForeignFrames:
     """The watch: counts the frames on ``channel`` that none of ``known_ids`` names.
 
-    Call :meth:`poll` now and then (the gateway does once a status period): it reads
-    what is queued, without blocking. :attr:`read` + :attr:`dropped` is the count.
+    :meth:`poll` reads what is queued, without blocking, and returns the count so far,
+    :attr:`read` + :attr:`dropped` (the gateway polls once, when its run ends: with the
+    minimal buffer, what it does not read the kernel counts).
 
     Raises
     ------
