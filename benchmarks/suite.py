@@ -149,7 +149,7 @@ def bench_codec(reps: int) -> dict:
     peer_decode = timeit(lambda i: (db.decode_message("Encoder", enc),
                                     db.decode_message("Pressures", prs)), reps)
     encode = timeit(lambda i: codec.encode_command(i & 15, 1, 1.234, i & 15), reps)
-    values = {"E2E_CRC": 0, "E2E_Counter": 3, "Mode": 1, "Command": 1.234, "SourceCounter": 3}
+    values = {"ValveCommand_CRC": 0, "ValveCommand_Counter": 3, "CommandMode": 1, "Command": 1.234, "SourceCounter": 3}
     peer_encode = timeit(lambda i: db.encode_message("ValveCommand", values), reps)
     return {"decode_encoder_and_pressures": pair(decode, peer_decode),
             "encode_command": pair(encode, peer_encode)}
@@ -215,9 +215,9 @@ def bench_plant(reps: int) -> dict:
     frames = timeit(lambda i: (codec.encode_encoder(i & 15, r.angle_rad, r.velocity_rad_s),
                                codec.encode_pressures(i & 15, r.pressure_a_pa,
                                                       r.pressure_b_pa, 7.0e6)), reps)
-    values = {"E2E_CRC": 0, "E2E_Counter": 1, "VelocityValid": 1, "Angle": r.angle_rad,
+    values = {"Encoder_CRC": 0, "Encoder_Counter": 1, "VelocityValid": 1, "Angle": r.angle_rad,
               "Velocity": r.velocity_rad_s}
-    pvalues = {"E2E_CRC": 0, "E2E_Counter": 1, "PressureA": r.pressure_a_pa,
+    pvalues = {"Pressures_CRC": 0, "Pressures_Counter": 1, "PressureA": r.pressure_a_pa,
                "PressureB": r.pressure_b_pa, "PressureSupply": 7.0e6}
     peer = timeit(lambda i: (db.encode_message("Encoder", values),
                              db.encode_message("Pressures", pvalues)), reps)

@@ -19,8 +19,10 @@ message has none, the 11-bit CAN ID folded to 8 bits, ``(id mod 256) XOR (id div
 protected messages of one DBC with the same base are refused when it is loaded
 (:class:`E2EConfig`): set ``E2EDataID`` on one of them.
 
-A message is protected when the DBC gives it the CRC and counter signals,
-``E2E_CRC`` (byte 0) and ``E2E_Counter`` (bits 8-11).
+A message is protected when the DBC gives it the CRC and counter signals named after
+it, ``<Message>_CRC`` (byte 0) and ``<Message>_Counter`` (bits 8-11): ``Encoder_CRC``,
+``Encoder_Counter``. Named so, every signal name of the DBC is unique, as AUTOSAR tools
+(an ARXML export) require.
 
 Cross-checked against ``autosar-e2e`` (the maintained C implementation of the AUTOSAR
 profiles) in ``tests/test_codec.py``.
@@ -43,14 +45,20 @@ class E2EConfigError(ValueError):
     """The DBC's E2E configuration is unusable (a data ID shared, out of range)."""
 
 
-#: The signals of a protected message: the CRC (byte 0) and the alive counter.
-CRC_SIGNAL, COUNTER_SIGNAL = "E2E_CRC", "E2E_Counter"
+def crc_signal(message_name: str) -> str:
+    """The name of a protected message's CRC signal (byte 0)."""
+    return f"{message_name}_CRC"
+
+
+def counter_signal(message_name: str) -> str:
+    """The name of a protected message's alive counter signal (bits 8-11)."""
+    return f"{message_name}_Counter"
 
 
 def is_protected(message: Any) -> bool:
-    """Whether a cantools message carries the E2E CRC and counter signals."""
+    """Whether a cantools message carries its E2E CRC and counter signals."""
     names = {s.name for s in message.signals}
-    return CRC_SIGNAL in names and COUNTER_SIGNAL in names
+    return crc_signal(message.name) in names and counter_signal(message.name) in names
 
 
 def folded_data_id(frame_id: int) -> int:

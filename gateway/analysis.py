@@ -27,7 +27,7 @@ linear least-squares problems, solved with the estimator's bounds
 Disturbed spans
 ---------------
 :func:`find_disturbances` finds what the fit must not trust (:data:`SPAN_REASONS`):
-the gateway out of control (null commands, GatewayStatus Mode), lost samples and
+the gateway out of control (null commands, GatewayStatus GatewayMode), lost samples and
 restarts, held pressures, unanswered samples, deadline misses (the command's time stamp
 more than a period after its sample's), the checks' rejections, bursts and stuck values
 in the data, the supply off nominal, the GatewayStatus flags. Overlapping ones merge;
@@ -497,7 +497,7 @@ def _float_or_none(v: float | None) -> float | None:
 #: filters would carry them on); after a light one (a small error in one period) they
 #: run on. Either way the rows up to ``SETTLE_FILTER_CONSTANTS`` after it are left out.
 SPAN_REASONS: dict[str, tuple[str, bool]] = {
-    "safe": ("the gateway not in control (null commands, GatewayStatus Mode not run)", True),
+    "safe": ("the gateway not in control (null commands, GatewayMode not run)", True),
     "restart": ("samples lost for more than 7 periods: the filters restarted", True),
     "lost": ("samples lost (alive-counter steps), interpolated", False),
     "held_pressures": ("a Pressures frame lost: older pressures held in", False),

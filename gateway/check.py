@@ -163,8 +163,9 @@ def check_frames(frames: list[can.Message], db: cantools.database.can.Database,
     frames lost, the clock can), or any of its frames has
     the wrong length, a counter that does not advance by one, or a bad E2E CRC (the last
     two as ``integrity`` says: message name -> (``"e2e"``, ``"counter"`` or ``"none"``,
-    the counter signal), a device profile's; a message it does not name is checked
-    for the project's E2E protection when it has ``E2E_Counter`` / ``E2E_CRC`` signals).
+    the counter signal), a device profile's; a message it does not name is checked for
+    the project's E2E protection when it has ``<Message>_Counter`` and ``<Message>_CRC``
+    signals).
     ``cycles_ms`` (message name -> ms) overrides the DBC's cycle times.
     """
     by_id: dict[int, list[can.Message]] = {}

@@ -35,17 +35,16 @@ DEFAULT_DBC = DBC_DIR / "hydraulic_hil.dbc"
 COMMAND_NULL, COMMAND_CONTROL, COMMAND_STOP = 0, 1, 2
 VALVE_NULL, VALVE_FOLLOWING, VALVE_FAULT = 0, 1, 2
 
-_NEEDED = {
-    "ValveCommand": ("E2E_CRC", "E2E_Counter", "Mode", "Command", "SourceCounter"),
-    "Encoder": ("E2E_CRC", "E2E_Counter", "VelocityValid", "Angle", "Velocity"),
-    "Pressures": ("E2E_CRC", "E2E_Counter", "PressureA", "PressureB", "PressureSupply"),
-    "ValveStatus": ("E2E_CRC", "E2E_Counter", "State", "Lockstep", "SpoolPosition",
-                    "CommandsMissed", "CommandsInvalid"),
-    "GatewayStatus": ("E2E_CRC", "E2E_Counter", "Mode", "FaultFlags", "SafeStateEntries",
-                      "DeadlineMisses", "ComputeTimeMax"),
-    "ParameterEstimate": ("E2E_CRC", "E2E_Counter", "Index",
-                          *(f"Estimate_{n}" for n in THETA_NAMES)),
-    "PlantTruth": ("E2E_CRC", "E2E_Counter", "Index", *(f"True_{n}" for n in THETA_NAMES)),
+_NEEDED = {  # after each message's E2E CRC and counter (dbc/e2e.py names them)
+    "ValveCommand": ("CommandMode", "Command", "SourceCounter"),
+    "Encoder": ("VelocityValid", "Angle", "Velocity"),
+    "Pressures": ("PressureA", "PressureB", "PressureSupply"),
+    "ValveStatus": ("State", "Lockstep", "SpoolPosition", "CommandsMissed",
+                    "CommandsInvalid"),
+    "GatewayStatus": ("GatewayMode", "FaultFlags", "SafeStateEntries", "DeadlineMisses",
+                      "ComputeTimeMax"),
+    "ParameterEstimate": ("EstimateIndex", *(f"Estimate_{n}" for n in THETA_NAMES)),
+    "PlantTruth": ("TruthIndex", *(f"True_{n}" for n in THETA_NAMES)),
 }
 
 
@@ -242,7 +241,7 @@ def load_dbc(path: str | Path | None = None,
             continue
         msg = db.get_message_by_name(name)
         have = {s.name for s in msg.signals}
-        for sig in signals:
+        for sig in (e2e.crc_signal(name), e2e.counter_signal(name), *signals):
             if sig not in have:
                 raise ConfigError(f"{path}: message {name} has no signal {sig!r}")
         if msg.length != 8:
@@ -393,7 +392,7 @@ class GatewayCodec:
                                     inp.get("valve_lockstep")], self._valve_status)
         if self.truth is not None and self.truth.frame_id not in self._decoders:
             lay = self._layouts[self.truth.frame_id]
-            self._dec_truth = lay.decoder("Index")
+            self._dec_truth = lay.decoder("TruthIndex")
             self._dec_truth_value = [lay.decoder(f"True_{n}") for n in THETA_NAMES]
             self._decoders[self.truth.frame_id] = self._truth
         if self.stop_request is not None:
@@ -414,7 +413,7 @@ class GatewayCodec:
         self._mode_values = out["mode"].values if "mode" in out else (0, 1, 2)
         self._cmd_source = out["source_counter"].signal if "source_counter" in out else None
         self._cmd_counter = self._counter_signal(self.command)
-        if self._cmd_counter and self._cmd_counter != "E2E_Counter":
+        if self._cmd_counter and self._cmd_counter != e2e.counter_signal(self.command.name):
             self._cmd_count = 0  # a counter signal of its own width: it counts alone
             self._cmd_modulus = 1 << self.command.get_signal_by_name(self._cmd_counter).length
 
@@ -422,7 +421,7 @@ class GatewayCodec:
         spec = self.profile.messages.get(msg.name)
         if spec is None or spec.integrity == "none":
             return None
-        return "E2E_Counter" if spec.integrity == "e2e" else spec.counter_signal
+        return e2e.counter_signal(msg.name) if spec.integrity == "e2e" else spec.counter_signal
 
     def _sensor_decoder(self, msg, maps: list, build: Callable) -> Callable[[bytes], Decoded]:
         """A decoder of ``msg`` (length and integrity checked) to the SI values of
@@ -588,7 +587,7 @@ class GatewayCodec:
         out: dict[int, Callable[[bytes], OwnDecoded]] = {}
         if self.status is not None:
             fid = self.status.frame_id
-            dec = self._layouts[fid].decoder("Mode", "FaultFlags", "SafeStateEntries",
+            dec = self._layouts[fid].decoder("GatewayMode", "FaultFlags", "SafeStateEntries",
                                              "DeadlineMisses", "ComputeTimeMax")
 
             def status(data: bytes) -> GatewayStatusFrame:
@@ -601,7 +600,7 @@ class GatewayCodec:
         if self.estimate is not None:
             efid = self.estimate.frame_id
             lay = self._layouts[efid]
-            dec_index = lay.decoder("Index")
+            dec_index = lay.decoder("EstimateIndex")
             dec_value = [lay.decoder(f"Estimate_{n}") for n in THETA_NAMES]
 
             def estimate(data: bytes) -> EstimateFrame:
@@ -638,7 +637,7 @@ class GatewayCodec:
 
     # -- frames the gateway sends ------------------------------------------------------
     def _build(self, msg, counter: int, values: dict) -> bytes:
-        values["E2E_Counter"] = counter & 0x0F
+        values[e2e.counter_signal(msg.name)] = counter & 0x0F
         return self.e2e.protect(msg.frame_id, self._layouts[msg.frame_id].encode(values), counter)
 
     def command_as_sent(self, command_v: float) -> float:
@@ -660,7 +659,7 @@ class GatewayCodec:
             values[self._cmd_mode] = self._mode_values[mode]
         if self._cmd_source:
             values[self._cmd_source] = source_counter & 0x0F
-        if self._cmd_counter == "E2E_Counter":
+        if self._cmd_counter == e2e.counter_signal(self.command.name):
             return self._build(self.command, counter, values)
         if self._cmd_counter:
             values[self._cmd_counter] = self._cmd_count
@@ -673,7 +672,7 @@ class GatewayCodec:
         period (the DBC's comments), each held at its signal's maximum."""
         top = self._status_max
         return self._build(self.status, counter, {
-            "Mode": mode, "FaultFlags": fault_flags & 0xFFFF,
+            "GatewayMode": mode, "FaultFlags": fault_flags & 0xFFFF,
             "SafeStateEntries": min(safe_entries, top["SafeStateEntries"]),
             "DeadlineMisses": min(deadline_misses, top["DeadlineMisses"]),
             "ComputeTimeMax": min(max(compute_time_max_s, 0.0), top["ComputeTimeMax"])})
@@ -686,4 +685,4 @@ class GatewayCodec:
 
     def encode_estimate(self, counter: int, index: int, value: float) -> bytes:
         return self._build(self.estimate, counter, {
-            "Index": index, f"Estimate_{THETA_NAMES[index]}": float(value)})
+            "EstimateIndex": index, f"Estimate_{THETA_NAMES[index]}": float(value)})

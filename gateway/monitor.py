@@ -69,6 +69,8 @@ PLOT_WINDOW_S = 10.0  # the plots show the last 10 s
 PLOT_POINTS = 240  # ... in at most this many points
 LATENCY_WINDOW = 1000  # sample-to-command latencies kept for the percentiles
 NICE = 10  # the monitor's CPU priority below the loop's, when both share a machine
+#: The fastest screen refresh (Hz): a terminal shows no more, and each refresh costs CPU.
+MAX_REFRESH_HZ = 60.0
 REPLAY_MAX_GAP_S = 5.0  # a longer pause in a replayed log is cut to this
 SPARK = "▁▂▃▄▅▆▇█"
 
@@ -643,26 +645,33 @@ def add_parser(subparsers: Any) -> argparse.ArgumentParser:
                         "the live view ends after S seconds")
     p.add_argument("--json", metavar="FILE", help="with --once, also write the snapshot as JSON")
     p.add_argument("--refresh", type=float, default=12.5, metavar="HZ",
-                   help="screen refreshes per second (default 12.5)")
+                   help=f"screen refreshes per second (default 12.5, at most "
+                        f"{MAX_REFRESH_HZ:g})")
     p.add_argument("--stale-cycles", type=float, default=STALE_CYCLES, metavar="N",
                    help="a message is stale after N of its cycle times without a frame "
                         f"(default {STALE_CYCLES:g})")
     p.add_argument("--nice", type=int, default=NICE, metavar="N",
-                   help="lower the monitor's CPU priority by N (default %(default)s; 0 keeps "
-                        "it): on the loop's machine the loop goes first")
+                   help="lower the monitor's CPU priority by N, 0..19 (default "
+                        "%(default)s; 0 keeps it): on the loop's machine the loop goes first")
     p.set_defaults(func=main)
     return p
 
 
 def _check_args(args: argparse.Namespace) -> None:
-    def positive(name: str, v: float | None) -> None:
-        if v is not None and not (math.isfinite(v) and v > 0):
-            raise GatewayError(f"--{name} must be a positive number, got {v}")
+    from .cli import _check_seconds
 
-    positive("duration", args.duration)
-    positive("speed", args.speed)
-    positive("refresh", args.refresh)
-    positive("stale-cycles", args.stale_cycles)
+    def positive(name: str, v: float, most: float) -> None:
+        if not (math.isfinite(v) and v > 0):
+            raise GatewayError(f"--{name} must be a positive number, got {v}")
+        if v > most:
+            raise GatewayError(f"--{name} must be at most {most:g}, got {v:g}")
+
+    _check_seconds("--duration", args.duration)
+    positive("speed", args.speed, 1e6)
+    positive("refresh", args.refresh, MAX_REFRESH_HZ)
+    positive("stale-cycles", args.stale_cycles, 1e6)
+    if not 0 <= args.nice <= 19:
+        raise GatewayError(f"--nice must be 0..19 (a lower priority only), got {args.nice}")
     if args.replay and getattr(args, "interface", None):
         raise GatewayError("--replay reads a log: give no bus (-i/-c) with it")
     if args.json and not args.once:

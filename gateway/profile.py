@@ -50,7 +50,7 @@ from pathlib import Path
 from typing import Any
 import cantools
 
-from hydraulic_hil_dbc import DBC_DIR, cycle_time_s
+from hydraulic_hil_dbc import DBC_DIR, cycle_time_s, e2e
 
 from .config import ConfigError, read_toml
 
@@ -225,7 +225,7 @@ def profile_from_dict(data: dict, path: Path, dbc: str | Path | None = None,
         if integrity == "e2e" and msg.length != 8:
             raise fail(where, f"E2E protection needs an 8-byte frame, {name} has {msg.length}")
         if integrity == "e2e":
-            for sig in ("E2E_CRC", "E2E_Counter"):  # byte 0 and byte 1's low nibble
+            for sig in (e2e.crc_signal(name), e2e.counter_signal(name)):  # byte 0, byte 1
                 _signal(msg, sig, f"{where} integrity", fail)
         if integrity == "counter":
             if counter is None:

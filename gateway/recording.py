@@ -21,7 +21,7 @@ plant's differently: in the gateway's log a cycle's status and estimate frames f
 its command, on the bus the plant may already have answered that command with the next
 sample. So commands are tied to samples by their ``SourceCounter`` (the sample they
 answer, the last one of that counter before them), and everything else follows from
-the commands: the first command naming a sample is its answer (``Mode`` says whether
+the commands: the first command naming a sample is its answer (``CommandMode`` says whether
 the gateway was in control), the last one naming an earlier sample is the command held
 over the period that ends at it, and each ParameterEstimate belongs to the cycle of
 the command before it. Repeats of the gateway's counters (a bus that echoes frames to
@@ -176,7 +176,7 @@ class Run:
         answered it (NaN where none did): the command's latency, for deadline misses.
     status_row, status_mode, status_flags : ndarray
         The gateway's GatewayStatus frames (where the DBC has them): the sample row each
-        was sent after, its ``Mode`` and ``FaultFlags``.
+        was sent after, its ``GatewayMode`` and ``FaultFlags``.
     pressures_held : ndarray of bool
         Whether the sample's pressures are older ones held in for a lost Pressures frame.
     resolution : dict
@@ -252,9 +252,11 @@ class _Message:
         self.discarded = pos[~crc]  # positions of frames rejected for their CRC
         self.pos = pos[crc]
         self.t = frames.timestamp_s[self.pos]
+        counter = e2e.counter_signal(message.name)
+        if names is not None and e2e.is_protected(message):
+            names = (counter, *names)  # the alive counter, always
         self.s = decode_columns(message, frames.data[self.pos], names)
-        self.counter = self.s["E2E_Counter"].astype(np.int64) if "E2E_Counter" in self.s \
-            else None
+        self.counter = self.s[counter].astype(np.int64) if counter in self.s else None
         self.message = message
 
     def keep_fresh(self, timeout_cycles: float) -> int:
@@ -314,14 +316,14 @@ def _build_run(frames: Frames, codec: GatewayCodec, cfg: GatewayConfig,
     enc = _Message(frames, codec.encoder, counts)
     prs = _Message(frames, codec.pressures, counts)
     cmd = _Message(frames, codec.command, counts)
-    vst = _Message(frames, codec.valve_status, counts, ("E2E_Counter", "Lockstep"))
+    vst = _Message(frames, codec.valve_status, counts, ("Lockstep",))
     est = _Message(frames, codec.estimate, counts)
     # The gateway's own frames twice (its log holds what it sent and, on a bus that
     # echoes, what it received back; or two loggers merged): repeats of the counter go.
     counts["repeated_gateway_frames"] = cmd.keep_fresh(timeout_cycles) + \
         est.keep_fresh(timeout_cycles)
     tru = _Message(frames, codec.truth, counts)
-    sts = _Message(frames, codec.status, counts, ("E2E_Counter", "Mode", "FaultFlags")) \
+    sts = _Message(frames, codec.status, counts, ("GatewayMode", "FaultFlags")) \
         if codec.status is not None else None
     if sts is not None:
         counts["repeated_gateway_frames"] += sts.keep_fresh(timeout_cycles)
@@ -429,7 +431,7 @@ def _build_run(frames: Frames, codec: GatewayCodec, cfg: GatewayConfig,
     # Commands, in the gateway's own send order (which every log keeps, however its
     # frames interleave with the plant's): each answers the sample its SourceCounter
     # names, the last one completed before it (or a few before, for a late command).
-    mode = cmd.s["Mode"].astype(np.int64)
+    mode = cmd.s["CommandMode"].astype(np.int64)
     value = cmd.s["Command"]
     names_sample = cmd.s["SourceCounter"].astype(np.int64)
     counter = enc.counter[ri]
@@ -463,14 +465,14 @@ def _build_run(frames: Frames, codec: GatewayCodec, cfg: GatewayConfig,
         s_row = np.where(prev_cmd >= 0, cmd_row[np.maximum(prev_cmd, 0)], -1)
         keep = s_row >= 0
         s_row = s_row[keep]
-        s_mode = sts.s["Mode"][keep].astype(np.int64)
+        s_mode = sts.s["GatewayMode"][keep].astype(np.int64)
         s_flags = sts.s["FaultFlags"][keep].astype(np.int64)
     else:
         s_row = s_mode = s_flags = np.zeros(0, dtype=np.int64)
 
     # Online estimates: sent right after the command of their cycle.
     if len(est.pos):
-        e_idx = est.s["Index"].astype(np.int64)
+        e_idx = est.s["EstimateIndex"].astype(np.int64)
         ok = (e_idx >= 0) & (e_idx < len(THETA_NAMES))
         table = np.stack([est.s[f"Estimate_{n}"] for n in THETA_NAMES])
         prev_cmd = np.searchsorted(cmd.pos, est.pos) - 1
@@ -483,7 +485,7 @@ def _build_run(frames: Frames, codec: GatewayCodec, cfg: GatewayConfig,
         e_val = np.zeros(0)
     truth: list[float | None] = [None] * len(THETA_NAMES)
     for idx in range(len(THETA_NAMES)):
-        hit = np.flatnonzero(tru.s["Index"] == idx)
+        hit = np.flatnonzero(tru.s["TruthIndex"] == idx)
         if len(hit):
             truth[idx] = float(tru.s[f"True_{THETA_NAMES[idx]}"][hit[-1]])
 

@@ -122,8 +122,8 @@ class PlantCodec:
         return self.e2e.protect(frame_id, bytearray(data), counter)
 
     def _build(self, msg, counter: int, values: dict) -> bytes:
-        values["E2E_CRC"] = 0
-        values["E2E_Counter"] = counter & 0x0F
+        values[e2e.crc_signal(msg.name)] = 0
+        values[e2e.counter_signal(msg.name)] = counter & 0x0F
         return self.protect(msg.frame_id, msg.encode(values, scaling=True, strict=False), counter)
 
     def encode_encoder(self, counter: int, angle_rad: float, velocity_rad_s: float | None) -> bytes:
@@ -154,7 +154,7 @@ class PlantCodec:
             "SplActualValue": min(max(10.0 * spool_v, -100.0), 100.0)}, strict=False)
 
     def encode_truth(self, counter: int, index: int, value: float) -> bytes:
-        return self._build(self.truth, counter, {"Index": index,
+        return self._build(self.truth, counter, {"TruthIndex": index,
                                                  f"True_{TRUTH_NAMES[index]}": float(value)})
 
     def decode_command(self, data: bytes) -> ValveCommandFrame:
@@ -175,7 +175,8 @@ class PlantCodec:
         u = s["Command"]
         if not math.isfinite(u) or abs(u) > 10.0 + 1e-9:
             raise CommandError(f"valve command {u} V out of range")
-        return ValveCommandFrame(s["E2E_Counter"], s["Mode"], u, s["SourceCounter"])
+        return ValveCommandFrame(s[e2e.counter_signal(self.command.name)], s["CommandMode"], u,
+                                 s["SourceCounter"])
 
     def _decode_rpdo(self, data: bytes) -> ValveCommandFrame:
         """CiA 408 RPDO1 as a command: the control word's mode, the setpoint in volts;

@@ -92,10 +92,10 @@ class SimRig:
         for msg in answers:
             if msg.arbitration_id == self.codec.command.frame_id:
                 c = self.codec.command.decode(bytes(msg.data), decode_choices=False)
-                period.commands.append((c["Mode"], c["Command"], c["SourceCounter"]))
+                period.commands.append((c["CommandMode"], c["Command"], c["SourceCounter"]))
             elif msg.arbitration_id == self.codec.status.frame_id:
                 c = self.codec.status.decode(bytes(msg.data), decode_choices=False)
-                period.status = (c["Mode"], c["FaultFlags"])
+                period.status = (c["GatewayMode"], c["FaultFlags"])
             self.emulator.on_message(msg)
         self.emulator.advance()
         self.periods.append(period)

@@ -117,17 +117,17 @@ def test_stale_sensors_send_null_and_recover_with_hysteresis(rig):
         feed_sample(node, pc, clock, k & 15)
         clock.t += 1e-3
     assert node.supervisor.mode == MODE_RUN
-    assert all(c["Mode"] == 1 for c in commands(sniffer))
+    assert all(c["CommandMode"] == 1 for c in commands(sniffer))
     clock.t += 5.5e-3  # sensors silent for more than 5 cycle times
     node.check_health(clock.t)
     assert node.supervisor.mode == MODE_SAFE
     sent = commands(sniffer)
-    assert sent and sent[-1]["Mode"] == 0 and sent[-1]["Command"] == 0.0
+    assert sent and sent[-1]["CommandMode"] == 0 and sent[-1]["Command"] == 0.0
     for k in range(30, 49):  # 19 healthy samples: still safe (counter jump books once)
         feed_sample(node, pc, clock, k & 15)
         clock.t += 1e-3
     assert node.supervisor.mode == MODE_SAFE
-    assert {c["Mode"] for c in commands(sniffer)} == {0}
+    assert {c["CommandMode"] for c in commands(sniffer)} == {0}
     for k in range(49, 52):
         feed_sample(node, pc, clock, k & 15)
         clock.t += 1e-3
@@ -356,7 +356,7 @@ def test_frames_from_before_the_loop_are_logged_not_answered():
     assert len([m for m in kept if m.is_rx]) == 12
     codec = GatewayCodec(load_dbc())
     sent = iter(lambda: plant_bus.recv(timeout=0), None)
-    modes = [codec.command.decode(bytes(m.data))["Mode"] for m in sent
+    modes = [codec.command.decode(bytes(m.data))["CommandMode"] for m in sent
              if m.arbitration_id == codec.command.frame_id]
     assert modes == ["Stop"]  # the stop at the end: nothing answered the backlog
     assert gc.isenabled()

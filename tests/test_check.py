@@ -242,7 +242,7 @@ def test_a_stop_request_on_the_bus_stops_the_gateway_with_the_stop_command():
         b.shutdown()
     assert report["stop_request"] == 1 and report["error"] is None
     assert 100 < report["loop"]["cycles"] < 2000  # stopped at 0.5 s, not 10 s
-    modes = [codec.command.decode(bytes(m.data))["Mode"] for m in seen
+    modes = [codec.command.decode(bytes(m.data))["CommandMode"] for m in seen
              if m.arbitration_id == codec.command.frame_id]
     assert modes[-1] == "Stop" and "Control" in modes
 

@@ -2,10 +2,12 @@
 
 import math
 
+import canmatrix.formats as canmatrix_formats
 import cantools
 import pytest
 from crccheck.crc import Crc8Autosar
 from hypothesis import given, settings, strategies as st
+from lxml import etree
 
 from gateway.codec import (DEFAULT_DBC, CrcError, EncoderFrame, FrameError, GatewayCodec,
                            LengthError, PressureFrame, TruthFrame, UnknownFrameError, load_dbc)
@@ -29,9 +31,10 @@ def test_dbc_loads_strict_with_cycle_times_and_resolutions():
     assert sig["Pressures", "PressureA"].scale <= 1000
     assert sig["ValveCommand", "Command"].scale <= 1e-3
     for m in db.messages:  # every frame carries an alive counter and a CRC
-        names = {s.name for s in m.signals}
-        assert {"E2E_CRC", "E2E_Counter"} <= names
-        assert sig[m.name, "E2E_CRC"].start == 0 and sig[m.name, "E2E_Counter"].start == 8
+        crc, counter = sig[m.name, f"{m.name}_CRC"], sig[m.name, f"{m.name}_Counter"]
+        assert (crc.start, crc.length, counter.start, counter.length) == (0, 8, 8, 4)
+    names = [s.name for m in db.messages for s in m.signals]
+    assert len(names) == len(set(names))  # unique across the DBC, as AUTOSAR needs
 
 
 def _crc(frame_id, data):
@@ -176,9 +179,10 @@ def test_frame_layout_encodes_and_decodes_as_cantools_byte_for_byte():
                 values[sig.name] = raw * sig.scale + sig.offset
             if msg.is_multiplexed():  # one multiplexed signal at a time, as on the bus
                 index = rng.randrange(7)
-                chosen = msg.signals[3 + index].name  # after E2E_CRC, E2E_Counter, Index
-                values = {k: values[k] for k in ("E2E_CRC", "E2E_Counter", chosen)}
-                values["Index"] = index
+                crc, counter, mux = (s.name for s in msg.signals[:3])  # CRC, counter, index
+                chosen = msg.signals[3 + index].name
+                values = {k: values[k] for k in (crc, counter, chosen)}
+                values[mux] = index
             ref = msg.encode(values, scaling=True, strict=False)
             assert bytes(layout.encode(values)) == bytes(ref), (msg.name, values)
             expect = msg.decode(ref, decode_choices=False)
@@ -297,13 +301,61 @@ def test_cycle_times_are_whole_milliseconds_and_the_2khz_ones_microseconds():
 
 def test_enumerated_signals_have_value_tables():
     db = load_dbc()
-    for msg, sig in [("StopRequest", "Reason"), ("ValveCommand", "Mode"),
+    for msg, sig in [("StopRequest", "Reason"), ("ValveCommand", "CommandMode"),
                      ("Encoder", "VelocityValid"), ("ValveStatus", "State"),
-                     ("ValveStatus", "Lockstep"), ("GatewayStatus", "Mode"),
-                     ("GatewayStatus", "FaultFlags"), ("ParameterEstimate", "Index"),
-                     ("PlantTruth", "Index")]:
+                     ("ValveStatus", "Lockstep"), ("GatewayStatus", "GatewayMode"),
+                     ("GatewayStatus", "FaultFlags"), ("ParameterEstimate", "EstimateIndex"),
+                     ("PlantTruth", "TruthIndex")]:
         assert db.get_message_by_name(msg).get_signal_by_name(sig).choices, (msg, sig)
-    index = db.get_message_by_name("ParameterEstimate").get_signal_by_name("Index").choices
+    index = db.get_message_by_name("ParameterEstimate").get_signal_by_name("EstimateIndex").choices
     from gateway.config import THETA_NAMES
 
     assert [str(index[i]) for i in range(8)] == list(THETA_NAMES)
+
+
+@pytest.mark.parametrize("name", ["hydraulic_hil.dbc", "hydraulic_hil_2khz.dbc",
+                                  "cia408_valve.dbc"])
+def test_the_contract_exports_to_an_arxml_that_cantools_and_canmatrix_read(name, tmp_path):
+    """AUTOSAR tooling: canmatrix writes the DBC as an AUTOSAR 4 system description, and
+    cantools reads every message and signal of it back where they are in the DBC (with
+    repeated signal names it refused: "multiple elements with path .../E2E_CRC").
+    canmatrix reads its ARXML back with the scaling and the value tables.
+
+    Two gaps between the two tools, not the contract's: canmatrix writes no
+    BASE-TYPE-ENCODING for integer base types, which cantools requires (added here: 2C
+    for canmatrix's signed types, NONE for the others), and it puts the scaling on the
+    I-SIGNAL, where cantools does not look (cantools checks the layout only). canmatrix
+    also leaves out the cycle times and the multiplexing."""
+    path, arxml = DEFAULT_DBC.parent / name, tmp_path / "contract.arxml"
+    source = canmatrix_formats.loadp_flat(str(path))
+    canmatrix_formats.dumpp({"": source}, str(arxml))
+    back = canmatrix_formats.loadp_flat(str(arxml))
+    for frame in source.frames:
+        again = back.frame_by_id(frame.arbitration_id)
+        assert again.size == frame.size, frame.name
+        for sig in frame.signals:
+            got = again.signal_by_name(sig.name)
+            assert (got.start_bit, got.size, got.is_signed, got.offset, dict(got.values)) == \
+                (sig.start_bit, sig.size, sig.is_signed, sig.offset, dict(sig.values)), sig.name
+            # canmatrix writes 6 significant digits: CiA 408's 100/16384 % as 0.00610352
+            assert math.isclose(got.factor, sig.factor, rel_tol=1e-6), sig.name
+    tree = etree.parse(str(arxml))
+    uri = tree.getroot().nsmap[None]
+    for base in tree.iter(f"{{{uri}}}SW-BASE-TYPE"):
+        if base.find(f"{{{uri}}}BASE-TYPE-ENCODING") is None:
+            kind = base.find(f"{{{uri}}}SHORT-NAME").text
+            etree.SubElement(base, f"{{{uri}}}BASE-TYPE-ENCODING").text = \
+                "2C" if kind.startswith("s") else "NONE"
+    tree.write(str(arxml))
+    # strict=False: canmatrix writes a multiplexed message's signals as one flat I-PDU.
+    read = cantools.database.load_file(str(arxml), strict=False)
+    dbc = cantools.database.load_file(str(path))
+    assert sorted(m.frame_id for m in read.messages) == sorted(m.frame_id for m in dbc.messages)
+    for msg in dbc.messages:
+        other = read.get_message_by_frame_id(msg.frame_id)
+        assert other.length == msg.length, msg.name
+        for sig in msg.signals:
+            got = other.get_signal_by_name(sig.name)
+            assert (got.start, got.length, got.byte_order, got.is_float) == \
+                (sig.start, sig.length, sig.byte_order, sig.is_float), (msg.name, sig.name)
+            assert sig.is_float or got.is_signed == sig.is_signed, (msg.name, sig.name)

@@ -243,6 +243,14 @@ def _cli(name):
      "--lockstep-timeout must be a positive number of seconds, got -1.0"),
     ("pe", ["run", "-i", "virtual", "-c", "b16", "--lockstep-timeout", "0"],
      "--lockstep-timeout must be a positive number of seconds"),
+    ("gw", ["monitor", "-i", "virtual", "-c", "b16", "--once", "--duration", "1e12"],
+     "--duration must be at most 1e+06 s"),
+    ("gw", ["monitor", "-i", "virtual", "-c", "b16", "--refresh", "1e9"],
+     "--refresh must be at most 60"),
+    ("gw", ["monitor", "-i", "virtual", "-c", "b16", "--once", "--nice", "-5"],
+     "--nice must be 0..19"),
+    ("gw", ["monitor", "-i", "virtual", "-c", "b16", "--once", "--nice", "40"],
+     "--nice must be 0..19"),
 ])
 def test_time_options_are_bounded_before_anything_runs(tmp_path, capsys, cli, argv, message):
     assert _cli(cli)([a.format(tmp=tmp_path) for a in argv]) == 2

@@ -264,7 +264,7 @@ def truth_frames(bus: can.BusABC, codec: PlantCodec, into: dict, k: int) -> None
     while (msg := bus.recv(timeout=0)) is not None:
         if msg.arbitration_id == codec.truth.frame_id:
             s = codec.truth.decode(bytes(msg.data), decode_choices=False)
-            name = TRUTH_NAMES[s["Index"]]
+            name = TRUTH_NAMES[s["TruthIndex"]]
             into[(k, name)] = s[f"True_{name}"]
 
 

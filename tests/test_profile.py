@@ -31,7 +31,7 @@ def test_the_project_profile_is_the_default_and_decodes_as_before():
     codec = GatewayCodec(load_dbc())
     assert codec.profile.inputs == p.inputs and codec.profile.outputs == p.outputs
     data = bytearray(PROJECT_DB.get_message_by_name("Encoder").encode(
-        {"E2E_CRC": 0, "E2E_Counter": 0, "VelocityValid": 1, "Angle": 0.5, "Velocity": -0.25}))
+        {"Encoder_CRC": 0, "Encoder_Counter": 0, "VelocityValid": 1, "Angle": 0.5, "Velocity": -0.25}))
     frame = codec.decode(0x101, protect(0x101, data, 3))
     assert (frame.counter, frame.angle_rad, frame.velocity_rad_s) == (3, 0.5, -0.25)
 
@@ -142,7 +142,7 @@ class MachineBridge:
         p = self.proj
         if msg.arbitration_id == p["Encoder"].frame_id:
             v = p["Encoder"].decode(bytes(msg.data))
-            self.sample_counter = v["E2E_Counter"]
+            self.sample_counter = v["Encoder_Counter"]
             self.sync_counter = self.sync_counter % 240 + 1
             self.alive = (self.alive + 1) % 256
             return [can.Message(arbitration_id=self.sync.frame_id, is_extended_id=False,
@@ -165,7 +165,7 @@ class MachineBridge:
             return []
         v = self.sp.decode(bytes(msg.data))
         cmd = self.proj["ValveCommand"]
-        data = bytearray(cmd.encode({"E2E_CRC": 0, "E2E_Counter": 0, "Mode": 1,
+        data = bytearray(cmd.encode({"ValveCommand_CRC": 0, "ValveCommand_Counter": 0, "CommandMode": 1,
                                      "Command": v["Setpoint"] / 10.0,
                                      "SourceCounter": self.sample_counter}))
         self.cmd_counter = (self.cmd_counter + 1) & 0x0F

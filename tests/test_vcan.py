@@ -182,8 +182,8 @@ def test_stopping_the_emulator_puts_the_gateway_in_its_safe_state(tmp_path):
     frames = list(can.LogReader(str(log)))
     cmds = [DB.decode_message(0x080, bytes(m.data), decode_choices=False)
             for m in frames if m.arbitration_id == 0x080]
-    assert cmds[-2]["Mode"] == 0 and cmds[-2]["Command"] == 0  # null before the final stop
-    assert cmds[-1]["Mode"] == 2
+    assert cmds[-2]["CommandMode"] == 0 and cmds[-2]["Command"] == 0  # null before the final stop
+    assert cmds[-1]["CommandMode"] == 2
 
 
 def test_stopping_the_gateway_returns_the_valve_to_null(tmp_path):
@@ -316,7 +316,7 @@ def test_sigkill_of_the_plant_makes_the_gateway_safe_then_give_up(tmp_path):
     frames = list(can.LogReader(str(log)))
     cmds = [DB.decode_message(0x080, bytes(m.data), decode_choices=False)
             for m in frames if m.arbitration_id == 0x080]
-    assert cmds[-2]["Mode"] == 0 and cmds[-1]["Mode"] == 2  # null, then the stop
+    assert cmds[-2]["CommandMode"] == 0 and cmds[-1]["CommandMode"] == 2  # null, then the stop
 
 
 def test_sigkill_of_the_gateway_nulls_the_valve_and_leaves_a_readable_log(tmp_path):
@@ -427,14 +427,19 @@ def test_an_unarmed_and_a_dry_gateway_put_nothing_on_the_bus(tmp_path):
     dump.send_signal(signal.SIGINT)
     dump.wait(timeout=30)
     ids = [line.split()[2].split("#")[0] for line in capture.read_text().splitlines()]
-    assert ids.count("101") > 600  # the plant talked all along
-    assert not {"080", "202", "301"} & set(ids)  # the gateways said nothing
-    for (r, log, report), said in zip(results, ("not armed: a dry run", "")):
+    for r, _, _ in results:
         assert r.returncode == 0, r.stderr
+    reports = [json.loads(report.read_text()) for _, _, report in results]
+    # The plant talked all along: every cycle of either gateway had an encoder frame.
+    assert ids.count("101") >= sum(rep["loop"]["cycles"] for rep in reports)
+    assert not {"080", "202", "301"} & set(ids)  # the gateways said nothing
+    for (r, log, _), rep, said in zip(results, reports, ("not armed: a dry run", "")):
         assert said in r.stdout
         logged = [m for m in can.LogReader(str(log)) if m.arbitration_id == 0x080]
-        assert len(logged) > 300  # it computed and logged every command
-        assert json.loads(report.read_text())["dry_run"] is True
+        # It computed and logged a command every cycle. How many cycles 3 s hold is the
+        # machine's business: in CI's TCG VM one run made 280 cycles of the 600.
+        assert len(logged) >= rep["loop"]["cycles"] > 100
+        assert rep["dry_run"] is True
 
 
 def test_cia408_valve_over_socketcan(tmp_path):
