@@ -30,6 +30,13 @@ the ratio (peer / ours) holds on a noisy machine where the absolute figures do n
 - ``periodic``: the emulator's absolute-deadline sender against python-can's
   ``send_periodic`` (thread based): jitter of the frames' arrival.
 - ``analyze``: log analysis throughput (frames/s) on a recorded run.
+
+``--load N`` runs another plan: the two-process loop (``loop_udp``, 1 kHz) beside N
+CPU-bound processes at normal priority (and, with ``--flood HZ``, a third node sending
+frames of unknown IDs at that rate), once by default, once with ``--realtime`` on both
+processes, once with ``--realtime --busy-poll`` (downgraded on a machine without an
+isolated core), each beside the machine's floor under the same load (the 1 ms sleeper,
+at normal priority and under SCHED_FIFO).
 """
 
 from __future__ import annotations
@@ -252,7 +259,7 @@ def bench_analyze() -> dict:
     return {"frames": res.frames, "wall_s": wall, "frames_per_s": res.frames / wall}
 
 
-def _loop_figures(report: dict, round_trip: dict) -> dict:
+def _loop_figures(report: dict, round_trip: dict, plant: dict | None = None) -> dict:
     """The loop's figures: ``latency_us`` and ``miss_percent`` as the valve sees them
     (its Encoder frame sent -> the first command naming that sample received, from the
     emulator's ``round_trip_us``; a miss is an answer later than one period or none),
@@ -266,16 +273,25 @@ def _loop_figures(report: dict, round_trip: dict) -> dict:
                         "compute_us": loop["compute_us"], "period_us": loop["period_us"],
                         "deadline_misses": loop["deadline_misses"]},
             "safe_state_entries": loop["safe_state_entries"],
-            "max_abs_error_rad": report["tracking"]["max_abs_error_rad"]}
+            "max_abs_error_rad": report["tracking"]["max_abs_error_rad"],
+            "samples_read_late": loop.get("samples_read_late"),
+            "read_delay_us": loop.get("read_delay_us"),
+            "error": report.get("error"),
+            "verdict": (report.get("verdict") or {}).get("line"),
+            "realtime": report.get("realtime"),
+            "plant": None if plant is None else {"own_timing": plant.get("own_timing"),
+                                                 "realtime": plant.get("realtime")}}
 
 
-def bench_floor(duration_s: float, period_s: float = 1e-3) -> dict:
+def bench_floor(duration_s: float, period_s: float = 1e-3, priority: int | None = None) -> dict:
     """The machine's own floor, the loops' peer: a process that does nothing but wait for
     absolute 1 ms deadlines (as the emulator's clock does). Its wake-up overshoot, and
     the share of periods it woke more than 0.8 period late: a loop whose own work takes
-    the other 0.2 would miss its deadline in those."""
+    the other 0.2 would miss its deadline in those. ``priority``: under SCHED_FIFO."""
     code = f"""
 import json, time
+from hydraulic_hil_dbc import realtime
+realtime.apply(realtime.RealtimeRequest(priority={priority!r}))
 T, n = {period_s!r}, int({duration_s!r} / {period_s!r})
 late = []
 t = time.perf_counter()
@@ -455,9 +471,22 @@ def main() -> None:
     ap.add_argument("--quick", action="store_true", help="fewer repetitions, short loops")
     ap.add_argument("--json", help="write the JSON document to this file")
     ap.add_argument("--only", help="comma-separated subset of the figures")
+    ap.add_argument("--load", type=int, metavar="N", default=None,
+                    help="the load plan instead: the two-process loop beside N CPU hogs")
+    ap.add_argument("--flood", type=float, metavar="HZ", default=0.0,
+                    help="with --load: a third node floods the bus at this many frames/s")
+    ap.add_argument("--duration", type=float, default=None, metavar="S",
+                    help="seconds per loop (default 60; --quick 5)")
     args = ap.parse_args()
     reps = 5000 if args.quick else 30000
-    loop_s = 5.0 if args.quick else 60.0
+    loop_s = args.duration or (5.0 if args.quick else 60.0)
+    if args.load is not None:
+        doc = {"machine": machine(), "when": time.strftime("%Y-%m-%d %H:%M:%S"),
+               "duration_s": loop_s,
+               "results": bench_load(loop_s, args.load, args.flood)}
+        print(load_table(doc))
+        _write(doc, args.json)
+        return
     only = set(args.only.split(",")) if args.only else None
     plan = {
         "cycle": lambda: bench_cycle(reps),
@@ -485,28 +514,102 @@ def main() -> None:
     for v in doc["targets"]:
         print(f"  {'met   ' if v['met'] else 'NOT met'}  {v['figure']}: {v['measured']:.3g} "
               f"(limit {v['limit']:g})")
+    _write(doc, args.json)
+
+
+def _write(doc: dict, path: str | None) -> None:
+    """The JSON document to ``path``, or to stdout."""
     text = json.dumps(doc, indent=2)
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(text)
+    if path:
+        Path(path).parent.mkdir(parents=True, exist_ok=True)
+        Path(path).write_text(text)
     else:
         print(text)
 
 
-def bench_loop_udp(duration_s: float, *gateway_args: str) -> dict:
+def bench_loop_udp(duration_s: float, *gateway_args: str, plant_args: str = "",
+                   flood_hz: float = 0.0) -> dict:
     """Two processes over udp_multicast, realtime, in a network namespace of their own
-    (``tests/netns/udp_loop.sh``); ``gateway_args`` go to ``gateway run``."""
+    (``tests/netns/udp_loop.sh``); ``gateway_args`` go to ``gateway run``,
+    ``plant_args`` to ``plant-emulator run``; ``flood_hz``: a third node sends frames of
+    an unknown ID at that rate."""
     with tempfile.TemporaryDirectory() as d:
+        env = {**os.environ, "HIL_LOGS": "0", "HIL_PLANT_ARGS": plant_args,
+               "HIL_FLOOD_HZ": str(flood_hz)}
         run = subprocess.run(["bash", str(ROOT / "tests" / "netns" / "udp_loop.sh"), d,
                               str(duration_s), "realtime", *gateway_args],
                              capture_output=True, text=True,
-                             timeout=duration_s * 5 + 180, env={**os.environ, "HIL_LOGS": "0"})
+                             timeout=duration_s * 5 + 180, env=env)
         report = Path(d) / "report.json"
         if not report.exists():
-            tail = (run.stderr or run.stdout).strip().splitlines()
+            out = (Path(d) / "gateway.log").read_text() if (Path(d) / "gateway.log").exists() \
+                else run.stderr or run.stdout
+            tail = [ln for ln in out.strip().splitlines() if ln.startswith("error")] or \
+                out.strip().splitlines()
             return {"error": tail[-1] if tail else "failed"}
         plant = json.loads((Path(d) / "plant.json").read_text())
-        return _loop_figures(json.loads(report.read_text()), plant["round_trip_us"])
+        return _loop_figures(json.loads(report.read_text()), plant["round_trip_us"], plant)
+
+
+def _hogs(n: int) -> list[subprocess.Popen]:
+    """``n`` CPU-bound processes at normal priority: the controller PC's other work."""
+    return [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
+
+
+#: The load plan's loops: (gateway run arguments, plant-emulator run arguments).
+LOAD_CASES = {"default": ((), ""),
+              "realtime": (("--realtime",), "--realtime"),
+              "realtime_busy_poll": (("--realtime", "--busy-poll"), "--realtime")}
+
+
+def bench_load(duration_s: float, hogs: int, flood_hz: float = 0.0) -> dict:
+    """The two-process loop beside ``hogs`` CPU hogs (see the module docstring)."""
+    procs = _hogs(hogs)
+    try:
+        out: dict = {"hogs": hogs, "flood_hz": flood_hz,
+                     "floor": bench_floor(min(duration_s, 30.0)),
+                     "floor_realtime": bench_floor(min(duration_s, 30.0), priority=50)}
+        for name, (gw, plant) in LOAD_CASES.items():
+            print(f"  load {hogs} hogs: {name} ...", file=sys.stderr, flush=True)
+            out[name] = bench_loop_udp(duration_s, *gw, "--preflight", "0",
+                                       plant_args=plant, flood_hz=flood_hz)
+    finally:
+        for p in procs:
+            p.kill()
+            p.wait()
+    return out
+
+
+def load_table(doc: dict) -> str:
+    """The load plan's table: one row per case."""
+    r = doc["results"]
+    rows = [("setup", "misses (valve's view)", "latency p50 / p99", "gateway reads late",
+             "emulator late / overruns", "outcome")]
+    for key in ("floor", "floor_realtime"):
+        f = r.get(key, {})
+        if "p50_us" in f:
+            rows.append((f"machine floor, {'SCHED_FIFO 50' if 'realtime' in key else 'normal'}",
+                         f"{f['over_0.8_period_percent']:.3f} % woke > 0.8 T late",
+                         f"{f['p50_us']:.0f} / {f['p99_us']:.0f} us", "", "",
+                         f"max {f['max_us'] / 1e3:.1f} ms"))
+    for name in LOAD_CASES:
+        lp = r.get(name)
+        if lp is None:
+            continue
+        if "latency_us" not in lp:
+            rows.append((name, "-", "-", "-", "-", lp.get("error", "?")))
+            continue
+        own = ((lp.get("plant") or {}).get("own_timing") or {})
+        warn = "; ".join((lp.get("realtime") or {}).get("warnings") or [])
+        outcome = lp["error"] or f"max |e| {lp['max_abs_error_rad']:.2g} rad"
+        if warn:
+            outcome += f" (warning: {warn[:60]}...)"
+        rows.append((name, f"{lp['miss_percent']:.3f} % of {lp['samples']}",
+                     f"{lp['latency_us']['p50']:.0f} / {lp['latency_us']['p99']:.0f} us",
+                     str(lp.get("samples_read_late")),
+                     f"{own.get('late_periods')} / {own.get('overruns')}", outcome))
+    widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]
+    return "\n".join("  ".join(c.ljust(w) for c, w in zip(row, widths)) for row in rows)
 
 
 if __name__ == "__main__":

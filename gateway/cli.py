@@ -22,6 +22,7 @@ from typing import TYPE_CHECKING, Callable, Sequence
 
 import can
 import can.cli
+from hydraulic_hil_dbc import realtime
 
 from . import monitor, sweep
 from .config import GatewayError, config_for_machine, load_config
@@ -322,16 +323,30 @@ def _run_gateway(args: argparse.Namespace, bus: can.BusABC, stop: threading.Even
             raise
     if start_peer is not None:  # start the plant only now that the gateway is ready
         start_peer()
+    # Real-time scheduling last, for the loop alone: the start-up ran at normal priority,
+    # and the threads started before (the traffic log's writer) stay there.
+    try:
+        rt = realtime.apply(realtime.request_from(args, busy_poll=options.busy_poll))
+    except BaseException:
+        if traffic is not None:
+            traffic.stop()
+        raise
+    for warning in rt.warnings:
+        print(f"warning: {warning}", file=sys.stderr)
+    if rt.busy_poll != options.busy_poll:
+        node.opt = replace(node.opt, busy_poll=rt.busy_poll)
     shown = _show_progress(node)
     try:
         report = node.run(stop)
     finally:
+        realtime.release(rt)
         if shown is not None:
             shown()
         if link is not None:
             link.stop()  # after the last command (DISABLED): NMT stop
         if traffic is not None:
             traffic.stop()  # flushes and closes: the file is complete after any clean stop
+    report["realtime"] = rt.as_dict()
     judged = verdict(report)
     report["verdict"] = {"cause": judged.cause.value, "line": judged.line, "hint": judged.hint}
     if args.report:
@@ -382,6 +397,7 @@ def _check_run_args(args: argparse.Namespace) -> None:
     if not (math.isfinite(args.timeout_cycles) and args.timeout_cycles >= 1):
         raise GatewayError(f"--timeout-cycles must be >= 1, got {args.timeout_cycles}")
     _check_seconds("--give-up", args.give_up, zero=True)
+    realtime.check(realtime.request_from(args))
 
 
 def _stop_on_signals() -> threading.Event:
@@ -505,7 +521,8 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     args.plot = str(out / "demo.png")
     stop = _stop_on_signals()
     emulator_args = ["--mode", args.mode, "--duration", str(args.duration + 1.0),
-                     "--sensing", args.sensing]
+                     "--sensing", args.sensing,
+                     *(["--realtime", str(args.realtime)] if args.realtime else [])]
     if interface_down("socketcan", args.channel) is None:
         print(f"{args.channel} is up: plant emulator as a separate process on SocketCAN")
         proc = subprocess.Popen([sys.executable, "-m", "plant_emulator", "run",
@@ -524,6 +541,11 @@ def _cmd_demo(args: argparse.Namespace) -> int:
                 proc.kill()
     else:
         print(f"{args.channel} is not up: running both on python-can's in-process virtual bus")
+        if args.realtime or args.cpu is not None:  # one interpreter: the plant would starve
+            print("warning: --realtime and --cpu ignored: on the in-process virtual bus the "
+                  "plant shares this process's interpreter (bring vcan0 up for two "
+                  "processes)", file=sys.stderr)
+            args.realtime = args.cpu = None
         start = load_plant_factory("plant_emulator.node:start_in_thread")
         # Not ending in digits: an .mf4 log takes those as the bus number (one byte).
         channel = f"hil-demo-{os.getpid()}-virtual"
@@ -661,6 +683,7 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
                         "when none came yet (default: the config's give_up_s, counted "
                         "from the last sample, the first one awaited for ever; 0: wait "
                         "for ever)")
+    realtime.add_arguments(p)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -41,7 +41,8 @@ from .codec import (COMMAND_CONTROL, COMMAND_NULL, COMMAND_STOP, VALVE_FAULT, VA
 from .config import THETA_NAMES, GatewayError
 from .timing import (FLAG_BUS, FLAG_COUNTER, FLAG_CRC, FLAG_DEADLINE, FLAG_ENCODER_STALE,
                      FLAG_INCOMPLETE, FLAG_PRESSURE_STALE, FLAG_SENSOR, FLAG_SUPPLY_LOW,
-                     FLAG_VALVE, FLAG_VALVE_LOST, FLAG_VALVE_STATUS_STALE, MODE_NAMES)
+                     FLAG_VALVE, FLAG_VALVE_LOST, FLAG_VALVE_STATUS_STALE, FLAG_CPU_STARVED,
+                     MODE_NAMES)
 
 #: GatewayStatus.FaultFlags bit -> name (the DBC's comment on the signal).
 FAULT_NAMES = {
@@ -57,9 +58,10 @@ FAULT_NAMES = {
     FLAG_VALVE: "valve not following",
     FLAG_BUS: "bus error",
     FLAG_VALVE_LOST: "valve lost",
+    FLAG_CPU_STARVED: "CPU starved",
 }
 #: Flags that report events since the last status frame (the others: conditions now).
-EVENT_FLAGS = FLAG_CRC | FLAG_COUNTER | FLAG_DEADLINE | FLAG_BUS
+EVENT_FLAGS = FLAG_CRC | FLAG_COUNTER | FLAG_DEADLINE | FLAG_BUS | FLAG_CPU_STARVED
 COMMAND_MODE_NAMES = {COMMAND_NULL: "null", COMMAND_CONTROL: "control", COMMAND_STOP: "stop"}
 VALVE_STATE_NAMES = {VALVE_NULL: "null", VALVE_FOLLOWING: "following", VALVE_FAULT: "fault"}
 

@@ -43,10 +43,10 @@ from .controller import CONTROLLERS
 from .measurement import Measurement, SampleFeed, StateObserver
 from .simulate import RunResult, Trace, changes_detected
 from .socketcan import ForeignFrames, kernel_drops, loop_filters
-from .timing import (FLAG_BUS, FLAG_COUNTER, FLAG_CRC, FLAG_DEADLINE, FLAG_ENCODER_STALE,
-                     FLAG_INCOMPLETE, FLAG_PRESSURE_STALE, FLAG_SENSOR, FLAG_SUPPLY_LOW,
-                     FLAG_VALVE, FLAG_VALVE_LOST, FLAG_VALVE_STATUS_STALE, FRAME_OK,
-                     FRAME_OLD, FRAME_REPEAT,
+from .timing import (FLAG_BUS, FLAG_COUNTER, FLAG_CPU_STARVED, FLAG_CRC, FLAG_DEADLINE,
+                     FLAG_ENCODER_STALE, FLAG_INCOMPLETE, FLAG_PRESSURE_STALE, FLAG_SENSOR,
+                     FLAG_SUPPLY_LOW, FLAG_VALVE, FLAG_VALVE_LOST, FLAG_VALVE_STATUS_STALE,
+                     FRAME_OK, FRAME_OLD, FRAME_REPEAT,
                      MAX_DELTA_COUNTER, MODE_NAMES, MODE_RUN, MODE_SAFE, CommandLimits, FrameMonitor,
                      LoopStats, SampleChecks, Supervisor, percentiles_us)
 from .trajectory import PointToPoint, resume
@@ -58,6 +58,10 @@ log = logging.getLogger(__name__)
 #: errno values of a send or receive on an interface that is down or gone.
 BUS_DOWN_ERRNOS = (errno.ENETDOWN, errno.ENODEV, errno.ENXIO)
 FLUSH_EVERY_S = 0.2  # the traffic log reaches the OS at least this often
+#: A valve fault within this long (wall s) of a sample read late is the CPU's, not the
+#: valve's: a starved gateway sent its commands late or not at all, and a valve that
+#: misses its commands goes to null.
+STARVED_WINDOW_S = 1.0
 PAIR_WAIT_PERIODS = 0.45  # an Encoder frame waits this long for its Pressures frame: they
 # are sent back to back; in-process threads (the virtual bus) can part them by 0.3 T
 FRAME_LOG_LEVEL = 5  # below DEBUG, as python-can does for per-frame messages
@@ -219,6 +223,7 @@ class GatewayNode:
         self._resume_from: tuple[float, float, float] | None = None  # ramp after safe
         self._last_null_t = -1.0  # null commands while stale go out once per period
         self._t_last = 0.0  # sample time of the last cycle (s)
+        self._starved_at: float | None = None  # wall time of the last sample read late
         gc.collect()
         gc.freeze()  # what exists now is never scanned again: shorter collector pauses
 
@@ -423,13 +428,29 @@ class GatewayNode:
                                   self.supervisor.mode == MODE_RUN)
         if fault and not self._conditions & FLAG_VALVE:
             self.counts["valve_faults"] += 1
+            starved = self._starved()
+            self.counts["valve_faults_starved"] += starved
             self._note("valve_fault")
-            log.warning("valve does not follow: state %d, spool %.3f V, command %.3f V",
-                        frame.state, frame.spool_position_v, self._last_u)
+            log.warning("valve does not follow: state %d, spool %.3f V, command %.3f V%s",
+                        frame.state, frame.spool_position_v, self._last_u,
+                        " (this process was starved of CPU just before)" if starved else "")
             if self.counts["valve_faults"] >= self.cfg.supervision.valve_fault_limit:
-                self._fail(f"the valve did not follow its commands "
+                self._fail(self._starvation_message() if starved else
+                           f"the valve did not follow its commands "
                            f"{self.counts['valve_faults']} times: stopped")
         self._set(FLAG_VALVE, fault)
+
+    def _on_read(self, delay_s: float, now: float) -> None:
+        """A sample's Encoder frame was read ``delay_s`` after it arrived (realtime)."""
+        if self.stats.on_read(delay_s, now):
+            self._events |= FLAG_CPU_STARVED
+            self._starved_at = now
+            self._note("read_late")
+
+    def _starved(self) -> bool:
+        """Whether a sample was read late within the last :data:`STARVED_WINDOW_S`."""
+        return self._starved_at is not None and \
+            self.clock() - self._starved_at <= STARVED_WINDOW_S
 
     def _set(self, flag: int, on: bool) -> None:
         self._conditions = self._conditions | flag if on else self._conditions & ~flag
@@ -448,6 +469,14 @@ class GatewayNode:
         if was_run and mode == MODE_SAFE:
             self._note("safe_state")
         return mode
+
+    def _starvation_message(self) -> str:
+        n, worst = self.counts["valve_faults"], max(self.stats.read_delay_s, default=0.0)
+        return (f"CPU starvation, not a valve fault: this process read "
+                f"{self.stats.reads_late} samples more than half a period late (up to "
+                f"{worst * 1e3:.1f} ms), its commands came late or not at all, and the "
+                f"valve, short of them, stopped following {n} times: stopped (give the "
+                f"loop a CPU of its own: --realtime, --cpu)")
 
     def _note(self, kind: str) -> None:
         """Book the first time ``kind`` of trouble happened (see ``first_events_s``)."""
@@ -610,6 +639,18 @@ class GatewayNode:
                     self._send_status()
 
     # -- the loop ----------------------------------------------------------------------
+    def receive(self, msg: can.Message, now: float) -> None:
+        """One frame read from the bus at ``now`` (the clock's time): how long a sample
+        waited to be read (a realtime loop's CPU), the frame itself, then health."""
+        if msg.arbitration_id == self._pair_ids[0] and not self.lockstep and msg.timestamp:
+            self._on_read(now - msg.timestamp, now)
+        self.on_message(msg)
+        # Judged at the frame's time, not now: a backlog read after a stall is not stale
+        # data while fresher frames wait behind it. Not right after the first half of a
+        # sample: its other half is due now.
+        if not self._first_half(msg):
+            self.check_health(msg.timestamp or now)
+
     def _first_half(self, msg: can.Message) -> bool:
         """Whether ``msg`` is a sensor frame now waiting for the other of its sample."""
         pending = self._pending_enc or self._pending_prs
@@ -672,12 +713,7 @@ class GatewayNode:
                     and self.stop_request is None:
                 msg = self._recv()
                 if msg is not None:
-                    self.on_message(msg)
-                    # Judged at the frame's time, not now: a backlog read after a stall
-                    # is not stale data while fresher frames wait behind it. Not right
-                    # after the first half of a sample: its other half is due now.
-                    if not self._first_half(msg):
-                        self.check_health(msg.timestamp or self.clock())
+                    self.receive(msg, self.clock())
                 else:
                     self.idle(self.clock())
                 if self.stats.cycles - collected >= GC_YOUNG_EVERY:
@@ -752,6 +788,9 @@ class GatewayNode:
                 "cycles": self.stats.cycles,
                 "period_us": percentiles_us(self.stats.cycle_period_s),
                 "latency_us": percentiles_us(self.stats.latency_s),
+                # Sensor frame arrived -> read (realtime only): time waiting for a CPU.
+                "read_delay_us": percentiles_us(self.stats.read_delay_s),
+                "samples_read_late": self.stats.reads_late,
                 "compute_us": percentiles_us(self.stats.compute_s),
                 "deadline_misses": self.stats.deadline_misses,
                 "safe_state_entries": self.supervisor.safe_entries,
@@ -775,6 +814,7 @@ class GatewayNode:
                                         for k in ("range", "jump", "stuck")},
                 "supply_low_events": c["supply_low_events"],
                 "valve_faults": c["valve_faults"],
+                "valve_faults_starved": c["valve_faults_starved"],  # the CPU's, not the valve's
                 "valve_lost_events": c["valve_lost_events"],  # CANopen heartbeat or NMT
                 # Frames of no DBC message: read by the loop, or kept off its socket by
                 # the kernel's filters and counted by the watch (the second figure).

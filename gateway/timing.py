@@ -37,6 +37,11 @@ FLAG_SUPPLY_LOW = 1 << 8  # supply below supply_low_fraction: degraded
 FLAG_VALVE = 1 << 9  # the valve does not follow the commands
 FLAG_BUS = 1 << 10  # send or receive errors on the bus
 FLAG_VALVE_LOST = 1 << 11  # a CANopen valve's heartbeat is late or it left OPERATIONAL
+FLAG_CPU_STARVED = 1 << 12  # a sample read more than half a period after it arrived
+
+#: How fast (s per s) the quickest read of a sample may drift up (LoopStats.on_read): a
+#: time stamp clock 1000 ppm off the host's still reads as no delay.
+READ_FLOOR_DRIFT = 1e-3
 
 #: Largest alive-counter step still taken as "frames lost" rather than "out of order".
 MAX_DELTA_COUNTER = 7
@@ -155,7 +160,31 @@ class LoopStats:
     compute_s: array = field(default_factory=lambda: array("d"))
     latency_s: array = field(default_factory=lambda: array("d"))
     cycle_period_s: array = field(default_factory=lambda: array("d"))
+    #: Per sample: how much longer than the quickest its Encoder frame waited between
+    #: its arrival (the bus's time stamp) and the loop reading it (s): time spent
+    #: waiting for a CPU.
+    read_delay_s: array = field(default_factory=lambda: array("d"))
+    reads_late: int = 0  # samples read more than half a period late
     _last_cycle_t: float | None = None
+    _read_floor: tuple[float, float] | None = None  # (quickest delay, when)
+
+    def on_read(self, delay_s: float, now_s: float) -> bool:
+        """Book how long a sample's first frame waited to be read (``now_s`` minus its
+        time stamp, s); True when more than half a period beyond the quickest: the
+        process did not get a CPU in time (it was starved).
+
+        The quickest read so far is the floor, so that an interface whose time stamps
+        run on a clock of its own (an offset, a slow drift: the floor may rise by
+        :data:`READ_FLOOR_DRIFT` s per s) is judged by the delay, not the offset."""
+        floor = self._read_floor
+        if floor is None or delay_s <= floor[0] + READ_FLOOR_DRIFT * (now_s - floor[1]):
+            self._read_floor = floor = (delay_s, now_s)
+        excess = delay_s - floor[0]
+        self.read_delay_s.append(excess)
+        late = excess > 0.5 * self.period_s
+        if late:
+            self.reads_late += 1
+        return late
 
     def on_cycle(self, rx_t_s: float, tx_t_s: float, compute_s: float,
                  check_deadline: bool = True) -> bool:

@@ -26,14 +26,15 @@ LOST_SHARE_LIMIT = 0.01
 
 #: The timing events of ``report["loop"]["first_events_s"]``, in the words of the verdict.
 TIMING_EVENTS = {"deadline_miss": "deadline misses", "late_sample": "late samples",
-                 "stale": "stale sensor frames", "samples_lost": "samples lost"}
+                 "stale": "stale sensor frames", "samples_lost": "samples lost",
+                 "read_late": "samples read late"}
 #: The faults, in the same words.
 FAULT_EVENTS = {"valve_fault": "the valve fault", "safe_state": "the safe state",
                 "error": "the stop"}
 
 LOCKSTEP_HINT = ("on a busy machine run the plant in lockstep (--mode lockstep: it waits "
                  "for each command, so no deadline can be missed), or give the loop a "
-                 "quiet CPU")
+                 "quiet CPU (--realtime, --cpu; docs/deploying.md)")
 
 
 class Cause(Enum):
@@ -63,6 +64,11 @@ def _timing(loop: Mapping[str, Any]) -> list[str]:
     misses = int(loop.get("deadline_misses") or 0)
     if misses / cycles > MISS_SHARE_LIMIT:
         out.append(f"{misses} deadline misses ({100 * misses / cycles:.1f} % of cycles)")
+    read_late = int(loop.get("samples_read_late") or 0)
+    if read_late / cycles > MISS_SHARE_LIMIT:
+        worst = (loop.get("read_delay_us") or {}).get("max") or 0.0
+        out.append(f"{read_late} samples read late, up to {worst / 1e3:.1f} ms (the gateway "
+                   "waited for a CPU)")
     late = int(loop.get("late_samples") or 0)
     if late:
         out.append(f"{late} late samples")

@@ -19,6 +19,8 @@ from typing import TYPE_CHECKING, Any, Sequence
 
 # Light imports only up here: python-can, numpy and the plant (numba) take seconds to
 # import and compile on a slow machine, and main() catches SIGINT/SIGTERM before them.
+from hydraulic_hil_dbc import realtime
+
 from .params import PRESET_DIR, PlantEmulatorError, load_params
 
 if TYPE_CHECKING:
@@ -232,6 +234,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
         raise InputError(f"--null-after must be >= 1 period, got {args.null_after}")
     if args.seed < 0:
         raise InputError(f"--seed must be >= 0, got {args.seed}")
+    realtime.check(realtime.request_from(args))
     codec = PlantCodec(load_dbc(args.dbc))
     for name in ("Encoder", codec.valve_status.name, "PlantTruth"):  # what it sends, paced
         if not codec.cycle_s(name):
@@ -263,6 +266,10 @@ def _cmd_run(args: argparse.Namespace) -> int:
               f"period {codec.cycle_s('Encoder') * 1e3:g} ms, "
               f"{len(scenario.faults)} faults scheduled"
               f"{', valve CiA 408 (CANopen node 16)' if codec.cia408 else ''}", file=sys.stderr)
+        rt = realtime.apply(realtime.request_from(args))  # the loop alone, not the start-up
+        for warning in rt.warnings:
+            print(f"warning: {warning}", file=sys.stderr)
+        emulator.stats.realtime = rt.as_dict()
         emulator.run(stop)
     except BusDown as exc:
         error = exc
@@ -327,6 +334,7 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("--fault", action="append", default=[], metavar="KIND[:TARGET][@T0[-T1]][,k=v]",
                    help="one fault, e.g. drop:sensors@2-4,rate=0.2 or payload@2-6,value=1.58 "
                         "(repeatable)")
+    realtime.add_arguments(r)
     r.set_defaults(func=_cmd_run)
     return parser
 

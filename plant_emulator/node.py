@@ -85,6 +85,13 @@ class EmulatorStats:
     round_trip_s: array = field(default_factory=lambda: array("d"))
     unanswered: int = 0
     period_s: float = 0.0
+    #: Realtime mode, per period: how late its sensor frames went out after the
+    #: period's deadline (s), the emulator's own timing (a starved emulator shows here).
+    send_late_s: array = field(default_factory=lambda: array("d"))
+    #: Periods it fell more than one period behind and restarted its clock from now.
+    overruns: int = 0
+    #: What ``--realtime`` / ``--cpu`` put in force (hydraulic_hil_dbc.realtime).
+    realtime: dict | None = None
 
     def round_trip(self) -> dict:
         """The loop's latency as the valve sees it: p50, p99, max (us) and the samples
@@ -99,6 +106,19 @@ class EmulatorStats:
                 "max": float(rt.max()), "late": int((rt > self.period_s * 1e6).sum()),
                 "unanswered": self.unanswered}
 
+    def own_timing(self) -> dict:
+        """The emulator's own clock: its sensor frames' lateness after each period's
+        deadline (p50, p99, max in us), the periods sent more than half a period late,
+        and the overruns (more than a period behind: periods lost)."""
+        late = np.asarray(self.send_late_s) * 1e6
+        if not len(late):
+            return {"send_late_us": None, "late_periods": 0, "overruns": self.overruns}
+        p50, p99 = np.percentile(late, [50, 99])
+        return {"send_late_us": {"p50": float(p50), "p99": float(p99),
+                                 "max": float(late.max())},
+                "late_periods": int((late > 0.5 * self.period_s * 1e6).sum()),
+                "overruns": self.overruns}
+
     def as_dict(self) -> dict:
         return {"periods": self.periods, "commands": self.commands,
                 "round_trip_us": self.round_trip(),
@@ -108,7 +128,8 @@ class EmulatorStats:
                 "send_errors": self.send_errors, "receive_errors": self.receive_errors,
                 "commands_ignored": self.commands_ignored,
                 "wall_s": self.wall_s, "faults_injected": self.faults_injected,
-                "fault_events": self.fault_events}
+                "fault_events": self.fault_events, "own_timing": self.own_timing(),
+                "realtime": self.realtime}
 
 
 class Emulator:
@@ -387,8 +408,11 @@ class Emulator:
                     break
                 self.advance()
         else:
+            # Absolute deadlines: period k's frames are due at start + k T, whatever
+            # the previous period took.
             next_t = start
             while not self._done(stop):
+                self.stats.send_late_s.append(max(0.0, self.clock() - next_t))
                 self._send_samples()
                 next_t += self.period_s
                 self._drain_until(next_t, stop)
@@ -397,6 +421,7 @@ class Emulator:
                 self.advance()
                 late = self.clock() - next_t
                 if late > self.period_s:  # far behind: do not try to catch up in a burst
+                    self.stats.overruns += 1
                     next_t = self.clock()
 
 

@@ -52,10 +52,14 @@ class SimRig:
                  controller: str = "diarc", params: str | None = None,
                  options: GatewayOptions | None = None, config: str = "default",
                  traffic_log: can.Listener | None = None, dbc: str | None = None,
-                 profile=None, bridge=None) -> None:
+                 profile=None, bridge=None,
+                 stalls: tuple[tuple[float, float], ...] = ()) -> None:
         """``profile`` (a DeviceProfile) is the gateway's; ``bridge`` translates between
         it and the emulator's frames: ``to_gateway(msg)`` and ``to_plant(msg)``, each a
-        list of frames for one frame."""
+        list of frames for one frame. ``stalls``: spans of sample time ``(t0, t1)`` in
+        which the gateway gets no CPU (a starved machine): it reads nothing, and at the
+        end of the span reads what waited, late."""
+        self.stalls = stalls
         channel = f"simrig-{next(_channels)}"
         self.clock = SimClock()
         self.plant_bus = can.Bus(interface="virtual", channel=channel)
@@ -72,6 +76,7 @@ class SimRig:
         self.codec = GatewayCodec(load_dbc(dbc))
         self.period_s = self.emulator.period_s
         self.periods: list[Period] = []
+        self._waiting: list[can.Message] = []  # in the gateway's socket, not yet read
 
     def step(self) -> Period:
         k = self.emulator._k
@@ -79,15 +84,19 @@ class SimRig:
         self.clock.t = t0
         self.emulator.send_samples()
         answers: list[can.Message] = []
-        while (sent := self.gateway_bus.recv(timeout=0)) is not None:
-            for msg in self.bridge.to_gateway(sent) if self.bridge else [sent]:
-                msg.timestamp = t0 + RX_DELAY_S
-                self.clock.t = msg.timestamp + COMPUTE_S  # what the gateway sends comes later
-                self.node.on_message(msg)
+        if any(a <= t0 < b for a, b in self.stalls):
+            self._stamp_new(t0 + RX_DELAY_S)  # they wait in the socket, stamped on arrival
+        else:
+            self._stamp_new(t0 + RX_DELAY_S)
+            for msg in self._waiting:
+                read_at = max(msg.timestamp, t0 + RX_DELAY_S) + COMPUTE_S
+                self.clock.t = read_at  # what the gateway sends comes later
+                self.node.receive(msg, read_at)
                 self._collect(answers)
-        self.clock.t = t0 + HEALTH_AT_PERIODS * self.period_s
-        self.node.idle(self.clock.t)
-        self._collect(answers)
+            self._waiting = []
+            self.clock.t = t0 + HEALTH_AT_PERIODS * self.period_s
+            self.node.idle(self.clock.t)
+            self._collect(answers)
         period = Period(k, MODE_NAMES[self.node.supervisor.mode])
         for msg in answers:
             if msg.arbitration_id == self.codec.command.frame_id:
@@ -100,6 +109,13 @@ class SimRig:
         self.emulator.advance()
         self.periods.append(period)
         return period
+
+    def _stamp_new(self, t: float) -> None:
+        """The emulator's frames of this period reach the gateway's socket at ``t``."""
+        while (sent := self.gateway_bus.recv(timeout=0)) is not None:
+            for msg in self.bridge.to_gateway(sent) if self.bridge else [sent]:
+                msg.timestamp = t
+                self._waiting.append(msg)
 
     def _collect(self, into: list) -> None:
         """The gateway's frames sent just now, time-stamped on the simulated clock."""

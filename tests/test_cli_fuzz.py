@@ -81,8 +81,10 @@ GATEWAY_NUMBERS = [  # (subcommand, option, an integer option)
     ("stop", "--reason", True),
     ("analyze", "--jobs", True),
     ("sweep", "--duration", False), ("sweep", "--jobs", True),
-    # monitor --duration has no upper bound (a huge one listens for that long) and
-    # --nice would lower this process's priority: neither is drawn.
+    # Not drawn: monitor --duration (it listens for as long as drawn; its bound is in
+    # tests/test_config_errors.py), monitor --nice (it would lower this process's
+    # priority), run's --realtime and --cpu (they would reschedule this process;
+    # tests/test_realtime.py).
     ("monitor", "--speed", False), ("monitor", "--refresh", False),
     ("monitor", "--stale-cycles", False),
 ]

@@ -380,7 +380,9 @@ def slow_contract(tmp_path, factor):
 
 # Under QEMU's TCG the realtime emulator cannot hold 1 kHz (it ran 1.74 ms periods,
 # which the check rightly failed), nor always 200 Hz (6.27 ms periods on a CI machine),
-# so the check is run on the contract at 50 Hz: a plant that keeps its clock.
+# so the check is run on the contract at 50 Hz. Even there TCG stalls the whole VM now
+# and then (gaps of 93 ms, 22.3 ms mean cycles in one run here): the check may then
+# fail, and is right to only if the emulator saw its own clock slip (its own_timing).
 # A faulty plant's verdicts (Pressures silenced, Encoder's CRC broken) are tested in
 # process (tests/test_check.py); here the check listens on a real socket.
 def test_check_against_the_realtime_emulator(tmp_path):
@@ -394,16 +396,26 @@ def test_check_against_the_realtime_emulator(tmp_path):
                         "vcan0", "--dbc", str(dbc), "--duration", "5", "--jitter-limit", "2",
                         "--timeout-cycles", "40", "--json", str(out)],
                        capture_output=True, text=True, timeout=300)
-    stop(plant)
+    rc, plant_out, _ = stop(plant)
     print(r.stdout)
-    assert r.returncode == 0, r.stdout + r.stderr
+    assert r.returncode in (0, 1), r.stdout + r.stderr
     doc = json.loads(out.read_text())
     assert doc["link"]["kind"] == "vcan" and doc["link"]["up"] is True
     needed = {m["name"]: m for m in doc["messages"] if m["needed"]}
     assert set(needed) == {"Encoder", "Pressures", "ValveStatus"}
-    for m in needed.values():
-        assert abs(m["cycle_ms"] - m["dbc_cycle_ms"]) <= 0.10 * m["dbc_cycle_ms"], m
-        assert m["jitter_ms"] is not None and m["max_gap_ms"] >= m["dbc_cycle_ms"], m
+    for m in needed.values():  # every frame whole, in order, with its CRC
+        assert m["frames"] > 0 and m["jitter_ms"] is not None, m
+        assert m["wrong_length"] == m["counter_errors"] == m["crc_errors"] == 0, m
+        assert m["max_gap_ms"] >= m["dbc_cycle_ms"], m
+    own = json.loads(plant_out.strip().splitlines()[-1])["own_timing"]
+    print("emulator's own timing:", own)
+    if r.returncode == 0:
+        for m in needed.values():
+            assert abs(m["cycle_ms"] - m["dbc_cycle_ms"]) <= 0.10 * m["dbc_cycle_ms"], m
+    else:  # a FAIL is right only for timing the emulator itself saw go wrong
+        problems = [p for m in needed.values() for p in m["problems"]]
+        assert problems and all(p.startswith(("cycle ", "jitter ", "gap ")) for p in problems)
+        assert own["overruns"] > 0 or own["late_periods"] > 0, (problems, own)
 
 
 def test_an_unarmed_and_a_dry_gateway_put_nothing_on_the_bus(tmp_path):

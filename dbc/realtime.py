@@ -1,0 +1,249 @@
+"""Real-time scheduling for either process: SCHED_FIFO, locked memory, one CPU, and
+whether polling the bus may replace sleeping.
+
+Both the gateway and the plant emulator take ``--realtime[=PRIO]`` and ``--cpu N``
+(:func:`add_arguments`) and apply them with :func:`apply` once they are built, just
+before their loop: the start-up (imports, numba's compilation) runs at normal priority.
+What is in force goes into the run's report (:meth:`RealtimeState.as_dict`).
+
+The rule for busy polling (:func:`busy_poll_refusal`, pure): at normal priority the
+kernel's fair scheduler shares a polling process's core with everything else, so
+polling costs a core's worth of CPU time and nothing more. Under SCHED_FIFO a process
+that never sleeps keeps its core from every normal process, and the kernel's real-time
+throttling (``/proc/sys/kernel/sched_rt_runtime_us``, 950000 of 1000000 us by default)
+then stops it for the rest of each second: 50 ms without a command. So under
+SCHED_FIFO polling is kept only on a core of its own (``--cpu N`` on a CPU the kernel
+keeps free, ``isolcpus=N``) with throttling off (``sched_rt_runtime_us = -1``);
+otherwise the process sleeps between frames, with a warning that says why (on a 2-core
+machine with other load, a FIFO poller missed 4.6 % of its deadlines and stopped; a FIFO
+sleeper 0.06 %).
+"""
+
+from __future__ import annotations
+
+import argparse
+import ctypes
+import ctypes.util
+import errno
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+#: SCHED_FIFO priority for ``--realtime`` without a value: at the level of a PREEMPT_RT
+#: kernel's interrupt threads (50 by default), so that the CAN interface's interrupt
+#: thread still delivers the frames the loop waits for.
+DEFAULT_PRIORITY = 50
+
+#: How to grant the privilege, for the error that says it is missing.
+HOW_TO_GRANT = (
+    "grant it with one of: `sudo setcap cap_sys_nice,cap_ipc_lock+ep "
+    "$(readlink -f $(command -v python3))`; an rtprio line in /etc/security/limits.conf "
+    "(`@realtime - rtprio 80` and `@realtime - memlock unlimited`, then log in again); "
+    "or a systemd unit with LimitRTPRIO=80, LimitMEMLOCK=infinity and CPUAffinity= "
+    "(docs/examples/hil-gateway.service)")
+
+_MCL_CURRENT, _MCL_FUTURE, _MCL_ONFAULT = 1, 2, 4
+_RT_RUNTIME = Path("/proc/sys/kernel/sched_rt_runtime_us")
+_RT_PERIOD = Path("/proc/sys/kernel/sched_rt_period_us")
+_ISOLATED = Path("/sys/devices/system/cpu/isolated")
+
+
+class RealtimeError(ValueError):
+    """A ``--realtime`` or ``--cpu`` request that cannot be met (each CLI reports it as
+    its own one-line error)."""
+
+
+@dataclass(frozen=True)
+class RealtimeRequest:
+    """What the command line asked for."""
+
+    priority: int | None = None  # SCHED_FIFO priority 1..99; None: normal scheduling
+    cpu: int | None = None  # run on this CPU only; None: wherever the kernel likes
+    busy_poll: bool = False  # poll the bus instead of sleeping between frames
+
+
+@dataclass(frozen=True)
+class RealtimeState:
+    """What is in force once :func:`apply` ran: for the report."""
+
+    policy: str = "SCHED_OTHER"
+    priority: int = 0
+    cpus: tuple[int, ...] = ()
+    memory_locked: bool = False
+    busy_poll: bool = False
+    rt_runtime_us: int | None = None  # the kernel's RT throttling (-1: off)
+    rt_period_us: int | None = None
+    isolated_cpus: tuple[int, ...] = ()
+    warnings: tuple[str, ...] = field(default_factory=tuple)
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"policy": self.policy, "priority": self.priority, "cpus": list(self.cpus),
+                "memory_locked": self.memory_locked, "busy_poll": self.busy_poll,
+                "rt_throttling_us": None if self.rt_runtime_us is None else
+                [self.rt_runtime_us, self.rt_period_us],
+                "isolated_cpus": list(self.isolated_cpus), "warnings": list(self.warnings)}
+
+
+def parse_cpu_list(text: str) -> tuple[int, ...]:
+    """The kernel's CPU list format (``"0-2,5"``) as a sorted tuple; ``""``: none.
+
+    Raises
+    ------
+    ValueError
+        On anything else.
+    """
+    cpus: set[int] = set()
+    for part in text.strip().split(","):
+        if not part:
+            continue
+        lo, _, hi = part.partition("-")
+        a, b = int(lo), int(hi) if hi else int(lo)
+        if a < 0 or b < a:
+            raise ValueError(f"bad CPU range {part!r}")
+        cpus.update(range(a, b + 1))
+    return tuple(sorted(cpus))
+
+
+def busy_poll_refusal(priority: int | None, cpu: int | None, isolated: tuple[int, ...],
+                      rt_runtime_us: int | None) -> str | None:
+    """Why a process asked to poll must sleep instead, or None when it may poll.
+
+    Parameters
+    ----------
+    priority : SCHED_FIFO priority asked for, None for normal scheduling.
+    cpu : the one CPU it is pinned to, or None.
+    isolated : the CPUs the kernel keeps free of other tasks (``isolcpus``).
+    rt_runtime_us : ``sched_rt_runtime_us`` (-1: no throttling; None: unknown).
+    """
+    if priority is None:
+        return None  # the fair scheduler shares the core: polling only costs CPU time
+    if cpu is None or cpu not in isolated:
+        where = "no --cpu given" if cpu is None else f"CPU {cpu} is not isolated"
+        return (f"busy polling off under SCHED_FIFO ({where}): a real-time process that "
+                "never sleeps takes its core from everything else on it, the other node "
+                "included; it needs a core of its own (isolcpus= and --cpu N)")
+    if rt_runtime_us != -1:
+        return ("busy polling off under SCHED_FIFO: the kernel throttles real-time tasks "
+                f"(sched_rt_runtime_us = {rt_runtime_us}), so a poller that never sleeps "
+                "would be stopped for the rest of each second; set it to -1 on a machine "
+                "with a core isolated for the loop")
+    return None
+
+
+def _read_int(path: Path) -> int | None:
+    try:
+        return int(path.read_text().strip())
+    except (OSError, ValueError):
+        return None
+
+
+def _isolated() -> tuple[int, ...]:
+    try:
+        return parse_cpu_list(_ISOLATED.read_text())
+    except (OSError, ValueError):
+        return ()
+
+
+def _mlockall() -> str | None:
+    """Lock every page in memory, now and later, as it is first touched (MCL_ONFAULT:
+    what the loop uses stays resident, and the libraries' untouched reservations, some
+    400 MB in a gateway here, are not pulled in); the reason it failed, or None."""
+    name = ctypes.util.find_library("c") or "libc.so.6"
+    try:
+        libc = ctypes.CDLL(name, use_errno=True)
+    except OSError as exc:
+        return f"cannot load the C library to lock memory: {exc}"
+    ok = libc.mlockall(_MCL_CURRENT | _MCL_FUTURE | _MCL_ONFAULT) == 0
+    if not ok and ctypes.get_errno() == errno.EINVAL:  # a kernel before 4.4
+        ok = libc.mlockall(_MCL_CURRENT | _MCL_FUTURE) == 0
+    if not ok:
+        err = ctypes.get_errno()
+        return (f"memory not locked (mlockall: {os.strerror(err)}): page faults may "
+                "delay the loop; raise the memlock limit (LimitMEMLOCK=infinity)")
+    return None
+
+
+def check(request: RealtimeRequest) -> None:
+    """Refuse what cannot be met on this machine, before anything runs.
+
+    Raises
+    ------
+    RealtimeError
+        A CPU this process may not run on, or a priority out of range.
+    """
+    allowed = tuple(sorted(os.sched_getaffinity(0)))
+    if request.cpu is not None and request.cpu not in allowed:
+        raise RealtimeError(f"--cpu {request.cpu}: not one of the CPUs this process may "
+                            f"use ({', '.join(map(str, allowed))})")
+    if request.priority is not None:
+        lo, hi = (os.sched_get_priority_min(os.SCHED_FIFO),
+                  os.sched_get_priority_max(os.SCHED_FIFO))
+        if not lo <= request.priority <= hi:
+            raise RealtimeError(f"--realtime {request.priority}: a SCHED_FIFO priority "
+                                f"is {lo}..{hi}")
+
+
+def apply(request: RealtimeRequest) -> RealtimeState:
+    """Pin, lock and schedule this process as ``request`` asks; what is in force.
+
+    Raises
+    ------
+    RealtimeError
+        What :func:`check` refuses, or no privilege for SCHED_FIFO (the message says how
+        to grant it).
+    """
+    check(request)
+    warnings: list[str] = []
+    if request.cpu is not None:
+        os.sched_setaffinity(0, {request.cpu})
+    runtime, period = _read_int(_RT_RUNTIME), _read_int(_RT_PERIOD)
+    isolated = _isolated()
+    busy_poll = request.busy_poll
+    locked = False
+    policy, priority = "SCHED_OTHER", 0
+    if request.priority is not None:
+        if busy_poll:
+            why = busy_poll_refusal(request.priority, request.cpu, isolated, runtime)
+            if why is not None:
+                warnings.append(why)
+                busy_poll = False
+        why_not_locked = _mlockall()
+        locked = why_not_locked is None
+        if why_not_locked:
+            warnings.append(why_not_locked)
+        try:
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(request.priority))
+        except PermissionError as exc:
+            raise RealtimeError(f"--realtime: not permitted to run under SCHED_FIFO "
+                                f"({exc.strerror}); {HOW_TO_GRANT}") from exc
+        policy, priority = "SCHED_FIFO", request.priority
+    return RealtimeState(policy=policy, priority=priority,
+                         cpus=tuple(sorted(os.sched_getaffinity(0))), memory_locked=locked,
+                         busy_poll=busy_poll, rt_runtime_us=runtime, rt_period_us=period,
+                         isolated_cpus=isolated, warnings=tuple(warnings))
+
+
+def release(state: RealtimeState) -> None:
+    """Back to normal scheduling after the loop, so that what follows (a report, a plot
+    that takes seconds) does not hold a real-time priority."""
+    if state.policy == "SCHED_FIFO":
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """``--realtime[=PRIO]`` and ``--cpu N``, the same on both CLIs."""
+    parser.add_argument("--realtime", nargs="?", type=int, const=DEFAULT_PRIORITY,
+                        default=None, metavar="PRIO",
+                        help="run the loop under SCHED_FIFO at priority PRIO (default "
+                             f"{DEFAULT_PRIORITY}) with its memory locked; needs "
+                             "CAP_SYS_NICE or an rtprio limit (the error says how)")
+    parser.add_argument("--cpu", type=int, default=None, metavar="N",
+                        help="run on CPU N only (with --realtime: a core of its own, "
+                             "isolcpus=N, lets it poll the bus)")
+
+
+def request_from(args: argparse.Namespace, busy_poll: bool = False) -> RealtimeRequest:
+    """The request of :func:`add_arguments`' options."""
+    return RealtimeRequest(priority=getattr(args, "realtime", None),
+                           cpu=getattr(args, "cpu", None), busy_poll=busy_poll)

@@ -1,0 +1,166 @@
+"""Real-time scheduling (--realtime, --cpu) and telling a starved CPU from a valve fault."""
+
+import json
+import os
+import subprocess
+import sys
+
+import pytest
+
+from gateway.timing import FLAG_CPU_STARVED, READ_FLOOR_DRIFT, LoopStats
+from gateway.verdict import Cause, verdict
+from hydraulic_hil_dbc import realtime
+from hydraulic_hil_dbc.realtime import (HOW_TO_GRANT, RealtimeError, RealtimeRequest,
+                                        busy_poll_refusal, parse_cpu_list)
+from simrig import SimRig
+
+
+def test_cpu_lists_read_as_the_kernel_writes_them():
+    assert parse_cpu_list("") == () and parse_cpu_list("\n") == ()
+    assert parse_cpu_list("0-2,5") == (0, 1, 2, 5)
+    assert parse_cpu_list("3") == (3,)
+    with pytest.raises(ValueError):
+        parse_cpu_list("2-1")
+
+
+def test_busy_polling_under_fifo_needs_an_isolated_core_and_no_throttling():
+    assert busy_poll_refusal(None, None, (), 950000) is None  # normal priority: shared
+    why = busy_poll_refusal(50, None, (1,), -1)
+    assert why and "no --cpu given" in why
+    why = busy_poll_refusal(50, 0, (1,), -1)
+    assert why and "CPU 0 is not isolated" in why
+    why = busy_poll_refusal(50, 1, (1,), 950000)
+    assert why and "throttles real-time tasks (sched_rt_runtime_us = 950000)" in why
+    assert busy_poll_refusal(50, 1, (1,), -1) is None
+
+
+def test_impossible_requests_are_refused_before_anything_runs():
+    cpus = sorted(os.sched_getaffinity(0))
+    with pytest.raises(RealtimeError, match=rf"--cpu 999: not one of the CPUs this process "
+                                            rf"may use \({cpus[0]}"):
+        realtime.check(RealtimeRequest(cpu=999))
+    with pytest.raises(RealtimeError, match=r"--realtime 0: a SCHED_FIFO priority is 1\.\.99"):
+        realtime.check(RealtimeRequest(priority=0))
+    realtime.check(RealtimeRequest(priority=99, cpu=cpus[0]))
+
+
+def test_a_missing_privilege_is_one_error_that_says_how_to_grant_it(monkeypatch):
+    def refuse(*_):
+        raise PermissionError(1, "Operation not permitted")
+
+    monkeypatch.setattr(realtime.os, "sched_setscheduler", refuse)
+    monkeypatch.setattr(realtime, "_mlockall", lambda: None)  # not this test process's pages
+    with pytest.raises(RealtimeError) as info:
+        realtime.apply(RealtimeRequest(priority=50))
+    assert str(info.value).startswith("--realtime: not permitted to run under SCHED_FIFO "
+                                      "(Operation not permitted); grant it with one of: ")
+    assert "setcap cap_sys_nice" in str(info.value) and HOW_TO_GRANT in str(info.value)
+
+
+def test_fifo_busy_polling_without_a_core_of_its_own_is_downgraded_with_a_warning(monkeypatch):
+    set_to = []
+    monkeypatch.setattr(realtime.os, "sched_setscheduler", lambda *a: set_to.append(a))
+    monkeypatch.setattr(realtime, "_mlockall", lambda: None)
+    monkeypatch.setattr(realtime, "_isolated", lambda: ())
+    state = realtime.apply(RealtimeRequest(priority=40, busy_poll=True))
+    assert set_to and set_to[0][2].sched_priority == 40
+    assert state.policy == "SCHED_FIFO" and state.priority == 40 and state.memory_locked
+    assert state.busy_poll is False
+    assert len(state.warnings) == 1 and state.warnings[0].startswith(
+        "busy polling off under SCHED_FIFO (no --cpu given)")
+    # Without --realtime the fair scheduler shares the core: polling stays.
+    assert realtime.apply(RealtimeRequest(busy_poll=True)).busy_poll is True
+
+
+def test_realtime_in_a_process_of_its_own_is_in_force_or_refused_with_the_way_to_grant_it():
+    """For real, in a child process (never this one): SCHED_FIFO, memory locked, one CPU,
+    read back from the kernel; where the privilege is missing, the one-line error."""
+    cpu = min(os.sched_getaffinity(0))
+    code = ("import json, os\n"
+            "from hydraulic_hil_dbc import realtime\n"
+            "try:\n"
+            f"    s = realtime.apply(realtime.RealtimeRequest(priority=10, cpu={cpu}))\n"
+            "except realtime.RealtimeError as e:\n"
+            "    print(json.dumps({'error': str(e)})); raise SystemExit\n"
+            "print(json.dumps({**s.as_dict(), 'kernel_policy': os.sched_getscheduler(0),\n"
+            "    'kernel_priority': os.sched_getparam(0).sched_priority,\n"
+            "    'kernel_cpus': sorted(os.sched_getaffinity(0)),\n"
+            "    'locked_kb': [int(l.split()[1]) for l in open('/proc/self/status')\n"
+            "                  if l.startswith('VmLck')][0],\n"
+            "    'after_release': (realtime.release(s), os.sched_getscheduler(0))[1]}))\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 0, r.stderr
+    doc = json.loads(r.stdout)
+    if "error" in doc:
+        assert doc["error"].startswith("--realtime: not permitted") and "setcap" in doc["error"]
+        return
+    assert doc["policy"] == "SCHED_FIFO" and doc["kernel_policy"] == os.SCHED_FIFO
+    assert doc["priority"] == doc["kernel_priority"] == 10
+    assert doc["cpus"] == doc["kernel_cpus"] == [cpu]
+    assert doc["memory_locked"] is (doc["locked_kb"] > 0)
+    assert doc["after_release"] == os.SCHED_OTHER  # the report and plot at normal priority
+
+
+def test_a_read_is_late_by_its_excess_over_the_quickest_whatever_the_stamp_clock():
+    st = LoopStats(period_s=1e-3)
+    offset = 12.5  # an adapter whose time stamps run 12.5 s behind the host's clock
+    assert not st.on_read(offset + 80e-6, 100.0)
+    assert not st.on_read(offset + 60e-6, 100.001)  # the new quickest
+    assert not st.on_read(offset + 400e-6, 100.002)
+    assert st.on_read(offset + 60e-6 + 0.6e-3, 100.003)  # 0.6 ms beyond: late
+    assert st.reads_late == 1
+    assert st.read_delay_s[-1] == pytest.approx(0.6e-3)
+    # A stamp clock drifting slower than READ_FLOOR_DRIFT never reads as late.
+    st = LoopStats(period_s=1e-3)
+    drift = 0.5 * READ_FLOOR_DRIFT
+    assert not any(st.on_read(drift * k, float(k)) for k in range(0, 10000, 7))
+
+
+def test_a_gateway_without_a_cpu_stops_naming_the_cpu_not_the_valve():
+    """Three 60 ms spans in which the gateway gets no CPU (SimRig's stalls): the valve,
+    short of commands, goes to null; the gateway, reading its backlog, sees that its
+    samples waited and says CPU starvation, in the error, the report, the status frame
+    and the verdict."""
+    rig = SimRig(stalls=((3.0, 3.06), (3.5, 3.56), (4.0, 4.06)))
+    try:
+        report = rig.run(5.0).report()
+    finally:
+        rig.close()
+    loop = report["loop"]
+    assert report["error"].startswith("CPU starvation, not a valve fault: this process read")
+    assert "up to 60.0 ms" in report["error"] and "--realtime" in report["error"]
+    assert loop["valve_faults"] == loop["valve_faults_starved"] == 3
+    assert loop["samples_read_late"] >= 150 and loop["read_delay_us"]["max"] >= 59000
+    assert loop["first_events_s"]["read_late"] == pytest.approx(3.06, abs=1e-3)
+    flagged = [p.k for p in rig.periods if p.status and p.status[1] & FLAG_CPU_STARVED]
+    assert flagged and min(flagged) * rig.period_s >= 3.06 - 1e-9
+    assert not [k for k in flagged if k * rig.period_s < 3.0]  # none before the first
+    v = verdict(report)
+    assert v.cause is Cause.CPU_STARVATION and "samples read late, up to 60.0 ms" in v.line
+
+
+def test_the_same_valve_fault_with_the_cpu_there_is_the_valve():
+    from plant_emulator.faults import Fault
+
+    rig = SimRig(faults=(Fault("ignore_commands", "", 3.0, 3.5),))
+    try:
+        report = rig.run(4.0).report()
+    finally:
+        rig.close()
+    assert report["error"] == "the valve did not follow its commands 3 times: stopped"
+    assert report["loop"]["valve_faults_starved"] == 0
+    assert report["loop"]["samples_read_late"] == 0
+
+
+def test_the_clis_refuse_impossible_realtime_options_in_one_line(capsys):
+    from gateway.cli import main as gateway_main
+    from plant_emulator.cli import main as plant_main
+
+    for main, argv in ((gateway_main, ["run", "-i", "virtual", "-c", "rt", "--duration", "1"]),
+                       (plant_main, ["run", "-i", "virtual", "-c", "rt", "--duration", "1"])):
+        assert main([*argv, "--realtime", "0"]) == 2
+        assert capsys.readouterr().err == \
+            "error: --realtime 0: a SCHED_FIFO priority is 1..99\n"
+        assert main([*argv, "--cpu", "4096"]) == 2
+        assert capsys.readouterr().err.startswith("error: --cpu 4096: not one of the CPUs")
