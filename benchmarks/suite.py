@@ -35,7 +35,8 @@ the ratio (peer / ours) holds on a noisy machine where the absolute figures do n
 CPU-bound processes at normal priority (and, with ``--flood HZ``, a third node sending
 frames of unknown IDs at that rate), once by default, once with ``--realtime`` on both
 processes, once with ``--realtime --busy-poll`` (downgraded on a machine without an
-isolated core), each beside the machine's floor under the same load (the 1 ms sleeper,
+isolated core), once with ``--realtime`` and each process on a CPU of its own (``--cpu``:
+the gateway on 1, the emulator on 0), each beside the machine's floor under the same load (the 1 ms sleeper,
 at normal priority and under SCHED_FIFO).
 """
 
@@ -559,7 +560,8 @@ def _hogs(n: int) -> list[subprocess.Popen]:
 #: The load plan's loops: (gateway run arguments, plant-emulator run arguments).
 LOAD_CASES = {"default": ((), ""),
               "realtime": (("--realtime",), "--realtime"),
-              "realtime_busy_poll": (("--realtime", "--busy-poll"), "--realtime")}
+              "realtime_busy_poll": (("--realtime", "--busy-poll"), "--realtime"),
+              "realtime_pinned": (("--realtime", "--cpu", "1"), "--realtime --cpu 0")}
 
 
 def bench_load(duration_s: float, hogs: int, flood_hz: float = 0.0) -> dict:
