@@ -41,7 +41,9 @@ def _run(argv: list[str], cwd: Path, timeout: float = 120.0) -> dict:
     err = [ln for ln in r.stderr.splitlines() if ln.strip()]
     out = [ln for ln in r.stdout.splitlines() if ln.strip()]
     errors = [ln for ln in err if ln.startswith("error: ")]
-    line = errors[-1] if errors else (err[-1] if err else (out[-1] if out else ""))
+    cut = [ln for ln in out if ": cut short:" in ln]  # analyze's truncated-log line
+    line = errors[-1] if errors else cut[-1].strip() if cut else \
+        (err[-1] if err else (out[-1] if out else ""))
     return {"rc": r.returncode, "line": line, "traceback": "Traceback" in r.stderr,
             "wall_s": round(time.monotonic() - t0, 2)}
 
@@ -126,8 +128,8 @@ def main() -> int:
     args = ap.parse_args()
     with tempfile.TemporaryDirectory(prefix="bad-input-") as d:
         tmp = Path(d)
-        # A real log to cut: a 2 s lockstep demo on python-can's virtual bus.
-        subprocess.run([_bin("gateway"), "demo", "--duration", "2", "--mode", "lockstep",
+        # A real log to cut: a 6 s lockstep demo on python-can's virtual bus.
+        subprocess.run([_bin("gateway"), "demo", "--duration", "6", "--mode", "lockstep",
                         "--out", str(tmp / "demo")], check=True, capture_output=True)
         data = (tmp / "demo" / "traffic.blf").read_bytes()
         (tmp / "half.blf").write_bytes(data[:len(data) // 2])

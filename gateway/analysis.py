@@ -1160,6 +1160,7 @@ class LogResult:
     error: str | None = None
     wall_s: float = 0.0
     frames: int = 0
+    truncated: str | None = None  # how the file shows it was cut short, if it does
 
 
 def analyze_log(path: str, dbc: str | None = None, config: str = "default",
@@ -1172,6 +1173,7 @@ def analyze_log(path: str, dbc: str | None = None, config: str = "default",
     from .recording import build_runs, read_frames
 
     start = time.perf_counter()
+    frames = None
     try:
         cfg = load_config(config)
         codec = GatewayCodec(load_dbc(dbc))
@@ -1186,8 +1188,12 @@ def analyze_log(path: str, dbc: str | None = None, config: str = "default",
             out.append(analyze_run(run, cfg, part))
             done += len(run)
     except (GatewayError, ValueError, OSError) as exc:
-        return LogResult(path, error=str(exc), wall_s=time.perf_counter() - start)
-    return LogResult(path, tuple(out), None, time.perf_counter() - start, len(frames))
+        cut = None if frames is None else frames.truncated
+        return LogResult(path, error=str(exc) + (f" (the file is truncated: {cut})"
+                                                 if cut else ""),
+                         wall_s=time.perf_counter() - start, truncated=cut)
+    return LogResult(path, tuple(out), None, time.perf_counter() - start, len(frames),
+                     frames.truncated)
 
 
 def analyze_logs(paths: list[str], dbc: str | None = None, config: str = "default",
@@ -1256,6 +1262,10 @@ def table(results: list[LogResult]) -> str:
     if notes:
         lines += ["", "disturbed spans (sample time; left out of the batch fit):"]
         lines += ["  " + n for n in notes]
+    cut = [f"  {Path(r.path).name}: {r.truncated}" for r in results
+           if r.truncated and r.error is None]
+    if cut:
+        lines += ["", "truncated logs (analysed up to where they end):", *cut]
     return "\n".join(lines)
 
 
@@ -1299,7 +1309,9 @@ def markdown_report(results: list[LogResult], plots: dict[str, str]) -> str:
                     f"{s['samples']} samples ({s['duration_s']:.1f} s, plant clock "
                     f"{s['plant_clock']}); {s['usable_samples']} used by the fits, "
                     f"{s['fit']['force']['rows']} of them with the boom moving for the "
-                    f"force regression; analysed in {res.wall_s:.1f} s.", "",
+                    f"force regression; analysed in {res.wall_s:.1f} s."
+                    + (f" **The file is truncated:** {res.truncated}." if res.truncated
+                       else ""), "",
                     "| parameter | batch | ± 95 % | of which quantisation | true | error "
                     "| online replay (final) | online in log (final) | converged after (s) |",
                     "|---|---|---|---|---|---|---|---|---|"]

@@ -653,7 +653,8 @@ def _cmd_analyze(args: argparse.Namespace) -> int:
             plots[a.source] = str(out)
     if args.json:
         doc = {"logs": [{"path": r.path, "error": r.error, "wall_time_s": r.wall_s,
-                         "frames": r.frames, "runs": [a.summary() for a in r.analyses]}
+                         "frames": r.frames, "truncated": r.truncated,
+                         "runs": [a.summary() for a in r.analyses]}
                         for r in results]}
         Path(args.json).write_text(json.dumps(doc, indent=2))
     if args.report:

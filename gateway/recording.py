@@ -36,7 +36,7 @@ import os
 from array import array
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
 import can
 import numpy as np
@@ -72,13 +72,48 @@ class Frames:
     key: np.ndarray  # uint32: the CAN ID; bit 31 set for extended IDs; remote/error: _OTHER
     dlc: np.ndarray  # uint8: payload length
     data: np.ndarray  # (n, 8) uint8, zero-padded
+    truncated: str | None = None  # how the file shows it was cut short (_truncation)
 
     def __len__(self) -> int:
         return len(self.key)
 
     def slice(self, lo: int, hi: int) -> "Frames":
         return Frames(self.path, self.timestamp_s[lo:hi], self.key[lo:hi], self.dlc[lo:hi],
-                      self.data[lo:hi])
+                      self.data[lo:hi], self.truncated)
+
+
+#: Text log formats python-can writes a line a frame (the last line ends in a newline).
+_TEXT_SUFFIXES = (".asc", ".log", ".csv", ".trc", ".txt")
+#: python-can's BLF header, before any object: a file of only this was never closed.
+_BLF_HEADER_SIZE = 144
+
+
+def _truncation(path: str, reader: Any, size: int, n: int) -> str | None:
+    """How a log file shows that it was cut short (a logger killed, a copy broken off),
+    or None: a BLF shorter than the size its header gives (written when it is closed),
+    or with no size at all; a text log whose last line has no line end, an ASC log
+    without its closing ``End TriggerBlock``. ``n``: the frames read from it."""
+    where = f"it ends after frame {n}"
+    suffix = Path(path).suffix.lower()
+    if suffix == ".blf":
+        declared = getattr(reader, "file_size", None)
+        if not isinstance(declared, int):
+            return None
+        if declared <= _BLF_HEADER_SIZE < size:
+            return f"not closed by its writer (the BLF header gives no size); {where}"
+        if size < declared:
+            return f"cut short: {size} of the {declared} bytes its header gives; {where}"
+        return None
+    if suffix not in _TEXT_SUFFIXES or size == 0:
+        return None
+    with open(path, "rb") as f:
+        f.seek(max(0, size - 256))
+        tail = f.read()
+    if not tail.endswith(b"\n"):
+        return f"its last line is cut (no line end at byte {size}); {where}"
+    if suffix == ".asc" and b"End TriggerBlock" not in tail:
+        return f"no End TriggerBlock (its writer did not close it); {where}"
+    return None
 
 
 def _position(reader) -> int | None:
@@ -137,11 +172,14 @@ def read_frames(path: str | Path, progress: Callable[[float], None] | None = Non
                     if pos is not None and size:
                         progress(min(pos / size, 1.0))
     except Exception as exc:  # each reader raises its own kinds on a bad record
-        raise LogError(f"{path}: cannot read frame {n + 1} "
-                       f"(after {n} good frames): {type(exc).__name__}: {exc}") from exc
+        if _truncation(path, reader, size, n) is None:
+            raise LogError(f"{path}: cannot read frame {n + 1} "
+                           f"(after {n} good frames): {type(exc).__name__}: {exc}") from exc
+        # A file cut short ends in half a record: what came before it is kept.
     return Frames(path, np.frombuffer(ts, dtype=np.float64), np.frombuffer(keys, np.uint32),
                   np.frombuffer(dlcs, np.uint8),
-                  np.frombuffer(bytes(data), np.uint8).reshape(-1, 8))
+                  np.frombuffer(bytes(data), np.uint8).reshape(-1, 8),
+                  _truncation(path, reader, size, n))
 
 
 @dataclass(frozen=True)

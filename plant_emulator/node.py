@@ -386,7 +386,9 @@ class Emulator:
         gc.freeze()
         gc.disable()
         try:
-            self._periods(stop, start)
+            # The first deadline from now: the collection above took tens of ms, which
+            # period 0 would otherwise have been late by.
+            self._periods(stop, max(start, self.clock()))
         finally:
             if automatic:
                 gc.enable()

@@ -83,6 +83,54 @@ def test_every_format_gives_the_same_estimates(logs, tmp_path, suffix):
     assert sb["online"]["reproduced"] and sb["samples"] == sa["samples"] == 10000
 
 
+def test_a_truncated_log_is_analysed_to_its_end_and_said_to_be_truncated(logs, tmp_path,
+                                                                           capsys):
+    """A BLF cut at 60 % (a logger killed, a copy broken off), a BLF never closed (its
+    header without a size), a .log whose last line is cut, an .asc without its closing
+    line: each analysed as far as it goes, and named truncated, with the frame where it
+    ends, in the result, the table and the JSON. The whole files are not."""
+    src = (logs / "short.blf").read_bytes()
+    cut = tmp_path / "cut.blf"
+    cut.write_bytes(src[:int(len(src) * 0.6)])
+    unclosed = tmp_path / "unclosed.blf"
+    # The header's file size (bytes 16-23) back to the bare header's, as python-can
+    # writes it when it opens the file and corrects it when it closes it.
+    unclosed.write_bytes(src[:16] + (144).to_bytes(8, "little") + src[24:])
+    text = {}
+    for suffix in (".log", ".asc"):
+        whole = tmp_path / f"whole{suffix}"
+        with can.LogReader(str(logs / "short.blf")) as reader, can.Logger(str(whole)) as w:
+            for msg in reader:
+                w(msg)
+        text[suffix] = whole
+    lines = text[".log"].read_text().splitlines(keepends=True)
+    (tmp_path / "cut.log").write_text("".join(lines[:-1]) + lines[-1][:15])
+    asc = text[".asc"].read_text()
+    (tmp_path / "cut.asc").write_text(asc[:asc.rindex("End TriggerBlock")])
+    for path in (logs / "short.blf", text[".log"], text[".asc"]):
+        assert analyze_log(str(path)).truncated is None, path
+    expect = {"cut.blf": f"cut short: {int(len(src) * 0.6)} of the {len(src)} bytes its "
+                         "header gives; it ends after frame ",
+              "unclosed.blf": "not closed by its writer (the BLF header gives no size); "
+                              "it ends after frame ",
+              "cut.log": "its last line is cut (no line end at byte ",
+              "cut.asc": "no End TriggerBlock (its writer did not close it); it ends after "
+                         "frame "}
+    for name, said in expect.items():
+        res = analyze_log(str(tmp_path / name))
+        assert res.truncated is not None and res.truncated.startswith(said), (name, res)
+        assert res.error is None or "the file is truncated" in res.error, res.error
+    res = analyze_log(str(cut))
+    assert res.error is None and 0 < res.analyses[0].summary()["samples"] < 10000
+    out = tmp_path / "a.json"
+    assert main(["analyze", str(cut), str(logs / "short.blf"), "--json", str(out)]) == 0
+    table = capsys.readouterr().out
+    assert "truncated logs (analysed up to where they end):" in table
+    assert f"  cut.blf: cut short: {int(len(src) * 0.6)} of the" in table
+    logs_doc = json.loads(out.read_text())["logs"]
+    assert logs_doc[0]["truncated"].startswith("cut short") and logs_doc[1]["truncated"] is None
+
+
 def _frames(path):
     with can.LogReader(str(path)) as reader:
         return list(reader)

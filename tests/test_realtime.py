@@ -164,3 +164,23 @@ def test_the_clis_refuse_impossible_realtime_options_in_one_line(capsys):
             "error: --realtime 0: a SCHED_FIFO priority is 1..99\n"
         assert main([*argv, "--cpu", "4096"]) == 2
         assert capsys.readouterr().err.startswith("error: --cpu 4096: not one of the CPUs")
+
+
+def test_the_emulator_books_its_own_lateness_every_period():
+    import can
+
+    from plant_emulator.node import start_in_thread
+
+    bus = can.Bus(interface="virtual", channel=f"own-timing-{os.getpid()}")
+    try:
+        thread, _, emulator = start_in_thread(bus, mode="realtime", duration_s=0.3)
+        thread.join(timeout=60)
+    finally:
+        bus.shutdown()
+    st = emulator.stats
+    assert st.periods == len(st.send_late_s) == 300
+    own = st.as_dict()["own_timing"]
+    assert own["send_late_us"]["max"] == pytest.approx(max(st.send_late_s) * 1e6)
+    assert own["late_periods"] == sum(x > 0.5e-3 for x in st.send_late_s)
+    assert 0 <= own["overruns"] <= st.periods  # a period more than one behind: skipped
+    assert st.send_late_s[0] < 0.02  # the collector's pause before the loop is not period 0's
