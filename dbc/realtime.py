@@ -208,16 +208,16 @@ def apply(request: RealtimeRequest) -> RealtimeState:
             if why is not None:
                 warnings.append(why)
                 busy_poll = False
-        why_not_locked = _mlockall()
-        locked = why_not_locked is None
-        if why_not_locked:
-            warnings.append(why_not_locked)
         try:
             os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(request.priority))
         except PermissionError as exc:
             raise RealtimeError(f"--realtime: not permitted to run under SCHED_FIFO "
                                 f"({exc.strerror}); {HOW_TO_GRANT}") from exc
         policy, priority = "SCHED_FIFO", request.priority
+        why_not_locked = _mlockall()
+        locked = why_not_locked is None
+        if why_not_locked:
+            warnings.append(why_not_locked)
     return RealtimeState(policy=policy, priority=priority,
                          cpus=tuple(sorted(os.sched_getaffinity(0))), memory_locked=locked,
                          busy_poll=busy_poll, rt_runtime_us=runtime, rt_period_us=period,

@@ -90,6 +90,8 @@ class EmulatorStats:
     send_late_s: array = field(default_factory=lambda: array("d"))
     #: Periods it fell more than one period behind and restarted its clock from now.
     overruns: int = 0
+    #: Null entries (no command for null_after periods) while its own clock slipped.
+    null_entries_own_lateness: int = 0
     #: What ``--realtime`` / ``--cpu`` put in force (hydraulic_hil_dbc.realtime).
     realtime: dict | None = None
 
@@ -109,15 +111,18 @@ class EmulatorStats:
     def own_timing(self) -> dict:
         """The emulator's own clock: its sensor frames' lateness after each period's
         deadline (p50, p99, max in us), the periods sent more than half a period late,
-        and the overruns (more than a period behind: periods lost)."""
+        the overruns (more than a period behind: periods lost), and the null entries
+        during which its own clock slipped (its CPU, not the gateway's silence)."""
         late = np.asarray(self.send_late_s) * 1e6
         if not len(late):
-            return {"send_late_us": None, "late_periods": 0, "overruns": self.overruns}
+            return {"send_late_us": None, "late_periods": 0, "overruns": self.overruns,
+                    "null_entries_own_lateness": self.null_entries_own_lateness}
         p50, p99 = np.percentile(late, [50, 99])
         return {"send_late_us": {"p50": float(p50), "p99": float(p99),
                                  "max": float(late.max())},
                 "late_periods": int((late > 0.5 * self.period_s * 1e6).sum()),
-                "overruns": self.overruns}
+                "overruns": self.overruns,
+                "null_entries_own_lateness": self.null_entries_own_lateness}
 
     def as_dict(self) -> dict:
         return {"periods": self.periods, "commands": self.commands,
@@ -308,8 +313,16 @@ class Emulator:
                 self._u = 0.0
                 self._state = STATE_NULL
                 self.stats.null_entries += 1
-                log.info("no valid valve command for %d periods: spool to null",
-                         self._since_command)
+                # Its own clock slipping over those periods (a starved emulator) is not
+                # the gateway's silence: said, and counted apart.
+                recent = self.stats.send_late_s[-self._since_command:]
+                own = max(recent, default=0.0)
+                if own > 0.5 * self.period_s:
+                    self.stats.null_entries_own_lateness += 1
+                log.info("no valid valve command for %d periods: spool to null%s",
+                         self._since_command,
+                         f" (this emulator itself ran up to {own * 1e3:.1f} ms late: "
+                         f"its CPU, not the gateway)" if own > 0.5 * self.period_s else "")
         stuck = self.faults.stuck_spool_v()
         self.plant.advance(self._u if stuck is None else stuck, self.period_s)
         self._k += 1

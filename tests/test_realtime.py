@@ -184,3 +184,27 @@ def test_the_emulator_books_its_own_lateness_every_period():
     assert own["late_periods"] == sum(x > 0.5e-3 for x in st.send_late_s)
     assert 0 <= own["overruns"] <= st.periods  # a period more than one behind: skipped
     assert st.send_late_s[0] < 0.02  # the collector's pause before the loop is not period 0's
+
+
+def test_a_null_entry_while_the_emulator_itself_ran_late_is_booked_as_its_own():
+    """No command for null_after periods: the valve goes to null either way; when the
+    emulator's own frames went out late over those periods, that is its CPU, said so."""
+    import can
+
+    from plant_emulator.codec import STATE_FOLLOWING, PlantCodec, load_dbc
+    from plant_emulator.node import Emulator, EmulatorOptions
+    from plant_emulator.sensors import make_plant
+
+    bus = can.Bus(interface="virtual", channel=f"own-null-{os.getpid()}")
+    try:
+        for late_s, own in ((0.0, 0), (0.004, 1)):
+            em = Emulator(bus, PlantCodec(load_dbc()), make_plant("ideal", 0, None),
+                          EmulatorOptions(mode="realtime", null_after_periods=10))
+            em._state = STATE_FOLLOWING  # as after a first command
+            for _ in range(10):
+                em.stats.send_late_s.append(late_s)  # what _periods books each period
+                em.advance()
+            assert em.stats.null_entries == 1
+            assert em.stats.own_timing()["null_entries_own_lateness"] == own
+    finally:
+        bus.shutdown()
