@@ -1,5 +1,6 @@
-"""What both processes share that is not logic: the contract's files, and where compiled
-code is cached.
+"""What both processes share that is not control or plant logic: the contract's files,
+the E2E rule (:mod:`hydraulic_hil_dbc.e2e`), real-time scheduling
+(:mod:`hydraulic_hil_dbc.realtime`), and where compiled code is cached.
 
 A package (installed as ``hydraulic_hil_dbc``) so that a wheel carries the DBC files,
 device profiles and EDS, and both sides find them wherever the project is installed.
