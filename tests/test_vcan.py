@@ -21,6 +21,7 @@ import pytest
 from gateway.analysis import analyze_log
 from gateway.codec import DEFAULT_DBC
 from gateway.config import load_config
+from gateway.node import GatewayOptions
 from gateway.simulate import simulate
 from plant_emulator.sensors import make_plant
 
@@ -470,14 +471,22 @@ def test_cia408_valve_over_socketcan(tmp_path):
                                  ("--dbc", "dbc/cia408_valve.dbc"), wait_for=" 710#")
     frames = list(can.LogReader(str(capture)))
     beats = [m.timestamp for m in frames if m.arbitration_id == 0x710]
-    print(f"{len(beats)} heartbeats, largest gap {1e3 * max(np.diff(beats)):.0f} ms")
+    # The heartbeat comes from the guest kernel's timer (the broadcast manager): a gap
+    # in it is the whole VM stopped. One longer than the gateway's lockstep timeout
+    # (0.5 s) is, to any gateway, a plant gone silent: a safe state each, rightly.
+    stalls = int((np.diff(beats) > GatewayOptions().lockstep_timeout_s).sum())
+    print(f"{len(beats)} heartbeats, largest gap {1e3 * max(np.diff(beats)):.0f} ms, "
+          f"{stalls} VM stalls longer than the lockstep timeout")
     assert rep["loop"]["cycles"] == 3000 and rep["loop"]["valve_lost_events"] == 0
-    assert rep["loop"]["safe_state_entries"] == 0 and rep["loop"]["valve_faults"] == 0
+    assert rep["loop"]["valve_faults"] == 0
+    assert rep["loop"]["safe_state_entries"] <= stalls
+    assert rep["loop"]["safe_state_entries"] <= rep["loop"]["stale_events"]  # silence, each
     sim = simulate(load_config(), "diarc", make_plant("dbc", 0), duration, "dbc")
     e_sim = float(np.nanmax(np.abs(sim.error_rad)))
     print(f"max |e|: CiA 408 over vcan0 {rep['tracking']['max_abs_error_rad']:.4e} rad, "
           f"simulate {e_sim:.4e} rad")
-    assert rep["tracking"]["max_abs_error_rad"] <= 2.0 * e_sim
+    if not stalls:  # (a safe state pauses the trajectory: then the track is not the same)
+        assert rep["tracking"]["max_abs_error_rad"] <= 2.0 * e_sim
     nmt = [bytes(m.data) for m in frames if m.arbitration_id == 0]
     assert nmt == [bytes([0x80, 16]), bytes([0x01, 16]), bytes([0x02, 16])]
     assert any(m.arbitration_id == 0x590 for m in frames)  # SDO answers
