@@ -172,14 +172,16 @@ def read_frames(path: str | Path, progress: Callable[[float], None] | None = Non
                     if pos is not None and size:
                         progress(min(pos / size, 1.0))
     except Exception as exc:  # each reader raises its own kinds on a bad record
-        if _truncation(path, reader, size, n) is None:
+        cut = _truncation(path, reader, size, n)
+        if cut is None:
             raise LogError(f"{path}: cannot read frame {n + 1} "
                            f"(after {n} good frames): {type(exc).__name__}: {exc}") from exc
         # A file cut short ends in half a record: what came before it is kept.
+    else:
+        cut = _truncation(path, reader, size, n)
     return Frames(path, np.frombuffer(ts, dtype=np.float64), np.frombuffer(keys, np.uint32),
                   np.frombuffer(dlcs, np.uint8),
-                  np.frombuffer(bytes(data), np.uint8).reshape(-1, 8),
-                  _truncation(path, reader, size, n))
+                  np.frombuffer(bytes(data), np.uint8).reshape(-1, 8), cut)
 
 
 @dataclass(frozen=True)

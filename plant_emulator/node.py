@@ -114,12 +114,10 @@ class EmulatorStats:
         the overruns (more than a period behind: periods lost), and the null entries
         during which its own clock slipped (its CPU, not the gateway's silence)."""
         late = np.asarray(self.send_late_s) * 1e6
-        if not len(late):
-            return {"send_late_us": None, "late_periods": 0, "overruns": self.overruns,
-                    "null_entries_own_lateness": self.null_entries_own_lateness}
-        p50, p99 = np.percentile(late, [50, 99])
-        return {"send_late_us": {"p50": float(p50), "p99": float(p99),
-                                 "max": float(late.max())},
+        spread = None if not len(late) else dict(zip(
+            ("p50", "p99", "max"), (float(v) for v in (*np.percentile(late, [50, 99]),
+                                                       late.max()))))
+        return {"send_late_us": spread,
                 "late_periods": int((late > 0.5 * self.period_s * 1e6).sum()),
                 "overruns": self.overruns,
                 "null_entries_own_lateness": self.null_entries_own_lateness}
@@ -315,14 +313,13 @@ class Emulator:
                 self.stats.null_entries += 1
                 # Its own clock slipping over those periods (a starved emulator) is not
                 # the gateway's silence: said, and counted apart.
-                recent = self.stats.send_late_s[-self._since_command:]
-                own = max(recent, default=0.0)
-                if own > 0.5 * self.period_s:
-                    self.stats.null_entries_own_lateness += 1
+                own = max(self.stats.send_late_s[-self._since_command:], default=0.0)
+                starved = own > 0.5 * self.period_s
+                self.stats.null_entries_own_lateness += starved
                 log.info("no valid valve command for %d periods: spool to null%s",
                          self._since_command,
                          f" (this emulator itself ran up to {own * 1e3:.1f} ms late: "
-                         f"its CPU, not the gateway)" if own > 0.5 * self.period_s else "")
+                         f"its CPU, not the gateway)" if starved else "")
         stuck = self.faults.stuck_spool_v()
         self.plant.advance(self._u if stuck is None else stuck, self.period_s)
         self._k += 1
@@ -401,7 +398,7 @@ class Emulator:
         try:
             # The first deadline from now: the collection above took tens of ms, which
             # period 0 would otherwise have been late by.
-            self._periods(stop, max(start, self.clock()))
+            self._periods(stop, self.clock())
         finally:
             if automatic:
                 gc.enable()
