@@ -185,7 +185,8 @@ def replay(run: Run, cfg: GatewayConfig, progress: Callable[[float], None] | Non
     for i, (k, steps, q, w, p1, p2, ps, held, control) in enumerate(zip(*cols)):
         row = i
         sensed = cycle.follow(Measurement(k * period, q, None if math.isnan(w) else w,
-                                          p1, p2, ps, steps), control, held)
+                                          p1, p2, None if math.isnan(ps) else ps, steps),
+                              control, held)
         why = sensed.implausible
         if why is None:
             if i == 0 or steps > MAX_DELTA_COUNTER:
@@ -615,7 +616,9 @@ def stuck_rows(run: Run, cfg: GatewayConfig) -> dict[str, np.ndarray]:
         else:
             travel = np.maximum.reduceat(q, starts) - np.minimum.reduceat(q, starts)
             v = x[starts]
-            held = ~((tank * 1.01 < v) & (v < run.pressure_supply_pa[starts] * 0.99))
+            supply = run.pressure_supply_pa[starts]  # NaN: no supply transmitter
+            supply = np.where(np.isnan(supply), cfg.actuator.supply_pressure_pa, supply)
+            held = ~((tank * 1.01 < v) & (v < supply * 0.99))
             bad = (travel >= sup.stuck_travel_rad) & ~held
         mask = np.zeros(n, dtype=bool)
         for lo, hi in zip(starts[bad].tolist(), ends[bad].tolist()):
@@ -1146,11 +1149,13 @@ class LogResult:
 
 
 def analyze_log(path: str, dbc: str | None = None, config: str = "default",
-                progress: Callable[[float], None] | None = None) -> LogResult:
+                progress: Callable[[float], None] | None = None,
+                profile: str | None = None) -> LogResult:
     """Read, rebuild and analyse every run of one log file; errors are returned, not
     raised, so that one bad file among many is a row of the table (picklable: this is
-    what ``--jobs`` processes and Dask workers run)."""
-    from .codec import GatewayCodec, load_dbc
+    what ``--jobs`` processes and Dask workers run). ``profile``: the device profile
+    the gateway ran with (default: the project's, on ``dbc``)."""
+    from .codec import open_codec
     from .config import GatewayError, load_config
     from .recording import build_runs, read_frames
 
@@ -1158,7 +1163,7 @@ def analyze_log(path: str, dbc: str | None = None, config: str = "default",
     frames = None
     try:
         cfg = load_config(config)
-        codec = GatewayCodec(load_dbc(dbc))
+        codec = open_codec(profile, dbc)
         read_part = None if progress is None else (lambda f: progress(0.5 * f))
         frames = read_frames(path, read_part)
         runs = build_runs(frames, codec, cfg)
@@ -1180,7 +1185,8 @@ def analyze_log(path: str, dbc: str | None = None, config: str = "default",
 
 def analyze_logs(paths: list[str], dbc: str | None = None, config: str = "default",
                  jobs: int = 1, scheduler: str | None = None,
-                 progress: Callable[[float], None] | None = None) -> list[LogResult]:
+                 progress: Callable[[float], None] | None = None,
+                 profile: str | None = None) -> list[LogResult]:
     """:func:`analyze_log` for every path, in the order given.
 
     ``jobs`` > 1 runs that many processes on this machine; ``scheduler`` (a Dask
@@ -1194,9 +1200,10 @@ def analyze_logs(paths: list[str], dbc: str | None = None, config: str = "defaul
         for i, p in enumerate(paths):
             part = None if progress is None else \
                 (lambda f, i=i: progress((i + f) / len(paths)))
-            results.append(analyze_log(p, dbc, config, part))
+            results.append(analyze_log(p, dbc, config, part, profile))
         return results
-    return parallel_map(analyze_log, paths, jobs, scheduler, progress, dbc=dbc, config=config)
+    return parallel_map(analyze_log, paths, jobs, scheduler, progress, dbc=dbc, config=config,
+                        profile=profile)
 
 
 def _fmt(v: float | None, spec: str = ".5g") -> str:

@@ -410,13 +410,9 @@ def _stop_on_signals() -> threading.Event:
 def _codec(args: argparse.Namespace) -> "GatewayCodec":
     """The codec of ``--profile`` (its DBC, or ``--dbc``), else the project's profile
     on ``--dbc``."""
-    from .codec import GatewayCodec, load_dbc
-    from .profile import load_profile
+    from .codec import open_codec
 
-    if getattr(args, "profile", None):
-        profile = load_profile(args.profile, args.dbc)
-        return GatewayCodec(profile.db, profile)
-    return GatewayCodec(load_dbc(args.dbc))
+    return open_codec(getattr(args, "profile", None), args.dbc)
 
 
 def _check_bus(args: argparse.Namespace, duration_s: float,
@@ -698,8 +694,8 @@ def _cmd_analyze(args: argparse.Namespace) -> int:
     # Among several logs a missing one is a row with its error, as an unreadable one is.
     readable = [p for p in args.logs if p not in missing]
     bar = _progress("analyze")
-    found = iter(analyze_logs(readable, args.dbc, args.config, args.jobs, args.scheduler, bar)
-                 if readable else [])
+    found = iter(analyze_logs(readable, args.dbc, args.config, args.jobs, args.scheduler, bar,
+                              args.profile) if readable else [])
     results = [LogResult(p, error=missing[p]) if p in missing else next(found)
                for p in args.logs]
     if bar is not None:
@@ -875,6 +871,7 @@ def build_parser() -> argparse.ArgumentParser:
                                    "batch least squares, with uncertainties.")
     a.add_argument("logs", nargs="+", metavar="LOG", help="log files")
     a.add_argument("--dbc", default=None, help="DBC file (default: the project's)")
+    _add_profile_argument(a)
     a.add_argument("--config", default="default",
                    help="gateway TOML file or preset name the run used (default: default)")
     a.add_argument("--json", help="write the results as JSON to this file")

@@ -47,27 +47,33 @@ _NEEDED = {  # after each message's E2E CRC and counter (dbc/e2e.py names them)
 
 
 class FrameError(GatewayError):
-    """A received frame cannot be used; ``kind`` names the counter it is booked under."""
+    """A received frame cannot be used; ``kind`` names what is wrong with it and
+    ``counted_as`` the count it is booked under (the node's and the log reader's)."""
 
     kind = "malformed"
+    counted_as = "malformed_frames"
 
 
 class UnknownFrameError(FrameError):
     kind = "unknown_id"
+    counted_as = "unknown_frames"
 
 
 class LengthError(FrameError):
     kind = "wrong_dlc"
+    counted_as = "wrong_dlc"
 
 
 class CrcError(FrameError):
     kind = "crc"
+    counted_as = "crc_errors"
 
 
 class CounterError(FrameError):
     """A device's alive counter did not move: the frame is a repeat."""
 
     kind = "counter"
+    counted_as = "alive_counter_repeats"
 
 
 def e2e_crc(frame_id: int, data: bytes | bytearray) -> int:
@@ -768,3 +774,21 @@ class GatewayCodec:
     def encode_estimate(self, counter: int, index: int, value: float) -> bytes:
         return self._build(self.estimate, counter, {
             "EstimateIndex": index, f"Estimate_{PARAMETER_NAMES[index]}": float(value)})
+
+
+def open_codec(profile: str | Path | None = None, dbc: str | Path | None = None) -> GatewayCodec:
+    """The codec of a device profile (its DBC, or ``dbc``), else the project's profile
+    on ``dbc`` (default: the project's DBC): what ``--profile`` and ``--dbc`` mean to
+    every command.
+
+    Raises
+    ------
+    ConfigError
+        The profile or the DBC cannot be read or does not check.
+    """
+    if profile:
+        from .profile import load_profile
+
+        p = load_profile(profile, dbc)
+        return GatewayCodec(p.db, p)
+    return GatewayCodec(load_dbc(dbc))

@@ -43,6 +43,7 @@ from hydraulic_hil_dbc.realtime import lockstep_stall_s
 from hydraulic_hil_dbc.values import (FAULT_BITS, PARAMETER_NAMES, CommandMode, GatewayMode,
                                       ValveState, mode_name)
 
+from .assembler import PAIR_WAIT_PERIODS, Sample, SampleAssembler
 from .codec import (CrcError, DiagnosticFrame, EncoderFrame, FrameError, GatewayCodec,
                     PlantClockFrame, PressureFrame, StopRequestFrame, TruthFrame,
                     ValveStatusFrame)
@@ -52,7 +53,7 @@ from .j1939 import J1939Link
 from .measurement import Measurement
 from .simulate import RunResult, Trace, changes_detected
 from .socketcan import ForeignFrames, kernel_drops, loop_filters
-from .timing import (FRAME_OK, FRAME_OLD, FRAME_REPEAT, MAX_DELTA_COUNTER, FrameMonitor,
+from .timing import (FRAME_OK, FRAME_OLD, FRAME_REPEAT, FrameMonitor,
                      LoopStats, percentiles_us)
 
 if TYPE_CHECKING:
@@ -71,8 +72,6 @@ _NO_SAMPLES = (FAULT_BITS.ENCODER_STALE | FAULT_BITS.PRESSURES_STALE
 #: valve's: a starved gateway sent its commands late or not at all, and a valve that
 #: misses its commands goes to null.
 STARVED_WINDOW_S = 1.0
-PAIR_WAIT_PERIODS = 0.45  # an Encoder frame waits this long for its Pressures frame: they
-# are sent back to back; in-process threads (the virtual bus) can part them by 0.3 T
 FRAME_LOG_LEVEL = 5  # below DEBUG, as python-can does for per-frame messages
 GC_YOUNG_EVERY = 16  # cycles between collections of the collector's youngest generation
 GC_MIDDLE_EVERY = 16  # young collections between collections of the middle generation
@@ -192,7 +191,6 @@ class GatewayNode:
         #: When each kind of trouble first happened (s since the first sample): the
         #: order that :func:`gateway.verdict.verdict` reads the cause from.
         self.first_events_s: dict[str, float] = {}
-        self._first_sample_t: float | None = None
         self.lockstep = False
         self.truth: list[float | None] = [None] * len(PARAMETER_NAMES)
         # The gateway's own diagnostics, when the DBC has them (0: never sent).
@@ -203,14 +201,11 @@ class GatewayNode:
                                            self.period_s)) if codec.estimate else 0
         self.error: str | None = None  # set when the loop stops on an error
         self.stop_request: int | None = None  # a StopRequest's reason, once one came
-        self._pending_enc: tuple[EncoderFrame, float] | None = None
-        self._pending_prs: tuple[PressureFrame, float] | None = None
-        self._last_prs: PressureFrame | None = None  # the last good pressures
+        #: Pairs the sensor frames into samples and numbers them (as the log reader does).
+        self.samples: SampleAssembler[EncoderFrame, PressureFrame] = SampleAssembler(
+            self.period_s, cfg.supervision.pressure_hold_samples, self.counts, self._note)
         self._pair_wait_s = PAIR_WAIT_PERIODS * self.period_s
         self._pair_ids = (codec.encoder.frame_id, codec.pressures.frame_id)
-        self._k = -1  # sample index
-        self._last_sample_counter: int | None = None
-        self._last_sample_t = 0.0  # receive time of the last complete sample
         self._waiting_since: float | None = None
         self._valve_dtc = False  # J1939: the valve's DM1 has an active trouble code
         self._quiet_from = -math.inf  # lockstep: silence counts from here (a stall's end)
@@ -353,10 +348,7 @@ class GatewayNode:
         try:
             frame = self.codec.decode(fid, bytes(msg.data))
         except FrameError as exc:
-            key = {"unknown_id": "unknown_frames", "wrong_dlc": "wrong_dlc",
-                   "crc": "crc_errors", "counter": "alive_counter_repeats"}.get(
-                       exc.kind, "malformed_frames")
-            self.counts[key] += 1
+            self.counts[exc.counted_as] += 1
             if isinstance(exc, CrcError):
                 self._events |= FAULT_BITS.CRC_ERROR
             if fid in self.monitor.tracks:
@@ -369,8 +361,12 @@ class GatewayNode:
                 self._events |= FAULT_BITS.COUNTER_ANOMALY
             if verdict in (FRAME_REPEAT, FRAME_OLD):
                 return  # not fresh: never acted on
-        if isinstance(frame, (EncoderFrame, PressureFrame)):
-            self._on_sensor_frame(frame, t)
+        if isinstance(frame, EncoderFrame):
+            for sample in self.samples.encoder(frame, t):
+                self._cycle(sample)
+        elif isinstance(frame, PressureFrame):
+            for sample in self.samples.pressures(frame, t):
+                self._cycle(sample)
         elif isinstance(frame, ValveStatusFrame):
             self._on_valve_status(frame)
         elif isinstance(frame, PlantClockFrame):
@@ -383,56 +379,6 @@ class GatewayNode:
             self.stop_request = frame.reason
             log.warning("stop requested over the bus (reason %d): valve to null, stopping",
                         frame.reason)
-
-    def _on_sensor_frame(self, frame: EncoderFrame | PressureFrame, t: float) -> None:
-        """Pair the Encoder and Pressures frames of one sample by counter, in either order.
-
-        An Encoder frame whose Pressures frame has not come ``pair_wait`` after it is used
-        with the last good pressures if those are at most ``pressure_hold_samples`` old
-        (hold last value); see :meth:`_resolve_pending`.
-        """
-        if isinstance(frame, PressureFrame):
-            self._last_prs = frame
-            pending = self._pending_enc
-            if pending is not None and pending[0].counter == frame.counter:
-                self._pending_enc = None
-                self._complete(pending[0], frame, pending[1], t)
-                return
-            if self._pending_prs is not None:
-                self.counts["incomplete_samples"] += 1  # its encoder never came
-            self._pending_prs = (frame, t)
-            return
-        if self._pending_enc is not None:  # its pressures did not come in time
-            self._resolve_pending()
-        pending = self._pending_prs
-        self._pending_prs = None
-        if pending is not None and pending[0].counter == frame.counter:
-            self._complete(frame, pending[0], pending[1], t)
-            return
-        if pending is not None:
-            self.counts["incomplete_samples"] += 1
-        self._pending_enc = (frame, t)
-
-    def _complete(self, enc: EncoderFrame, prs: PressureFrame, t_first: float,
-                  t_last: float) -> None:
-        if not self.lockstep and t_last - t_first > 0.5 * self.period_s:
-            self.counts["late_samples"] += 1  # sent together, one waited: stale
-            self._note("late_sample")
-            return
-        self._cycle(enc, prs, t_first)
-
-    def _resolve_pending(self) -> None:
-        """An Encoder frame whose Pressures did not come: hold the last pressures if they
-        are recent enough, or drop the sample."""
-        enc, t_enc = self._pending_enc
-        self._pending_enc = None
-        held = self._last_prs
-        age = None if held is None else (enc.counter - held.counter) % 16
-        if age is not None and 1 <= age <= self.cfg.supervision.pressure_hold_samples:
-            self.counts["held_pressures"] += 1
-            self._cycle(enc, held, t_enc)
-        else:
-            self.counts["incomplete_samples"] += 1
 
     def _on_j1939(self, msg: can.Message) -> bool:
         """A 29-bit frame on a J1939 machine: an address claim or a request is the
@@ -466,7 +412,7 @@ class GatewayNode:
 
     def _on_plant_clock(self, lockstep: bool) -> None:
         if lockstep and not self.lockstep:
-            self.lockstep = True
+            self.lockstep = self.samples.lockstep = True
             for fid in self.monitor.tracks:
                 self.monitor.set_timeout(fid, self.opt.lockstep_timeout_s)
             self._sample_timeout_s = self.opt.lockstep_timeout_s
@@ -536,34 +482,21 @@ class GatewayNode:
                 self.first_events_s[kind] = max(0, self._k) * self.period_s
                 return
             now = self.clock()
-            t0 = self._first_sample_t
+            t0 = self.samples.first_t_s
             self.first_events_s[kind] = max(0.0, now - (now if t0 is None else t0))
 
     # -- one control cycle -----------------------------------------------------------
-    def _cycle(self, enc: EncoderFrame, prs: PressureFrame, rx_t: float) -> None:
+    @property
+    def _k(self) -> int:
+        """The last sample's index (-1 before the first)."""
+        return self.samples.k
+
+    def _cycle(self, s: Sample[EncoderFrame, PressureFrame]) -> None:
+        """One assembled sample: the control cycle, the command sent, the trace."""
         t0 = time.perf_counter()
-        if self._last_sample_counter is None:
-            step = 1
-            self._k = 0
-            self._first_sample_t = rx_t
-        else:
-            step = (enc.counter - self._last_sample_counter) % 16
-            gap, T = rx_t - self._last_sample_t, self.period_s
-            if not self.lockstep and gap > 15.5 * T:
-                step = max(1, round(gap / T))  # the counter has wrapped: the clock says
-            elif step == 0 or (step > MAX_DELTA_COUNTER and gap < 2 * T):
-                self.counts["duplicate_samples"] += 1  # not newer than the last one
-                return
-            # Otherwise the counter says how many samples passed: a sender catching up
-            # after a stall bunches its frames, so arrival times cannot.
-            self._k += step
-        self._last_sample_counter = enc.counter
-        self._last_sample_t = rx_t
+        enc, prs, rx_t, step = s.encoder, s.pressures, s.t_s, s.steps
         self._set(FAULT_BITS.NO_COMPLETE_SAMPLE, False)
-        if step > 1:
-            self.counts["samples_lost"] += step - 1
-            self._note("samples_lost")
-        sample = Measurement(self._k * self.period_s, enc.angle_rad, enc.velocity_rad_s,
+        sample = Measurement(s.k * self.period_s, enc.angle_rad, enc.velocity_rad_s,
                              prs.pressure_a_pa, prs.pressure_b_pa, prs.pressure_supply_pa, step)
         # The sample's own faults are judged by the cycle; the rest are the frames' and
         # the valve's, which this node keeps.
@@ -606,9 +539,10 @@ class GatewayNode:
     def idle(self, now: float) -> None:
         """Nothing left to read at ``now``: settle a sample still waiting for its
         pressures, then check health."""
-        if self._pending_enc is not None and \
-                now - max(self._pending_enc[1], self._quiet_from) >= self._pair_wait_s:
-            self._resolve_pending()
+        pending = self.samples.pending_since
+        if pending is not None and now - max(pending, self._quiet_from) >= self._pair_wait_s:
+            for sample in self.samples.resolve():
+                self._cycle(sample)
         self.check_health(now)
 
     def check_health(self, now: float) -> None:
@@ -650,7 +584,7 @@ class GatewayNode:
             return
         if enc in stale or prs in stale:
             self._note("stale")
-        if now - max(self._last_sample_t, self._quiet_from) > self._sample_timeout_s:
+        if now - max(self.samples.last_t_s, self._quiet_from) > self._sample_timeout_s:
             if not self._conditions & FAULT_BITS.NO_COMPLETE_SAMPLE:
                 self.counts["sample_timeouts"] += 1
                 self._note("stale")
@@ -658,8 +592,8 @@ class GatewayNode:
         if self._conditions & _NO_SAMPLES:
             self._supervise(False)
             give_up = self.cfg.supervision.give_up_s
-            if give_up > 0 and now - self._last_sample_t > give_up:
-                self._fail(f"no sensor sample for {now - self._last_sample_t:.1f} s: stopped")
+            if give_up > 0 and now - self.samples.last_t_s > give_up:
+                self._fail(f"no sensor sample for {now - self.samples.last_t_s:.1f} s: stopped")
             # Null commands while no sample comes; not to a lockstep plant whose valve
             # takes any command as the answer to its latest sample: one of them would
             # step it on, and every command after would land one period late.
@@ -667,7 +601,7 @@ class GatewayNode:
             if self.supervisor.mode == GatewayMode.SAFE and not answers_only and \
                     now - self._last_null_t >= self.period_s:
                 self.cycle.applied(0.0)
-                self._send_command(CommandMode.NULL, 0.0, self._last_sample_counter or 0)
+                self._send_command(CommandMode.NULL, 0.0, self.samples.last_counter or 0)
                 self._last_null_t = now
                 if now - self._last_status_t >= status_cycle:
                     self._send_status()
@@ -687,8 +621,7 @@ class GatewayNode:
 
     def _first_half(self, msg: can.Message) -> bool:
         """Whether ``msg`` is a sensor frame now waiting for the other of its sample."""
-        pending = self._pending_enc or self._pending_prs
-        return pending is not None and msg.arbitration_id in self._pair_ids
+        return self.samples.waiting and msg.arbitration_id in self._pair_ids
 
     def _claim_address(self, stop: threading.Event) -> None:
         """J1939-81 at start: claim the address, then hear the bus for 250 ms, sending
@@ -728,10 +661,11 @@ class GatewayNode:
                 self.valve_link.notify(msg)  # a heartbeat is news whenever it came
 
     def _recv_timeout(self) -> float:
-        if self._pending_enc is None:
+        pending = self.samples.pending_since
+        if pending is None:
             return self.period_s
         # wake up when its pressures are due
-        due = max(self._pending_enc[1], self._quiet_from) + self._pair_wait_s
+        due = max(pending, self._quiet_from) + self._pair_wait_s
         return max(0.0, due - self.clock())
 
     def _stalled(self, woke_s: float, slept_s: float, timeout_s: float) -> None:
@@ -810,7 +744,7 @@ class GatewayNode:
             if automatic:
                 gc.enable()
         self.supervisor.stop()
-        self._send_command(CommandMode.STOP, 0.0, self._last_sample_counter or 0)
+        self._send_command(CommandMode.STOP, 0.0, self.samples.last_counter or 0)
         self._send_status()
         return self.report(time.perf_counter() - start)
 

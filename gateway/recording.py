@@ -2,38 +2,43 @@
 
 A log is read with python-can's :class:`can.LogReader` (the format by suffix: .blf,
 .asc, .log from ``candump -l``, .csv, .trc, .mf4, and .gz of the text ones) into
-columns, one row per frame in file order. Each message of the DBC is then decoded in
-one go (:func:`gateway.codec.decode_columns`) and CRC-checked
-(:func:`hydraulic_hil_dbc.e2e.ok_columns`, under each message's data ID); frames of other IDs, extended, remote and error
-frames are other traffic, counted and left out.
+columns, one row per frame in file order. The frames are then decoded in file order by
+the gateway's own codec (:class:`gateway.codec.GatewayCodec`) on the device profile the
+run used (the project's by default; ``gateway analyze --profile``): the same length,
+CRC and counter checks, the same SYNC numbering, the same SI units. Frames no message
+of the profile's DBC decodes, remote and error frames are other traffic, counted and
+left out.
 
-The samples are rebuilt as the online gateway builds them (:mod:`gateway.node`): the
-same :class:`~gateway.timing.FrameMonitor` judges each sensor frame's alive counter
-(repeats and older frames are dropped, jumps are losses), an Encoder frame is paired
-with the Pressures frame of the same counter in either order, or with the last
-pressures at most ``pressure_hold_samples`` old, and the sample index follows the
-counter (the clock only after a gap long enough for it to have wrapped). Order in the
-file, not time stamps, says what came before what: a log's time stamps may be another
-clock's than the gateway's.
+The samples are rebuilt as the online gateway builds them, by the same rules: the same
+:class:`~gateway.timing.FrameMonitor` judges each sensor frame's alive counter
+(repeats and older frames are dropped, jumps are losses) and the same
+:class:`~gateway.assembler.SampleAssembler` pairs an Encoder frame with the Pressures
+frame of the same counter in either order, or with the last pressures at most
+``pressure_hold_samples`` old, and numbers the samples by the counter (the clock only
+after a gap long enough for it to have wrapped). Order in the file, not time stamps,
+says what came before what: a log's time stamps may be another clock's than the
+gateway's.
 
 The gateway's own frames keep its send order in any log, but interleave with the
 plant's differently: in the gateway's log a cycle's status and estimate frames follow
 its command, on the bus the plant may already have answered that command with the next
 sample. So commands are tied to samples by their ``SourceCounter`` (the sample they
-answer, the last one of that counter before them), and everything else follows from
-the commands: the first command naming a sample is its answer (``CommandMode`` says whether
-the gateway was in control), the last one naming an earlier sample is the command held
-over the period that ends at it, and each ParameterEstimate belongs to the cycle of
-the command before it. Repeats of the gateway's counters (a bus that echoes frames to
-their sender, two loggers merged) are dropped. A log holds several runs where sensor
-frames pause for more than :data:`RUN_GAP_S` or time jumps back that far (files joined
-together).
+answer, the last one of that counter before them; a profile without one: the last
+sample before the command), and everything else follows from the commands: the first
+command naming a sample is its answer (``CommandMode`` says whether the gateway was in
+control; a profile without it: it was), the last one naming an earlier sample is the
+command held over the period that ends at it, and each ParameterEstimate belongs to
+the cycle of the command before it. Repeats of the gateway's counters (a bus that
+echoes frames to their sender, two loggers merged) are dropped. A log holds several
+runs where sensor frames pause for more than :data:`RUN_GAP_S` or time jumps back that
+far (files joined together).
 """
 
 from __future__ import annotations
 
 import os
 from array import array
+from collections import Counter
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -41,10 +46,12 @@ from typing import Any, Callable
 import can
 import numpy as np
 
-from hydraulic_hil_dbc import cycle_time_s, e2e
 from hydraulic_hil_dbc.values import PARAMETER_NAMES, CommandMode
 
-from .codec import GatewayCodec, decode_columns
+from .assembler import PAIR_WAIT_PERIODS, Sample, SampleAssembler
+from .codec import (CommandFrame, EncoderFrame, EstimateFrame, FrameError, GatewayCodec,
+                    PlantClockFrame, PressureFrame, TruthFrame, UnknownFrameError,
+                    ValveStatusFrame)
 from .config import GatewayConfig, GatewayError
 from .timing import FRAME_OLD, FRAME_REPEAT, MAX_DELTA_COUNTER, FrameMonitor
 
@@ -196,11 +203,12 @@ class Run:
     steps : ndarray of int
         Periods since the previous sample (1 normally, more after losses; 1 at the first).
     timestamp_s : ndarray
-        Log time (s) of each sample's Encoder frame.
+        Log time (s) of each sample's first frame (the gateway's receive time).
     angle_rad, velocity_rad_s : ndarray
         Encoder angle (rad) and velocity (rad/s; NaN where the encoder sends none).
     pressure_a_pa, pressure_b_pa, pressure_supply_pa : ndarray
-        Chamber and supply pressures (Pa).
+        Chamber and supply pressures (Pa; the supply NaN where the profile maps no
+        transmitter).
     held_command_v : ndarray
         The valve command (V) held over the period that ends at the sample.
     command_v : ndarray
@@ -279,39 +287,6 @@ def _split_runs(frames: Frames, sensor_ids: tuple[int, ...]) -> list[tuple[int, 
     return list(zip(cuts[:-1], cuts[1:]))
 
 
-class _Message:
-    """The good frames of one DBC message in a run: positions and decoded signals."""
-
-    def __init__(self, frames: Frames, message, counts: dict[str, int],
-                 names: tuple[str, ...] | None = None) -> None:
-        pos = np.flatnonzero(frames.key == message.frame_id)
-        bad_len = frames.dlc[pos] != message.length
-        counts["wrong_dlc"] += int(bad_len.sum())
-        pos = pos[~bad_len]
-        crc = e2e.ok_columns(e2e.message_data_id(message), frames.data[pos])
-        counts["crc_errors"] += int((~crc).sum())
-        self.discarded = pos[~crc]  # positions of frames rejected for their CRC
-        self.pos = pos[crc]
-        self.t = frames.timestamp_s[self.pos]
-        counter = e2e.counter_signal(message.name)
-        if names is not None and e2e.is_protected(message):
-            names = (counter, *names)  # the alive counter, always
-        self.s = decode_columns(message, frames.data[self.pos], names)
-        self.counter = self.s[counter].astype(np.int64) if counter in self.s else None
-        self.message = message
-
-    def keep_fresh(self, timeout_cycles: float) -> int:
-        """Drop frames the alive counter calls repeats or older ones (an echo, a second
-        logger), as the gateway's FrameMonitor judges them; return how many."""
-        m = self.message
-        monitor = FrameMonitor({m.frame_id: (m.name, cycle_time_s(m))}, timeout_cycles)
-        keep = np.array([monitor.on_frame(m.frame_id, t, c) not in (FRAME_REPEAT, FRAME_OLD)
-                         for t, c in zip(self.t.tolist(), self.counter.tolist())], dtype=bool)
-        self.pos, self.t, self.counter = self.pos[keep], self.t[keep], self.counter[keep]
-        self.s = {k: v[keep] for k, v in self.s.items()}
-        return int((~keep).sum())
-
-
 def build_runs(frames: Frames, codec: GatewayCodec, cfg: GatewayConfig,
                timeout_cycles: float = 10.0) -> list[Run]:
     """The runs in a log's frames.
@@ -351,133 +326,107 @@ def build_runs(frames: Frames, codec: GatewayCodec, cfg: GatewayConfig,
 
 def _build_run(frames: Frames, codec: GatewayCodec, cfg: GatewayConfig,
                timeout_cycles: float, source: str) -> Run:
-    counts: dict[str, int] = {"frames": len(frames), "wrong_dlc": 0, "crc_errors": 0}
-    known = {m.frame_id for m in codec.db.messages}
-    counts["other_frames"] = int((~np.isin(frames.key, list(known))).sum())
-    enc = _Message(frames, codec.encoder, counts)
-    prs = _Message(frames, codec.pressures, counts)
-    cmd = _Message(frames, codec.command, counts)
-    vst = _Message(frames, codec.valve_status, counts, ("Lockstep",))
-    est = _Message(frames, codec.estimate, counts)
-    # The gateway's own frames twice (its log holds what it sent and, on a bus that
-    # echoes, what it received back; or two loggers merged): repeats of the counter go.
-    counts["repeated_gateway_frames"] = cmd.keep_fresh(timeout_cycles) + \
-        est.keep_fresh(timeout_cycles)
-    tru = _Message(frames, codec.truth, counts)
-    sts = _Message(frames, codec.status, counts, ("GatewayMode", "FaultFlags")) \
-        if codec.status is not None else None
-    if sts is not None:
-        counts["repeated_gateway_frames"] += sts.keep_fresh(timeout_cycles)
-    if len(cmd.pos) == 0:
+    codec = GatewayCodec(codec.db, codec.profile)  # a fresh one: SYNC and alive counters
+    counts: Counter = Counter({"frames": len(frames), "wrong_dlc": 0, "crc_errors": 0,
+                               "other_frames": 0, "repeated_gateway_frames": 0})
+    enc_id, prs_id = codec.encoder.frame_id, codec.pressures.frame_id
+    period = codec.cycle_s(enc_id)
+    # Sensor frames judged and assembled as the gateway does (gateway.assembler); the
+    # gateway's own frames twice (its log holds what it sent and, on a bus that echoes,
+    # what it received back; or two loggers merged): repeats of their counter go.
+    sensors = FrameMonitor({enc_id: (codec.encoder.name, period),
+                            prs_id: (codec.pressures.name, period)}, timeout_cycles)
+    own = FrameMonitor({m.frame_id: (m.name, codec.cycle_s(m.frame_id)
+                                     if codec.has_cycle(m.frame_id) else period)
+                        for m in (codec.command, codec.estimate, codec.status)
+                        if m is not None}, timeout_cycles)
+    asm: SampleAssembler[EncoderFrame, PressureFrame] = SampleAssembler(
+        period, cfg.supervision.pressure_hold_samples, counts)
+    pair_wait = PAIR_WAIT_PERIODS * period
+    samples: list[Sample[EncoderFrame, PressureFrame]] = []
+    cmd_pos, cmd_t, cmd_mode, cmd_value, cmd_source = [], [], [], [], []
+    est_pos, est_idx, est_val, sts_pos, sts_mode, sts_flags = [], [], [], [], [], []
+    truth: list[float | None] = [None] * len(PARAMETER_NAMES)
+    lockstep_from = len(frames) + 1
+    translate = codec.j1939 is not None
+    stamps, dlcs = frames.timestamp_s.tolist(), frames.dlc.tolist()
+    blob = frames.data.tobytes()  # 8 bytes a frame, zero-padded
+    for p, key in enumerate(frames.key.tolist()):
+        if key == _OTHER:
+            counts["other_frames"] += 1
+            continue
+        fid = key & ~_EXTENDED
+        if key & _EXTENDED or translate:
+            fid = codec.canonical_id(fid, bool(key & _EXTENDED))
+            if fid is None:
+                counts["other_frames"] += 1
+                continue
+        t = stamps[p]
+        waited = asm.pending_since
+        if waited is not None and not asm.lockstep and t - waited >= pair_wait:
+            samples += asm.resolve()  # the node settles it when its pressures are due
+        data = blob[8 * p:8 * p + dlcs[p]]
+        try:
+            if codec.is_own(fid):
+                f = codec.decode_own(fid, data)
+                if f.counter is not None and own.on_frame(fid, t, f.counter) in (
+                        FRAME_REPEAT, FRAME_OLD):
+                    counts["repeated_gateway_frames"] += 1
+                elif isinstance(f, CommandFrame):
+                    cmd_pos.append(p)
+                    cmd_t.append(t)
+                    cmd_mode.append(-1 if f.mode is None else f.mode)
+                    cmd_value.append(f.command_v)
+                    cmd_source.append(-1 if f.source_counter is None else f.source_counter)
+                elif isinstance(f, EstimateFrame):
+                    est_pos.append(p)
+                    est_idx.append(f.index)
+                    est_val.append(f.value)
+                else:
+                    sts_pos.append(p)
+                    sts_mode.append(f.mode)
+                    sts_flags.append(f.fault_flags)
+                continue
+            f = codec.decode(fid, data)
+        except UnknownFrameError:
+            counts["other_frames"] += 1
+            continue
+        except FrameError as exc:
+            counts[exc.counted_as] += 1
+            if fid in sensors.tracks:
+                sensors.on_discard(fid)
+            continue
+        if isinstance(f, (EncoderFrame, PressureFrame)):
+            if sensors.on_frame(fid, t, f.counter) in (FRAME_REPEAT, FRAME_OLD):
+                continue
+            samples += asm.encoder(f, t, p) if fid == enc_id else asm.pressures(f, t, p)
+        elif isinstance(f, (ValveStatusFrame, PlantClockFrame)):
+            if f.lockstep and not asm.lockstep:
+                asm.lockstep, lockstep_from = True, p
+        elif isinstance(f, TruthFrame):
+            truth[f.index] = f.value
+    samples += asm.resolve()
+    if not cmd_pos:
         raise NoCommandError(f"{frames.path}: no {codec.command.name} frame (0x"
                              f"{codec.command.frame_id:03X}) in {source}: the estimator "
                              f"needs the valve command")
-    period = codec.cycle_s(enc_id := codec.encoder.frame_id)
-    prs_id = codec.pressures.frame_id
-    lockstep_from = int(vst.pos[np.flatnonzero(vst.s["Lockstep"] > 0)[0]]) \
-        if np.any(vst.s["Lockstep"] > 0) else len(frames) + 1
-
-    # Sensor frames in file order, judged and paired as the gateway does.
-    monitor = FrameMonitor({enc_id: (codec.encoder.name, period),
-                            prs_id: (codec.pressures.name, period)}, timeout_cycles)
-    all_pos = np.concatenate([enc.pos, prs.pos, enc.discarded, prs.discarded])
-    kinds = np.repeat([0, 1, 2, 3], [len(enc.pos), len(prs.pos), len(enc.discarded),
-                                     len(prs.discarded)])
-    rows_of = np.concatenate([np.arange(len(enc.pos)), np.arange(len(prs.pos)),
-                              np.zeros(len(enc.discarded) + len(prs.discarded), np.int64)])
-    order = np.argsort(all_pos, kind="stable")
-    events = zip(all_pos[order].tolist(), kinds[order].tolist(), rows_of[order].tolist())
-    hold = cfg.supervision.pressure_hold_samples
-    samples: list[tuple[int, int, int]] = []  # (encoder row, pressures row, completing pos)
-    c_enc, c_prs = enc.counter.tolist(), prs.counter.tolist()
-    t_enc, t_prs = enc.t.tolist(), prs.t.tolist()
-    pend_enc = pend_prs = None
-    last_prs = None
-    held = incomplete = late = 0
-
-    def resolve() -> None:  # an Encoder frame whose Pressures did not come
-        nonlocal held, incomplete
-        i, p = pend_enc
-        age = None if last_prs is None else (c_enc[i] - c_prs[last_prs]) % 16
-        if age is not None and 1 <= age <= hold:
-            held += 1
-            samples.append((i, last_prs, p))
-        else:
-            incomplete += 1
-
-    for p, kind, i in events:
-        if kind >= 2:
-            monitor.on_discard(enc_id if kind == 2 else prs_id)
-            continue
-        fid, t, c = (enc_id, t_enc[i], c_enc[i]) if kind == 0 else (prs_id, t_prs[i], c_prs[i])
-        if monitor.on_frame(fid, t, c) in (FRAME_REPEAT, FRAME_OLD):
-            continue
-        if kind == 1:
-            last_prs = i
-            if pend_enc is not None and c_enc[pend_enc[0]] == c:
-                if p < lockstep_from and t - t_enc[pend_enc[0]] > 0.5 * period:
-                    late += 1
-                else:
-                    samples.append((pend_enc[0], i, p))
-                pend_enc = None
-                continue
-            if pend_prs is not None:
-                incomplete += 1
-            pend_prs = (i, p)
-            continue
-        if pend_enc is not None:
-            resolve()
-            pend_enc = None
-        if pend_prs is not None and c_prs[pend_prs[0]] == c:
-            if p < lockstep_from and t - t_prs[pend_prs[0]] > 0.5 * period:
-                late += 1
-            else:
-                samples.append((i, pend_prs[0], p))
-            pend_prs = None
-            continue
-        if pend_prs is not None:
-            incomplete += 1
-            pend_prs = None
-        pend_enc = (i, p)
-    if pend_enc is not None:
-        resolve()
-
-    # Sample index from the counter, as GatewayNode._cycle counts it.
-    rows, ks, steps = [], [], []
-    k = -1
-    last_c = last_t = None
-    duplicates = lost = 0
-    for i, j, p in samples:
-        c, t = c_enc[i], t_enc[i]
-        if last_c is None:
-            step, k = 1, 0
-        else:
-            step = (c - last_c) % 16
-            gap = t - last_t
-            if p < lockstep_from and gap > 15.5 * period:
-                step = max(1, round(gap / period))
-            elif step == 0 or (step > MAX_DELTA_COUNTER and gap < 2 * period):
-                duplicates += 1
-                continue
-            k += step
-            lost += step - 1
-        last_c, last_t = c, t
-        rows.append((i, j, p))
-        ks.append(k)
-        steps.append(step)
-    ri = np.array([r[0] for r in rows], dtype=np.int64)
-    rj = np.array([r[1] for r in rows], dtype=np.int64)
-    rp = np.array([r[2] for r in rows], dtype=np.int64)
+    ks = [s.k for s in samples]
+    steps = [s.steps for s in samples]
+    rp = np.array([s.ref for s in samples], dtype=np.int64)  # the completing frames
+    cmd_pos_a, cmd_t_a = np.array(cmd_pos, dtype=np.int64), np.array(cmd_t)
 
     # Commands, in the gateway's own send order (which every log keeps, however its
     # frames interleave with the plant's): each answers the sample its SourceCounter
     # names, the last one completed before it (or a few before, for a late command).
-    mode = cmd.s["CommandMode"].astype(np.int64)
-    value = cmd.s["Command"]
-    names_sample = cmd.s["SourceCounter"].astype(np.int64)
-    counter = enc.counter[ri]
-    last = np.searchsorted(rp, cmd.pos) - 1
-    cmd_row = np.full(len(cmd.pos), -1, dtype=np.int64)
+    # A command that names no sample (a profile without a SourceCounter) answers the
+    # last sample completed before it, and one without a mode is a control command.
+    mode = np.array(cmd_mode, dtype=np.int64)
+    mode[mode < 0] = CommandMode.CONTROL
+    value = np.array(cmd_value)
+    names_sample = np.array(cmd_source, dtype=np.int64)
+    counter = np.array([s.encoder.counter for s in samples], dtype=np.int64)
+    last = np.searchsorted(rp, cmd_pos_a) - 1
+    cmd_row = np.where(names_sample < 0, last, -1)
     for back in range(MAX_DELTA_COUNTER + 1):
         r = last - back
         hit = (cmd_row < 0) & (r >= 0) & (counter[np.maximum(r, 0)] == names_sample)
@@ -487,15 +436,15 @@ def _build_run(frames: Frames, codec: GatewayCodec, cfg: GatewayConfig,
     # on a machine with several CPUs): the frame completing sample k written after the
     # command that answers it, though stamped before it. The timestamps keep cause
     # before effect: such a command answers the next sample.
-    nxt = np.minimum(last + 1, len(rp) - 1)
-    hit = (cmd_row < 0) & (last + 1 < len(rp)) & (counter[nxt] == names_sample) & \
-        (frames.timestamp_s[rp[nxt]] <= cmd.t)
+    n_rows = len(rp)
+    nxt = np.minimum(last + 1, max(n_rows - 1, 0))
+    hit = (cmd_row < 0) & (last + 1 < n_rows) & (counter[nxt] == names_sample) & \
+        (frames.timestamp_s[rp[nxt]] <= cmd_t_a) if n_rows else np.zeros(0, dtype=bool)
     cmd_row[hit] = nxt[hit]
     counts["reordered_samples"] = int(hit.sum())
     cmd_row = np.maximum.accumulate(cmd_row)  # one that names no sample: the one before
     # The first command naming a sample is its answer; the last one naming an earlier
     # sample is the command the valve held over the period that ends at it.
-    n_rows = len(rp)
     first = np.flatnonzero(np.diff(np.append(-1, cmd_row)) > 0)
     answered = np.zeros(n_rows, dtype=bool)
     answered[cmd_row[first]] = True
@@ -509,54 +458,48 @@ def _build_run(frames: Frames, codec: GatewayCodec, cfg: GatewayConfig,
     # When each sample completed, and when its answer went out (deadline misses).
     sample_t = frames.timestamp_s[rp]
     command_t = np.full(n_rows, np.nan)
-    command_t[cmd_row[first]] = cmd.t[first]
-    # The gateway's status frames: sent after the command of their cycle, like estimates.
-    if sts is not None and len(sts.pos):
-        prev_cmd = np.searchsorted(cmd.pos, sts.pos) - 1
-        s_row = np.where(prev_cmd >= 0, cmd_row[np.maximum(prev_cmd, 0)], -1)
-        keep = s_row >= 0
-        s_row = s_row[keep]
-        s_mode = sts.s["GatewayMode"][keep].astype(np.int64)
-        s_flags = sts.s["FaultFlags"][keep].astype(np.int64)
-    else:
-        s_row = s_mode = s_flags = np.zeros(0, dtype=np.int64)
+    command_t[cmd_row[first]] = cmd_t_a[first]
 
-    # Online estimates: sent right after the command of their cycle.
-    if len(est.pos):
-        e_idx = est.s["EstimateIndex"].astype(np.int64)
-        ok = (e_idx >= 0) & (e_idx < len(PARAMETER_NAMES))
-        table = np.stack([est.s[f"Estimate_{n}"] for n in PARAMETER_NAMES])
-        prev_cmd = np.searchsorted(cmd.pos, est.pos) - 1
-        e_row = np.where(prev_cmd >= 0, cmd_row[np.maximum(prev_cmd, 0)], -1)
-        ok &= e_row >= 0
-        e_val = table[np.clip(e_idx, 0, len(PARAMETER_NAMES) - 1), np.arange(len(e_idx))]
-        e_row, e_idx, e_val = e_row[ok], e_idx[ok], e_val[ok]
-    else:
-        e_row = e_idx = np.zeros(0, dtype=np.int64)
-        e_val = np.zeros(0)
-    truth: list[float | None] = [None] * len(PARAMETER_NAMES)
-    for idx in range(len(PARAMETER_NAMES)):
-        hit = np.flatnonzero(tru.s["TruthIndex"] == idx)
-        if len(hit):
-            truth[idx] = float(tru.s[f"True_{PARAMETER_NAMES[idx]}"][hit[-1]])
+    def cycle_rows(pos: list[int]) -> np.ndarray:
+        """The sample row of the cycle each frame was sent in: that of the command
+        before it (status and estimate frames follow their cycle's command)."""
+        prev_cmd = np.searchsorted(cmd_pos_a, np.array(pos, dtype=np.int64)) - 1
+        return np.where(prev_cmd >= 0, cmd_row[np.maximum(prev_cmd, 0)], -1)
 
-    vel = np.where(enc.s["VelocityValid"][ri] > 0, enc.s["Velocity"][ri], np.nan)
-    monitor_counts = [monitor.summary()[n] for n in (codec.encoder.name, codec.pressures.name)]
+    s_row = cycle_rows(sts_pos)
+    keep = s_row >= 0
+    s_mode = np.array(sts_mode, dtype=np.int64)[keep]
+    s_flags = np.array(sts_flags, dtype=np.int64)[keep]
+    e_row = cycle_rows(est_pos)
+    keep = e_row >= 0
+    e_idx, e_val = np.array(est_idx, dtype=np.int64)[keep], np.array(est_val)[keep]
+    e_row, s_row = e_row[keep], s_row[s_row >= 0]
+
+    def column(values: list[float | None]) -> np.ndarray:
+        return np.array([np.nan if v is None else v for v in values])
+
+    enc = [s.encoder for s in samples]
+    prs = [s.pressures for s in samples]
+    monitor_counts = [sensors.summary()[n] for n in (codec.encoder.name, codec.pressures.name)]
     counts.update({
-        "samples": len(rows), "samples_lost": lost, "duplicate_samples": duplicates,
-        "incomplete_samples": incomplete, "held_pressures": held, "late_samples": late,
+        "samples": n_rows,
         "counter_jumps": sum(m["counter_jumps"] for m in monitor_counts),
         "counter_repeats": sum(m["counter_repeats"] for m in monitor_counts),
         "out_of_order": sum(m["out_of_order"] for m in monitor_counts),
-        "commands": len(cmd.pos), "unanswered_samples": int((~answered).sum()),
+        "commands": len(cmd_pos), "unanswered_samples": int((~answered).sum()),
         "online_estimates": len(e_row),
     })
+    for key in ("samples_lost", "duplicate_samples", "incomplete_samples", "held_pressures",
+                "late_samples"):
+        counts[key] += 0  # said, even when none
     return Run(source, period, lockstep_from <= len(frames), np.array(ks, dtype=np.int64),
-               np.array(steps, dtype=np.int64), enc.t[ri], enc.s["Angle"][ri], vel,
-               prs.s["PressureA"][rj], prs.s["PressureB"][rj], prs.s["PressureSupply"][rj],
-               held_u, command, in_control, e_row, e_idx, e_val, tuple(truth), counts,
+               np.array(steps, dtype=np.int64), np.array([s.t_s for s in samples]),
+               column([f.angle_rad for f in enc]), column([f.velocity_rad_s for f in enc]),
+               column([f.pressure_a_pa for f in prs]), column([f.pressure_b_pa for f in prs]),
+               column([f.pressure_supply_pa for f in prs]),
+               held_u, command, in_control, e_row, e_idx, e_val, tuple(truth), dict(counts),
                sample_t, command_t, s_row, s_mode, s_flags,
-               prs.counter[rj] != enc.counter[ri], resolution(codec))
+               np.array([s.held for s in samples], dtype=bool), resolution(codec))
 
 
 def resolution(codec: GatewayCodec) -> dict[str, float]:

@@ -230,3 +230,42 @@ def test_check_counts_a_profiles_own_counter():
                           integrity=codec.integrity())
     m = next(m for m in result.messages if m.name == "BoomEncoder")
     assert m.counter_errors == 1 and m.crc_errors == 0 and m.cycle_ms == pytest.approx(1.0)
+
+
+@pytest.mark.slow
+def test_analyze_reads_a_log_of_the_machines_frames_through_its_profile(tmp_path, capsys):
+    """The same run of the loop on the project's frames and on the machine's (a SYNC
+    instead of counters, degrees and bar, no SourceCounter, no estimates or truth on
+    the bus): ``gateway analyze --profile`` on the machine's log estimates what the
+    project's log gives, within the batch fit's accuracy on a clean log (2 %)."""
+    import json
+
+    from gateway.analysis import analyze_log
+    from gateway.cli import main
+
+    own_log, machine_log = tmp_path / "own.blf", tmp_path / "machine.blf"
+    with can.Logger(str(own_log)) as log:
+        SimRig(traffic_log=log).run(30.0).close()
+    with can.Logger(str(machine_log)) as log:
+        SimRig(profile=load_profile(MACHINE), bridge=MachineBridge(),
+               traffic_log=log).run(30.0).close()
+    (own,) = analyze_log(str(own_log)).analyses
+    out = tmp_path / "machine.json"
+    assert main(["analyze", str(machine_log), "--profile", str(MACHINE),
+                 "--json", str(out)]) == 0
+    assert "error" not in capsys.readouterr().err
+    (run,) = json.loads(out.read_text())["logs"][0]["runs"]
+    assert run["samples"] == own.summary()["samples"] == 30000
+    assert run["counts"]["samples_lost"] == run["counts"]["incomplete_samples"] == 0
+    truth = {p["name"]: p for p in own.summary()["parameters"]}
+    for p in run["parameters"]:
+        if p["name"] not in ("I", "f", "Bf", "G0", "inv_beta"):
+            continue  # the lumped disturbances: near zero, no relative figure
+        ref = truth[p["name"]]
+        print(f"{p['name']}: machine {p['batch']:.5g}, project {ref['batch']:.5g}, "
+              f"true {ref['true']:.5g}")
+        assert p["batch"] == pytest.approx(ref["batch"], rel=0.02), p["name"]
+        assert p["batch"] == pytest.approx(ref["true"], rel=0.02), p["name"]
+    # Without the profile the machine's log is none of the project's frames: said so.
+    assert main(["analyze", str(machine_log)]) == 2
+    assert "none of the DBC's sensor frames" in capsys.readouterr().err
