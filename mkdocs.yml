@@ -87,6 +87,7 @@ nav:
   - Reference:
       - Command line: reference/cli.md
       - API:
+          - gateway.assembler: reference/api/gateway.assembler.md
           - gateway.cycle: reference/api/gateway.cycle.md
           - gateway.controller: reference/api/gateway.controller.md
           - gateway.estimator: reference/api/gateway.estimator.md
@@ -103,6 +104,7 @@ nav:
           - gateway.sweep: reference/api/gateway.sweep.md
           - gateway.analysis: reference/api/gateway.analysis.md
           - gateway.recording: reference/api/gateway.recording.md
+          - gateway.session: reference/api/gateway.session.md
           - plant_emulator.dynamics: reference/api/plant_emulator.dynamics.md
           - plant_emulator.sensors: reference/api/plant_emulator.sensors.md
           - plant_emulator.params: reference/api/plant_emulator.params.md

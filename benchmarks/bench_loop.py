@@ -21,7 +21,7 @@ import threading
 
 import can
 
-from gateway.cli import open_traffic_log
+from gateway.session import open_traffic_log
 from gateway.codec import GatewayCodec, load_dbc
 from gateway.config import load_config
 from gateway.node import GatewayNode, GatewayOptions

@@ -77,6 +77,8 @@ class SampleAssembler(Generic[E, P]):
         counter alone numbers the samples. Set by the caller when the plant says so.
     k : int
         The last sample's index (-1 before the first).
+    pending_since : float or None
+        Receive time (s) of an Encoder frame still waiting for its pressures.
     last_counter, last_t_s, first_t_s
         The last sample's counter and receive time, the first sample's receive time.
     """
@@ -94,13 +96,9 @@ class SampleAssembler(Generic[E, P]):
         self.last_t_s = 0.0
         self.first_t_s: float | None = None
         self._enc: tuple[E, float, Any] | None = None  # waiting for its pressures
+        self.pending_since: float | None = None
         self._prs: tuple[P, float, Any] | None = None  # waiting for its encoder
         self._last_prs: P | None = None  # the last good pressures
-
-    @property
-    def pending_since(self) -> float | None:
-        """Receive time (s) of an Encoder frame still waiting for its pressures."""
-        return None if self._enc is None else self._enc[1]
 
     @property
     def waiting(self) -> bool:
@@ -112,7 +110,7 @@ class SampleAssembler(Generic[E, P]):
         self._last_prs = frame
         enc = self._enc
         if enc is not None and enc[0].counter == frame.counter:
-            self._enc = None
+            self._enc = self.pending_since = None
             return self._pair(enc[0], frame, enc[1], t_s, ref, False)
         if self._prs is not None:
             self.counts["incomplete_samples"] += 1  # its encoder never came
@@ -128,7 +126,7 @@ class SampleAssembler(Generic[E, P]):
             return out + self._pair(frame, prs[0], prs[1], t_s, ref, False)
         if prs is not None:
             self.counts["incomplete_samples"] += 1
-        self._enc = (frame, t_s, ref)
+        self._enc, self.pending_since = (frame, t_s, ref), t_s
         return out
 
     def resolve(self) -> list[Sample[E, P]]:
@@ -137,7 +135,7 @@ class SampleAssembler(Generic[E, P]):
         if self._enc is None:
             return []
         enc, t_s, ref = self._enc
-        self._enc = None
+        self._enc = self.pending_since = None
         held = self._last_prs
         age = None if held is None else (enc.counter - held.counter) % 16
         if age is not None and 1 <= age <= self.hold_samples:

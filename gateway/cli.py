@@ -13,22 +13,23 @@ import json
 import math
 import os
 import signal
-import subprocess
 import sys
 import threading
-from dataclasses import replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable, Sequence
 
 import can
 import can.cli
-from hydraulic_hil_dbc import can_bus, realtime
+from hydraulic_hil_dbc import realtime
 from hydraulic_hil_dbc.wire import bitrate_problem
 
 from . import monitor, sweep
 from .config import GatewayError, config_for_machine, load_config
+from .controller import CONTROLLERS
+from .node import GatewayOptions
+from .session import (BusError, RunSettings, cycles_ms as session_cycles_ms, open_bus,
+                      run_demo, run_gateway)
 from .simulate import DEFAULT_PLANT, load_plant_factory, make_plant, simulate
-from .verdict import verdict
 
 if TYPE_CHECKING:
     from .check import CheckResult, LinkInfo
@@ -214,38 +215,6 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     return 0
 
 
-TEXT_LOG_BUFFER_BYTES = 1 << 22  # 4 MiB: some 20 s of the loop's traffic as text
-
-
-class BusError(GatewayError):
-    """The CAN bus cannot be opened or used."""
-
-
-def open_bus(args: argparse.Namespace, **kwargs) -> can.BusABC:
-    """The bus named by python-can's standard options, config file or environment."""
-    return can_bus.open_bus(args, BusError, **kwargs)
-
-
-def open_traffic_log(path: str | None) -> can.Listener | None:
-    """python-can's logger for the file's suffix (.blf, .asc, .log, .csv, .mf4, ...),
-    written from a background thread so that compression never stalls the loop."""
-    if not path:
-        return None
-    from .node import BackgroundLogger
-
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    try:
-        writer_class = can.io.MESSAGE_WRITERS.get(Path(path).suffix.lower())
-        if writer_class is not None and issubclass(writer_class, can.io.generic.TextIOMessageWriter):
-            # A buffer far larger than what arrives between two flushes: the OS gets
-            # whole lines only, so a log cut off by SIGKILL still parses to its end.
-            fh = open(path, "w", buffering=TEXT_LOG_BUFFER_BYTES, encoding="utf-8")
-            return BackgroundLogger(writer_class(fh))
-        return BackgroundLogger(can.Logger(path))
-    except (ValueError, ImportError, OSError) as exc:
-        raise GatewayError(f"cannot log to {path}: {exc}") from exc
-
-
 def _summary_table(report: dict) -> str:
     tr, par, loop = report["tracking"], report["parameters"], report["loop"]
     lines = [f"controller {report['controller']}, plant clock {report['plant_clock']}, "
@@ -279,91 +248,28 @@ def _summary_table(report: dict) -> str:
     return "\n".join(lines)
 
 
-def _run_gateway(args: argparse.Namespace, bus: can.BusABC, stop: threading.Event,
-                 start_peer: Callable[[], None] | None = None,
-                 codec: "GatewayCodec | None" = None,
-                 preflight: "CheckResult | None" = None,
-                 wire: Callable[[], dict] | None = None) -> dict:
-    from .node import GatewayNode, GatewayOptions
-
-    cfg = load_config(args.config)
-    codec = _codec(args) if codec is None else codec
-    bus_info = _bus_report(args, codec, preflight)
-    plan = bus_info["planned_load"]
-    if plan is not None and not plan["fits"]:  # said before the loop, checked or not
-        print(f"warning: the DBC's periodic messages need {plan['load_percent']:.0f} % of "
-              f"{plan['bitrate_bps'] / 1e3:g} kbit/s (worst case): this loop does not fit "
-              f"the bus", file=sys.stderr)
-    if args.give_up is not None:
-        cfg = replace(cfg, supervision=replace(cfg.supervision, give_up_s=args.give_up))
-    # An explicit --give-up also holds before the first sample; without it (the
-    # config's give_up_s) the gateway waits for a plant that starts after it.
+def _settings(args: argparse.Namespace) -> RunSettings:
+    """``gateway run``'s (or ``demo``'s) options as the run's settings."""
     options = GatewayOptions(controller=args.controller, duration_s=args.duration,
                              timeout_cycles=args.timeout_cycles,
                              busy_poll=getattr(args, "busy_poll", False),
                              dry_run=not getattr(args, "arm", True),
                              first_sample_s=args.give_up or 0.0,
                              kernel_filters=getattr(args, "kernel_filters", True))
-    link = None
-    if codec.profile.canopen is not None:
-        from .cia408 import ValveLink
+    # An explicit --give-up also holds before the first sample; without it (the
+    # config's give_up_s) the gateway waits for a plant that starts after it.
+    return RunSettings(options, args.config, args.give_up, args.log, args.report, args.plot,
+                       realtime.request_from(args), getattr(args, "interface", None),
+                       getattr(args, "channel", None), _bitrate(args))
 
-        link = ValveLink(bus, codec.profile.canopen)
-    traffic = open_traffic_log(args.log)
-    node = GatewayNode(bus, codec, cfg, options, traffic, valve_link=link)
-    if link is not None and not options.dry_run:  # a dry run leaves the valve alone
-        try:  # once the node is built (seconds on a slow machine), just before the loop
-            link.start()
-        except BaseException:
-            if traffic is not None:
-                traffic.stop()
-            raise
-    if start_peer is not None:  # start the plant only now that the gateway is ready
-        start_peer()
-    # Real-time scheduling last, for the loop alone: the start-up ran at normal priority,
-    # and the threads started before (the traffic log's writer) stay there.
-    try:
-        rt = realtime.apply(realtime.request_from(args, busy_poll=options.busy_poll))
-    except BaseException:
-        if traffic is not None:
-            traffic.stop()
-        raise
-    for warning in rt.warnings:
-        print(f"warning: {warning}", file=sys.stderr)
-    if rt.busy_poll != options.busy_poll:
-        node.opt = replace(node.opt, busy_poll=rt.busy_poll)
-    shown = _show_progress(node)
-    try:
-        report = node.run(stop)
-    finally:
-        realtime.release(rt)
-        if shown is not None:
-            shown()
-        if link is not None:
-            link.stop()  # after the last command (DISABLED): NMT stop
-        if traffic is not None:
-            traffic.stop()  # flushes and closes: the file is complete after any clean stop
-    report["realtime"] = rt.as_dict()
-    report["bus"] = bus_info
-    if wire is not None:  # what a modelled wire carried (plant_emulator.bus)
-        bus_info["wire"] = wire()
-    judged = verdict(report)
-    report["verdict"] = {"cause": judged.cause.value, "line": judged.line, "hint": judged.hint}
-    if args.report:
-        Path(args.report).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.report).write_text(json.dumps(report, indent=2) + "\n")
-    if args.plot:
-        from .plots import plot_runs
 
-        Path(args.plot).parent.mkdir(parents=True, exist_ok=True)
-        plot_runs([node.result(report["wall_time_s"])], args.plot)
+def _print_result(report: dict) -> None:
     print(_summary_table(report))
     if report["error"]:
         print(f"error: {report['error']}", file=sys.stderr)
-    print(f"verdict: {judged.line}")
-    if judged.hint:
-        print(f"hint: {judged.hint}")
-    return report
+    print(f"verdict: {report['verdict']['line']}")
+    if report["verdict"]["hint"]:
+        print(f"hint: {report['verdict']['hint']}")
 
 
 def _show_progress(node: "GatewayNode") -> Callable[[], None] | None:
@@ -391,8 +297,9 @@ def _show_progress(node: "GatewayNode") -> Callable[[], None] | None:
 
 
 def _check_run_args(args: argparse.Namespace) -> None:
-    if args.controller not in ("diarc", "darc"):
-        raise GatewayError(f"unknown controller {args.controller!r} (choose from diarc, darc)")
+    if args.controller not in CONTROLLERS:
+        raise GatewayError(f"unknown controller {args.controller!r} (choose from "
+                           f"{', '.join(CONTROLLERS)})")
     _check_seconds("--duration", args.duration, most=math.inf)  # bounds: _check_run_duration
     if not (math.isfinite(args.timeout_cycles) and args.timeout_cycles >= 1):
         raise GatewayError(f"--timeout-cycles must be >= 1, got {args.timeout_cycles}")
@@ -437,7 +344,7 @@ def _check_bus(args: argparse.Namespace, duration_s: float,
         valve = None if codec.profile.canopen else codec.valve_status
         needed = {m.name for m in (codec.encoder, codec.pressures, valve) if m}
         integrity = codec.integrity()
-        cycles_ms = _cycles_ms(codec)
+        cycles_ms = session_cycles_ms(codec)
     link = None
     if getattr(args, "interface", None) == "socketcan" and getattr(args, "channel", None):
         link = link_info(args.channel)
@@ -461,13 +368,6 @@ def _check_bus(args: argparse.Namespace, duration_s: float,
     return result
 
 
-def _cycles_ms(codec: "GatewayCodec") -> dict[str, float]:
-    """The cycle time (ms) of each message of the codec's DBC that has one, as the
-    loop runs it (a device profile's override included)."""
-    return {m.name: 1e3 * codec.cycle_s(m.frame_id) for m in codec.db.messages
-            if codec.has_cycle(m.frame_id)}
-
-
 def _bitrate(args: argparse.Namespace, link: "LinkInfo | None" = None) -> int | None:
     """The bus's bitrate (bit/s): the SocketCAN interface's (``link``), else python-can's
     ``-b/--bitrate``, else None (a virtual bus has none)."""
@@ -480,26 +380,6 @@ def _bitrate(args: argparse.Namespace, link: "LinkInfo | None" = None) -> int | 
     if why:
         raise GatewayError(f"--bitrate {why}")
     return int(bitrate)
-
-
-def _bus_report(args: argparse.Namespace, codec: "GatewayCodec",
-                preflight: CheckResult | None) -> dict:
-    """``report.json``'s ``bus``: the bitrate, what the DBC's periodic messages need of it
-    (worst case) and the load the pre-flight check heard."""
-    from .check import link_info, planned_messages
-    from hydraulic_hil_dbc.wire import planned_load
-
-    link = preflight.link if preflight is not None else None
-    if link is None and getattr(args, "interface", None) == "socketcan" and \
-            getattr(args, "channel", None):
-        link = link_info(args.channel)
-    bitrate = _bitrate(args, link)
-    plan = None if bitrate is None else \
-        planned_load(planned_messages(codec.db, _cycles_ms(codec)), bitrate)
-    return {"bitrate_bps": bitrate,
-            "planned_load": None if plan is None else plan.as_dict(),
-            "preflight_load_percent": None if preflight is None else preflight.bus_load_percent,
-            "preflight_bits_per_s": None if preflight is None else preflight.bits_per_s}
 
 
 def _check_tolerance(args: argparse.Namespace) -> None:
@@ -550,7 +430,9 @@ def _cmd_run(args: argparse.Namespace) -> int:
                 print("error: the pre-flight check failed: not armed, nothing was sent",
                       file=sys.stderr)
                 return 1
-        report = _run_gateway(args, bus, stop, codec=codec, preflight=checked)
+        report, _ = run_gateway(bus, codec, _settings(args), stop, preflight=checked,
+                                progress=_show_progress)
+        _print_result(report)
     finally:
         bus.shutdown()
     return 1 if report["error"] else 0
@@ -577,59 +459,9 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     args.report = str(out / "report.json")
     args.plot = str(out / "demo.png")
     stop = _stop_on_signals()
-    emulator_args = ["--mode", args.mode, "--duration", str(args.duration + 1.0),
-                     "--sensing", args.sensing,
-                     *(["--realtime", str(args.realtime)] if args.realtime else []),
-                     *(["--bitrate", str(args.bitrate)] if args.bitrate else []),
-                     *(["--dbc", plant_dbc] if plant_dbc else [])]
-    if can_bus.interface_down("socketcan", args.channel) is None:
-        print(f"{args.channel} is up: plant emulator as a separate process on SocketCAN")
-        proc = subprocess.Popen([sys.executable, "-m", "plant_emulator", "run",
-                                 "-i", "socketcan", "-c", args.channel, *emulator_args],
-                                stdout=subprocess.DEVNULL)
-        ns = argparse.Namespace(interface="socketcan", channel=args.channel)
-        bus = open_bus(ns)
-        try:
-            report = _run_gateway(args, bus, stop, codec=codec)
-        finally:
-            bus.shutdown()
-            proc.send_signal(signal.SIGINT)
-            try:
-                proc.wait(timeout=10)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-    else:
-        print(f"{args.channel} is not up: running both on python-can's in-process virtual bus")
-        if args.realtime or args.cpu is not None:  # one interpreter: the plant would starve
-            print("warning: --realtime and --cpu ignored: on the in-process virtual bus the "
-                  "plant shares this process's interpreter (bring vcan0 up for two "
-                  "processes)", file=sys.stderr)
-            args.realtime = args.cpu = None
-        start = load_plant_factory("plant_emulator.node:start_in_thread")
-        # Not ending in digits: an .mf4 log takes those as the bus number (one byte).
-        channel = f"hil-demo-{os.getpid()}-virtual"
-        plant_bus = can.Bus(interface="virtual", channel=channel)
-        wire = None
-        if args.bitrate:  # the plant's side models the bus (plant_emulator.bus)
-            plant_bus = wire = load_plant_factory("plant_emulator.bus:WireTimeBus")(
-                plant_bus, args.bitrate)
-        bus = can.Bus(interface="virtual", channel=channel)
-        peer: dict = {}
-
-        def start_peer() -> None:
-            peer["thread"], peer["stop"], _ = start(
-                plant_bus, mode=args.mode, duration_s=args.duration + 1.0, sensing=args.sensing,
-                dbc=plant_dbc)
-
-        try:
-            report = _run_gateway(args, bus, stop, start_peer, codec=codec,
-                                  wire=None if wire is None else wire.stats.as_dict)
-        finally:
-            if peer:
-                peer["stop"].set()
-                peer["thread"].join(timeout=5)
-            bus.shutdown()
-            plant_bus.shutdown()
+    report, _ = run_demo(codec, _settings(args), stop, args.mode, args.sensing, args.channel,
+                         plant_dbc, progress=_show_progress)
+    _print_result(report)
     print(f"wrote {args.log}, {args.report}, {args.plot}")
     return 1 if report["error"] else 0
 
@@ -737,7 +569,8 @@ def _add_profile_argument(p: argparse.ArgumentParser) -> None:
 
 
 def _add_run_arguments(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--controller", default="diarc", help="diarc or darc (default: diarc)")
+    p.add_argument("--controller", default="diarc",
+                   help=f"{' or '.join(CONTROLLERS)} (default: diarc)")
     p.add_argument("--duration", type=float, default=20.0,
                    help="seconds of sample time to run (default 20)")
     p.add_argument("--config", default="default",
@@ -891,6 +724,7 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
     try:
         _check_outputs(args)  # before anything runs: nothing is written on bad input
         if hasattr(args, "dbc"):
@@ -904,6 +738,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("error: interrupted", file=sys.stderr)
         return 130
+    finally:  # a run's SIGINT and SIGTERM handlers (called in-process, as by a test)
+        for sig, handler in handlers.items():
+            if handler is not None and threading.current_thread() is threading.main_thread():
+                signal.signal(sig, handler)
 
 
 if __name__ == "__main__":

@@ -269,10 +269,29 @@ class Run:
         return len(self.k)
 
 
-def _split_runs(frames: Frames, sensor_ids: tuple[int, ...]) -> list[tuple[int, int]]:
+def canonical_ids(frames: Frames, codec: GatewayCodec) -> np.ndarray:
+    """Each frame's ID as the codec's DBC names it (int64; -1 for a frame no message of
+    it can be): on an 11-bit bus the ID itself, on a J1939 one the DBC message of the
+    same PGN and source address, whatever the priority."""
+    keys, inverse = np.unique(frames.key, return_inverse=True)
+    out = np.empty(len(keys), dtype=np.int64)
+    translate = codec.j1939 is not None
+    for i, key in enumerate(keys.tolist()):
+        extended = bool(key & _EXTENDED)
+        fid = key & ~_EXTENDED
+        if key == _OTHER:
+            fid = None
+        elif extended or translate:
+            fid = codec.canonical_id(fid, extended)
+        out[i] = -1 if fid is None else fid
+    return out[inverse.reshape(-1)]
+
+
+def _split_runs(frames: Frames, ids: np.ndarray,
+                sensor_ids: tuple[int, ...]) -> list[tuple[int, int]]:
     """``(lo, hi)`` frame ranges of the runs: cut where sensor frames pause or jump back
     by more than RUN_GAP_S."""
-    pos = np.flatnonzero(np.isin(frames.key, sensor_ids))
+    pos = np.flatnonzero(np.isin(ids, sensor_ids))
     if len(pos) == 0:
         return []
     t = frames.timestamp_s[pos]
@@ -299,7 +318,8 @@ def build_runs(frames: Frames, codec: GatewayCodec, cfg: GatewayConfig,
         ``runs_without_command`` of each run says how many).
     """
     enc_id, prs_id = codec.encoder.frame_id, codec.pressures.frame_id
-    spans = _split_runs(frames, (enc_id, prs_id))
+    ids = canonical_ids(frames, codec)
+    spans = _split_runs(frames, ids, (enc_id, prs_id))
     if not spans:
         known = ", ".join(f"{m.name} 0x{m.frame_id:03X}" for m in codec.db.messages)
         raise LogError(f"{frames.path}: none of the DBC's sensor frames in {len(frames)} "
@@ -309,7 +329,7 @@ def build_runs(frames: Frames, codec: GatewayCodec, cfg: GatewayConfig,
     plant_alone: list[NoCommandError] = []
     for i, (lo, hi) in enumerate(spans):
         try:
-            runs.append(_build_run(frames.slice(lo, hi), codec, cfg, timeout_cycles,
+            runs.append(_build_run(frames.slice(lo, hi), ids[lo:hi], codec, cfg, timeout_cycles,
                                    f"{Path(frames.path).name}" + (f"#{i + 1}" if multi else "")))
         except NoCommandError as exc:  # the plant alone: nothing to estimate from
             plant_alone.append(exc)
@@ -324,7 +344,7 @@ def build_runs(frames: Frames, codec: GatewayCodec, cfg: GatewayConfig,
     return runs
 
 
-def _build_run(frames: Frames, codec: GatewayCodec, cfg: GatewayConfig,
+def _build_run(frames: Frames, ids: np.ndarray, codec: GatewayCodec, cfg: GatewayConfig,
                timeout_cycles: float, source: str) -> Run:
     codec = GatewayCodec(codec.db, codec.profile)  # a fresh one: SYNC and alive counters
     counts: Counter = Counter({"frames": len(frames), "wrong_dlc": 0, "crc_errors": 0,
@@ -348,26 +368,19 @@ def _build_run(frames: Frames, codec: GatewayCodec, cfg: GatewayConfig,
     est_pos, est_idx, est_val, sts_pos, sts_mode, sts_flags = [], [], [], [], [], []
     truth: list[float | None] = [None] * len(PARAMETER_NAMES)
     lockstep_from = len(frames) + 1
-    translate = codec.j1939 is not None
     stamps, dlcs = frames.timestamp_s.tolist(), frames.dlc.tolist()
     blob = frames.data.tobytes()  # 8 bytes a frame, zero-padded
-    for p, key in enumerate(frames.key.tolist()):
-        if key == _OTHER:
+    for p, fid in enumerate(ids.tolist()):
+        if fid < 0:
             counts["other_frames"] += 1
             continue
-        fid = key & ~_EXTENDED
-        if key & _EXTENDED or translate:
-            fid = codec.canonical_id(fid, bool(key & _EXTENDED))
-            if fid is None:
-                counts["other_frames"] += 1
-                continue
         t = stamps[p]
         waited = asm.pending_since
         if waited is not None and not asm.lockstep and t - waited >= pair_wait:
             samples += asm.resolve()  # the node settles it when its pressures are due
         data = blob[8 * p:8 * p + dlcs[p]]
         try:
-            if codec.is_own(fid):
+            if fid in own.tracks:  # the gateway's own frames
                 f = codec.decode_own(fid, data)
                 if f.counter is not None and own.on_frame(fid, t, f.counter) in (
                         FRAME_REPEAT, FRAME_OLD):

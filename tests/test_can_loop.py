@@ -480,3 +480,28 @@ def test_frames_from_before_the_loop_are_logged_not_answered():
     assert gc.isenabled()
     bus.shutdown()
     plant_bus.shutdown()
+
+
+def test_a_run_is_a_library_call_with_its_files_and_verdict(tmp_path):
+    """``gateway demo``'s wiring without the command line (gateway.session): a lockstep
+    run on the in-process virtual bus returns the report and the node; the traffic log
+    is closed and parses to the last command, the report and the plot are written."""
+    import json
+
+    from gateway.codec import open_codec
+    from gateway.recording import read_runs
+    from gateway.session import RunSettings, run_demo
+
+    said, warned = [], []
+    settings = RunSettings(GatewayOptions(duration_s=0.5), log=str(tmp_path / "t.blf"),
+                           report=str(tmp_path / "r.json"), plot=str(tmp_path / "p.png"))
+    report, node = run_demo(open_codec(), settings, threading.Event(), mode="lockstep",
+                            channel="no-such-can0", say=said.append, warn=warned.append)
+    assert report["error"] is None and report["verdict"]["cause"] == "healthy", report["verdict"]
+    assert report["loop"]["cycles"] == node.samples.k + 1 == 500
+    assert said == ["no-such-can0 is not up: running both on python-can's in-process "
+                    "virtual bus"] and warned == []
+    assert json.loads((tmp_path / "r.json").read_text())["loop"]["cycles"] == 500
+    assert (tmp_path / "p.png").stat().st_size > 0
+    (run,) = read_runs(tmp_path / "t.blf", open_codec(), load_config("default"))
+    assert len(run) == 500 and run.counts["unanswered_samples"] == 0

@@ -1,5 +1,7 @@
 """Bad configuration and input files: one-line errors naming the problem, exit code 2."""
 
+import contextlib
+import io
 import subprocess
 import sys
 import tomllib
@@ -72,7 +74,22 @@ def test_gateway_config_errors_name_the_key(edit, message):
         config_from_dict(doc, "g.toml")
 
 
-def _run(*args):
+def _run(prog, *args):
+    """``python -m prog args`` in-process (the CLIs' ``main``): exit code, stdout, stderr."""
+    from gateway.cli import main as gateway_main
+    from plant_emulator.cli import main as plant_main
+
+    main = {"gateway": gateway_main, "plant_emulator": plant_main}[prog]
+    out, err = io.StringIO(), io.StringIO()
+    with contextlib.redirect_stdout(out), contextlib.redirect_stderr(err):
+        try:
+            code = main(list(args))
+        except SystemExit as exc:  # argparse's own errors
+            code = exc.code
+    return subprocess.CompletedProcess([prog, *args], code, out.getvalue(), err.getvalue())
+
+
+def _run_process(*args):
     return subprocess.run([sys.executable, "-m", *args], capture_output=True, text=True,
                           timeout=120)
 
@@ -116,7 +133,7 @@ def test_open_loop_malformed_csv_exits_2_naming_the_line(tmp_path, content, mess
 def test_debug_flag_shows_the_traceback(tmp_path):
     csv = tmp_path / "u.csv"
     csv.write_text("t,u\n0,x\n")
-    r = _run("plant_emulator", "--debug", "open-loop", "--input", str(csv), "--output",
+    r = _run_process("plant_emulator", "--debug", "open-loop", "--input", str(csv), "--output",
              str(tmp_path / "o.csv"))
     assert r.returncode != 0 and "Traceback" in r.stderr
 

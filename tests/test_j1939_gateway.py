@@ -401,3 +401,32 @@ def test_fault_table_on_j1939_address_lost_mid_run():
     assert loop["address_lost_events"] == 1 and loop["safe_state_entries"] >= 1
     assert loop["first_events_s"]["address_lost"] == pytest.approx(2.0, abs=0.03)
     assert loop["cycles"] >= 290 and rep["error"] is None  # (a sample may go by unanswered)
+
+
+@pytest.mark.slow
+def test_analyze_reads_a_j1939_log_through_the_machines_profile(tmp_path, capsys):
+    """``gateway analyze --profile`` on the J1939 machine's log (29-bit IDs matched by
+    PGN and source address, AVC commands that name no sample, no estimates or truth on
+    the bus): every sample rebuilt, and the friction and gravity terms within 2 % of the
+    emulator's plant. (Its inertia comes out some 15 % low, online and offline alike: at
+    this machine's 10 ms period, not in the log's reading.)"""
+    import json
+
+    from gateway.cli import main
+    from plant_emulator.params import load_params
+
+    assert main(["demo", "--profile", str(PROFILE), "--mode", "lockstep", "--duration", "20",
+                 "--out", str(tmp_path)]) == 0
+    out = tmp_path / "a.json"
+    assert main(["analyze", str(tmp_path / "traffic.blf"), "--profile", str(PROFILE),
+                 "--json", str(out)]) == 0
+    (run,) = json.loads(out.read_text())["logs"][0]["runs"]
+    online = json.loads((tmp_path / "report.json").read_text())["loop"]["cycles"]
+    assert run["samples"] == online == 2000
+    c = run["counts"]
+    assert c["samples_lost"] == c["incomplete_samples"] == c["unanswered_samples"] == 0
+    truth = load_params("default").true_parameters()
+    batch = {p["name"]: p["batch"] for p in run["parameters"]}
+    for name in ("f", "Bf", "G0"):
+        assert batch[name] == pytest.approx(truth[name], rel=0.02), name
+    assert batch["inv_beta"] == pytest.approx(truth["inv_beta"], rel=0.05)
