@@ -163,8 +163,7 @@ class E2EConfig:
 
     def ok(self, frame_id: int, data: bytes) -> bool:
         """Whether byte 0 is the CRC of the rest under the message's data-ID list."""
-        base = self.data_ids.get(frame_id)  # data_id(), inline: once a received frame
-        return crc(folded_data_id(frame_id) if base is None else base, data) == data[0]
+        return crc(self.data_id(frame_id), data) == data[0]
 
     def ok_columns(self, frame_id: int, data: np.ndarray) -> np.ndarray:
         return ok_columns(self.data_id(frame_id), data)

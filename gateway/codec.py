@@ -47,32 +47,27 @@ _NEEDED = {  # after each message's E2E CRC and counter (dbc/e2e.py names them)
 
 
 class FrameError(GatewayError):
-    """A received frame cannot be used; ``kind`` names what is wrong with it and
-    ``counted_as`` the count it is booked under (the node's and the log reader's)."""
+    """A received frame cannot be used; ``counted_as`` names the count it is booked
+    under (the node's and the log reader's)."""
 
-    kind = "malformed"
     counted_as = "malformed_frames"
 
 
 class UnknownFrameError(FrameError):
-    kind = "unknown_id"
     counted_as = "unknown_frames"
 
 
 class LengthError(FrameError):
-    kind = "wrong_dlc"
     counted_as = "wrong_dlc"
 
 
 class CrcError(FrameError):
-    kind = "crc"
     counted_as = "crc_errors"
 
 
 class CounterError(FrameError):
     """A device's alive counter did not move: the frame is a repeat."""
 
-    kind = "counter"
     counted_as = "alive_counter_repeats"
 
 

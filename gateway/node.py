@@ -494,7 +494,7 @@ class GatewayNode:
     def _cycle(self, s: Sample[EncoderFrame, PressureFrame]) -> None:
         """One assembled sample: the control cycle, the command sent, the trace."""
         t0 = time.perf_counter()
-        enc, prs, rx_t, step = s.encoder, s.pressures, s.t_s, s.steps
+        enc, prs, rx_t, step, k = s.encoder, s.pressures, s.t_s, s.steps, s.k
         self._set(FAULT_BITS.NO_COMPLETE_SAMPLE, False)
         sample = Measurement(s.k * self.period_s, enc.angle_rad, enc.velocity_rad_s,
                              prs.pressure_a_pa, prs.pressure_b_pa, prs.pressure_supply_pa, step)
@@ -530,10 +530,10 @@ class GatewayNode:
         tr["u"].append(u)
         self._theta_trace.append(np.array(self.controller.theta))
         n = self.status_every
-        if n and self._k // n != (self._k - step) // n:
+        if n and k // n != (k - step) // n:
             self._send_status()
         n = self.estimate_every
-        if n and self._k // n != (self._k - step) // n:
+        if n and k // n != (k - step) // n:
             self._send_estimate()
 
     def idle(self, now: float) -> None:

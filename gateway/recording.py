@@ -347,8 +347,11 @@ def build_runs(frames: Frames, codec: GatewayCodec, cfg: GatewayConfig,
 def _build_run(frames: Frames, ids: np.ndarray, codec: GatewayCodec, cfg: GatewayConfig,
                timeout_cycles: float, source: str) -> Run:
     codec = GatewayCodec(codec.db, codec.profile)  # a fresh one: SYNC and alive counters
-    counts: Counter = Counter({"frames": len(frames), "wrong_dlc": 0, "crc_errors": 0,
-                               "other_frames": 0, "repeated_gateway_frames": 0})
+    counts: Counter = Counter(dict.fromkeys((
+        "frames", "wrong_dlc", "crc_errors", "other_frames", "repeated_gateway_frames",
+        "samples_lost", "duplicate_samples", "incomplete_samples", "held_pressures",
+        "late_samples"), 0))
+    counts["frames"] = len(frames)
     enc_id, prs_id = codec.encoder.frame_id, codec.pressures.frame_id
     period = codec.cycle_s(enc_id)
     # Sensor frames judged and assembled as the gateway does (gateway.assembler); the
@@ -502,9 +505,6 @@ def _build_run(frames: Frames, ids: np.ndarray, codec: GatewayCodec, cfg: Gatewa
         "commands": len(cmd_pos), "unanswered_samples": int((~answered).sum()),
         "online_estimates": len(e_row),
     })
-    for key in ("samples_lost", "duplicate_samples", "incomplete_samples", "held_pressures",
-                "late_samples"):
-        counts[key] += 0  # said, even when none
     return Run(source, period, lockstep_from <= len(frames), np.array(ks, dtype=np.int64),
                np.array(steps, dtype=np.int64), np.array([s.t_s for s in samples]),
                column([f.angle_rad for f in enc]), column([f.velocity_rad_s for f in enc]),
