@@ -89,6 +89,7 @@ nav:
       - API:
           - gateway.assembler: reference/api/gateway.assembler.md
           - gateway.cycle: reference/api/gateway.cycle.md
+          - gateway.kernel: reference/api/gateway.kernel.md
           - gateway.controller: reference/api/gateway.controller.md
           - gateway.estimator: reference/api/gateway.estimator.md
           - gateway.actuator: reference/api/gateway.actuator.md

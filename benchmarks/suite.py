@@ -9,7 +9,14 @@ the ratio (peer / ours) holds on a noisy machine where the absolute figures do n
 - ``cycle``: the gateway's whole cycle without I/O: an Encoder and a Pressures frame
   (recorded from a real run) handed to ``GatewayNode.on_message``: decode and check,
   plausibility, observer, DIARC with the estimator, encode the command with counter and
-  CRC, hand it to a bus that goes nowhere.
+  CRC, hand it to a bus whose ``send`` does nothing (what a real bus's send costs is
+  ``io``'s). The steady samples run the compiled sample kernel (``gateway.kernel``)
+  and the frames the codec's compiled reader and writer; beside it
+  (``cycle_python``) the same cycle all on the Python path, which gives the same bytes.
+- ``io``: python-can's own cost per frame, the rest of a cycle: ``send`` and ``recv``
+  of one 8-byte frame between two buses of one channel, on the virtual bus, on
+  udp_multicast (in a network namespace of its own) and on SocketCAN's vcan0 where
+  the kernel has it; and the ``can.Message`` the node builds for each frame it sends.
 - ``decode`` / ``encode``: the gateway's codec against cantools' own
   ``Database.decode_message`` / ``encode_message`` by name (plus the CRC the gateway adds).
 - ``estimator``: ``Estimator.update`` (compiled step) against the same update written
@@ -119,17 +126,34 @@ def _recorded_frames(seconds: float = 3.0) -> list[can.Message]:
     return msgs
 
 
-def bench_cycle(reps: int, warmup: int = 2000) -> dict:
+class NullBus(can.BusABC):
+    """A bus whose ``send`` does nothing and whose ``recv`` finds nothing: the cycle
+    without python-can's I/O (``bench_io`` measures that)."""
+
+    def __init__(self) -> None:
+        super().__init__(channel="null")
+        self.channel_info = "null"
+
+    def send(self, msg: can.Message, timeout: float | None = None) -> None:
+        pass
+
+    def _recv_internal(self, timeout: float | None):
+        return None, False
+
+
+def bench_cycle(reps: int, warmup: int = 2000, compiled: bool = True) -> dict:
     """The node's cycle on a recorded run as long as the repetitions: every sample is a
     fresh, plausible one in control (a recording replayed from its start again would
-    jump and put the node in its safe state, a cheaper path)."""
+    jump and put the node in its safe state, a cheaper path). ``compiled``: the sample
+    kernel and the codec's compiled frames (False: the Python cycle and codec)."""
     seconds = (reps + warmup) * 1e-3 + 0.5
     frames = [m for m in _recorded_frames(seconds) if m.arbitration_id in (0x101, 0x102)]
     pairs = [(frames[i], frames[i + 1]) for i in range(0, len(frames) - 1, 2)]
-    bus = can.Bus(interface="virtual", channel=f"nowhere-{os.getpid()}")
+    bus = NullBus()
     now = [0.0]
-    node = GatewayNode(bus, GatewayCodec(load_dbc()), load_config(),
-                       GatewayOptions(duration_s=1e9), clock=lambda: now[0])
+    node = GatewayNode(bus, GatewayCodec(load_dbc(), compiled=compiled), load_config(),
+                       GatewayOptions(duration_s=1e9, compiled_cycle=compiled),
+                       clock=lambda: now[0])
 
     def cycle(i: int) -> None:
         enc, prs = pairs[i]
@@ -140,11 +164,68 @@ def bench_cycle(reps: int, warmup: int = 2000) -> dict:
     order = iter(range(len(pairs)))
     res = timeit(lambda i: cycle(next(order)), reps, warmup=warmup)
     res["cycles"] = node.stats.cycles
+    res["kernel_cycles"] = node.kernel.cycles if node.kernel is not None else 0
     res["implausible_samples"] = sum(v for k, v in node.counts.items()
                                      if k.startswith("implausible_"))
     res["safe_entries"] = node.supervisor.safe_entries
     bus.shutdown()
     return res
+
+
+_IO_CHILD = """
+import json, sys, time
+import can
+import numpy as np
+reps, setups = int(sys.argv[1]), json.loads(sys.argv[2])
+out = {}
+for name, kwargs in setups.items():
+    try:
+        tx, rx = can.Bus(**kwargs), can.Bus(**kwargs)
+    except Exception as exc:  # no such interface here: say why
+        out[name] = {"error": f"{type(exc).__name__}: {exc}"}
+        continue
+    msg = can.Message(arbitration_id=0x101, data=bytes(range(8)), is_extended_id=False)
+    send, recv, clock = np.empty(reps), np.empty(reps), time.perf_counter_ns
+    for i in range(reps + 200):
+        t0 = clock()
+        tx.send(msg)
+        t1 = clock()
+        while rx.recv(timeout=0) is None:  # python-can's own path, not the wait
+            t1 = clock()
+        t2 = clock()
+        if i >= 200:
+            send[i - 200], recv[i - 200] = t1 - t0, t2 - t1
+    tx.shutdown()
+    rx.shutdown()
+    out[name] = {k: {"median_us": float(np.median(v)) / 1e3,
+                     "p99_us": float(np.percentile(v, 99)) / 1e3}
+                 for k, v in (("send", send), ("recv", recv))}
+print(json.dumps(out))
+"""
+
+
+def bench_io(reps: int) -> dict:
+    """python-can's cost per frame, ``send`` and ``recv`` (the second timed from the
+    first poll that found the frame, so not the wait for it), in a network namespace
+    of its own (``unshare --net``: no multicast leaves it): the virtual bus,
+    udp_multicast, and SocketCAN's vcan0 where the kernel has CAN."""
+    message = timeit(lambda i: can.Message(arbitration_id=0x080, data=b"12345678",
+                                           is_extended_id=False, is_rx=False, channel=None),
+                     reps)
+    setups = {"virtual": {"interface": "virtual", "channel": "io"},
+              "udp_multicast": {"interface": "udp_multicast", "channel": "239.74.163.9"},
+              "socketcan_vcan0": {"interface": "socketcan", "channel": "vcan0"}}
+    script = ("ip link set lo up && ip link set lo multicast on && "
+              "ip route add 224.0.0.0/4 dev lo && "
+              "{ ip link add dev vcan0 type vcan 2>/dev/null && ip link set vcan0 up || true; } "
+              '&& exec "$0" -c "$1" "$2" "$3"')
+    run = subprocess.run(["unshare", "--net", "sh", "-c", script, sys.executable, _IO_CHILD,
+                          str(min(reps, 20000)), json.dumps(setups)],
+                         capture_output=True, text=True, timeout=600)
+    if run.returncode != 0:
+        return {"error": (run.stderr.strip().splitlines() or ["failed"])[-1],
+                "can_message": message}
+    return {**json.loads(run.stdout), "can_message": message}
 
 
 def bench_codec(reps: int) -> dict:
@@ -370,7 +451,7 @@ def bench_periodic(duration_s: float) -> dict:
     return results
 
 
-#: Issue 6's figures: (result key, path into it, limit).
+#: Issues 6's and 15's figures: (label, result key, path into it, limit).
 TARGETS = [
     ("cycle median (us)", "cycle", ("median_us",), 40.0),
     ("cycle p99 (us)", "cycle", ("p99_us",), 100.0),
@@ -388,6 +469,11 @@ TARGETS = [
     ("udp 1 kHz --busy-poll latency p99 (us)", "loop_udp_1khz_busy_poll", ("latency_us", "p99"),
      600.0),
     ("udp 1 kHz --busy-poll misses (%)", "loop_udp_1khz_busy_poll", ("miss_percent",), 0.1),
+    # Issue 15's: the cycle close to its compiled cost, the loops at the machine's floor.
+    ("cycle median, issue 15 (us)", "cycle", ("median_us",), 10.0),
+    ("cycle p99, issue 15 (us)", "cycle", ("p99_us",), 25.0),
+    ("udp 1 kHz misses, issue 15 (%)", "loop_udp_1khz", ("miss_percent",), 0.25),
+    ("virtual 2 kHz misses, issue 15 (%)", "loop_virtual_2khz", ("miss_percent",), 0.5),
 ]
 
 
@@ -413,6 +499,19 @@ def table(doc: dict) -> str:
     r = doc["results"]
     if "cycle" in r:
         rows.append(("gateway cycle without I/O (median / p99)", us(r["cycle"]), "", ""))
+    if "cycle_python" in r:
+        rows.append(("the same on the Python path (cycle and codec)", us(r["cycle_python"]),
+                     "", ""))
+    if "io" in r:
+        for name, v in r["io"].items():
+            if name == "can_message":
+                rows.append(("python-can: can.Message for one frame sent", us(v), "", ""))
+            elif "error" in v:
+                rows.append((f"python-can {name}", v["error"][:60], "", ""))
+            else:
+                rows.append((f"python-can {name}: send / recv one frame (median)",
+                             f"{v['send']['median_us']:.1f} / {v['recv']['median_us']:.1f} us",
+                             "", ""))
     if "codec" in r:
         for k, v in r["codec"].items():
             rows.append((k, us(v["ours"]), us(v["peer"]) + " cantools", f"{v['ratio']:.1f}x"))
@@ -491,6 +590,8 @@ def main() -> None:
     only = set(args.only.split(",")) if args.only else None
     plan = {
         "cycle": lambda: bench_cycle(reps),
+        "cycle_python": lambda: bench_cycle(reps, compiled=False),
+        "io": lambda: bench_io(reps),
         "codec": lambda: bench_codec(reps),
         "controller": lambda: bench_controller(reps),
         "plant": lambda: bench_plant(reps),

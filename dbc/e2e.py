@@ -34,6 +34,7 @@ from typing import Any, Iterable
 
 import numpy as np
 from fastcrc import crc8
+from numba import njit
 
 #: The DBC attribute that sets a message's 8-bit data ID (the base of its list).
 DATA_ID_ATTRIBUTE = "E2EDataID"
@@ -181,3 +182,17 @@ def _crc8_table(poly: int = 0x2F) -> np.ndarray:
 
 
 _CRC8_TABLE = _crc8_table()
+
+
+@njit(cache=True)
+def crc_compiled(table: np.ndarray, data_id: int, data) -> int:  # pragma: no cover - compiled
+    """:func:`crc` for compiled callers (a frame's check and protection inside one
+    compiled call): ``table`` is :data:`CRC8_TABLE`, ``data`` 8 bytes (bytes or uint8)."""
+    c = 0xFF
+    for i in range(1, 8):
+        c = table[c ^ data[i]]
+    return table[c ^ ((data_id + 16 * (data[1] & 0x0F)) & 0xFF)] ^ 0xFF
+
+
+#: The table of CRC-8/AUTOSAR's register update, for :func:`crc_compiled`.
+CRC8_TABLE = _CRC8_TABLE

@@ -255,7 +255,8 @@ def _settings(args: argparse.Namespace) -> RunSettings:
                              busy_poll=getattr(args, "busy_poll", False),
                              dry_run=not getattr(args, "arm", True),
                              first_sample_s=args.give_up or 0.0,
-                             kernel_filters=getattr(args, "kernel_filters", True))
+                             kernel_filters=getattr(args, "kernel_filters", True),
+                             compiled_cycle=getattr(args, "compiled_cycle", True))
     # An explicit --give-up also holds before the first sample; without it (the
     # config's give_up_s) the gateway waits for a plant that starts after it.
     return RunSettings(options, args.config, args.give_up, args.log, args.report, args.plot,
@@ -645,6 +646,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="on SocketCAN, read every frame on the bus (and log it) instead of "
                         "having the kernel keep the others off the loop's socket and "
                         "count them (the default)")
+    r.add_argument("--python-cycle", dest="compiled_cycle", action="store_false",
+                   help="run every sample through the Python control cycle, not the "
+                        "compiled kernel that takes a steady loop's samples (the same "
+                        "commands, byte for byte, in twice the time)")
     r.set_defaults(func=_cmd_run)
 
     c = sub.add_parser("check", help="pre-flight check of a bus before arming",

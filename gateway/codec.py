@@ -20,6 +20,7 @@ from typing import TYPE_CHECKING, Callable
 
 import cantools
 import numpy as np
+from numba import njit
 
 from hydraulic_hil_dbc import DBC_DIR, cycle_time_s, read_dbc
 from hydraulic_hil_dbc import e2e, j1939
@@ -193,6 +194,20 @@ class FrameLayout:
 
         return decode
 
+    def packed(self, names: tuple[str, ...], data_id: int = -1) -> PackedSignals | None:
+        """``names`` for the compiled :func:`read_frame` and :func:`write_frame`
+        (``data_id`` >= 0: with the E2E check and protection), or None where they do
+        not apply: a payload over 8 bytes, an IEEE float signal or one wider than a
+        double's 53-bit mantissa (the Python path serves those)."""
+        rows = [self.fields[n] for n in names]
+        if self.length > 8 or any(kind == 2 or n > 53 for _, _, n, kind, *_ in rows):
+            return None
+        spec = np.array([(shift, n, kind == 1, big) for shift, _, n, kind, big, _, _ in rows],
+                        dtype=np.int64).reshape(len(rows), 4)
+        gains = np.array([(scale, offset) for *_, scale, offset in rows],
+                         dtype=np.float64).reshape(len(rows), 2)
+        return PackedSignals(self.length, data_id, spec, gains)
+
     def encode(self, values: dict[str, float]) -> bytearray:
         """The payload carrying ``values`` (physical); signals not named are zero."""
         little = big = 0
@@ -209,6 +224,97 @@ class FrameLayout:
         if big:
             little |= int.from_bytes(big.to_bytes(self.length, "big"), "little")
         return bytearray(little.to_bytes(self.length, "little"))
+
+
+#: What :func:`read_frame` says of a payload: unpacked, or refused for its length or CRC.
+READ_OK, READ_LENGTH, READ_CRC = 0, 1, 2
+_ALL_ONES = np.uint64(0xFFFFFFFFFFFFFFFF)
+
+
+@njit(cache=True)
+def _words(data, length: int) -> tuple:  # pragma: no cover - compiled
+    """A payload of up to 8 bytes as one unsigned integer, little- and big-endian."""
+    little = np.uint64(0)
+    big = np.uint64(0)
+    for i in range(length):
+        b = np.uint64(data[i])
+        little |= b << np.uint64(8 * i)
+        big = (big << np.uint64(8)) | b
+    return little, big
+
+
+@njit(cache=True)
+def read_frame(data, length: int, data_id: int, spec: np.ndarray, gains: np.ndarray,
+               out: np.ndarray) -> int:  # pragma: no cover - compiled
+    """Check a payload and unpack its signals into ``out`` (physical values), in one
+    compiled call: :meth:`FrameLayout.decoder`'s arithmetic, after the length and (with
+    ``data_id`` >= 0) the E2E CRC. ``spec`` rows are ``(shift, bits, signed, big)``,
+    ``gains`` rows ``(scale, offset)`` (:meth:`FrameLayout.packed`). Returns
+    :data:`READ_OK`, :data:`READ_LENGTH` or :data:`READ_CRC`."""
+    if len(data) != length:
+        return READ_LENGTH
+    if data_id >= 0 and e2e.crc_compiled(e2e.CRC8_TABLE, data_id, data) != data[0]:
+        return READ_CRC
+    little, big = _words(data, length)
+    for j in range(spec.shape[0]):
+        n = np.uint64(spec[j, 1])
+        mask = _ALL_ONES >> (np.uint64(64) - n)
+        raw = ((big if spec[j, 3] else little) >> np.uint64(spec[j, 0])) & mask
+        if spec[j, 2] and (raw >> (n - np.uint64(1))) & np.uint64(1):
+            value = float(np.int64(raw | ~mask))  # two's complement, sign-extended
+        else:
+            value = float(raw)
+        out[j] = value * gains[j, 0] + gains[j, 1]
+    return READ_OK
+
+
+@njit(cache=True)
+def write_frame(length: int, data_id: int, counter: int, spec: np.ndarray,
+                gains: np.ndarray, values: np.ndarray,
+                out: np.ndarray) -> None:  # pragma: no cover - compiled
+    """Pack physical ``values`` into ``out`` (uint8, ``length`` bytes; signals not named
+    are zero) as :meth:`FrameLayout.encode` does (rounded half to even, as Python's
+    ``round``), then with ``data_id`` >= 0 set the alive counter and the E2E CRC as
+    :func:`hydraulic_hil_dbc.e2e.protect` does."""
+    little = np.uint64(0)
+    big = np.uint64(0)
+    for j in range(spec.shape[0]):
+        mask = _ALL_ONES >> (np.uint64(64) - np.uint64(spec[j, 1]))
+        raw = np.uint64(np.int64(np.rint((values[j] - gains[j, 1]) / gains[j, 0]))) & mask
+        if spec[j, 3]:
+            big |= raw << np.uint64(spec[j, 0])
+        else:
+            little |= raw << np.uint64(spec[j, 0])
+    for i in range(length):  # the big-endian word's byte i is its byte (length - 1 - i)
+        b = (big >> np.uint64(8 * (length - 1 - i))) & np.uint64(0xFF)
+        out[i] = np.uint8(((little >> np.uint64(8 * i)) & np.uint64(0xFF)) | b)
+    if data_id >= 0:
+        out[1] = (out[1] & 0xF0) | (counter & 0x0F)
+        out[0] = e2e.crc_compiled(e2e.CRC8_TABLE, data_id, out)
+
+
+class PackedSignals:
+    """Some signals of one message in the arrays :func:`read_frame` and
+    :func:`write_frame` take: the loop's frames read and written in one compiled call."""
+
+    def __init__(self, length: int, data_id: int, spec: np.ndarray, gains: np.ndarray) -> None:
+        self.length, self.data_id, self.spec, self.gains = length, data_id, spec, gains
+        self._out = np.zeros(spec.shape[0])
+        self._frame = np.zeros(length, dtype=np.uint8)
+        self.read(bytes(length))  # compile (or load from numba's cache) now, not in the loop
+        self.write(self._out)
+
+    def read(self, data: bytes) -> tuple[int, list[float]]:
+        """``(status, values)``: :func:`read_frame` on ``data``."""
+        status = read_frame(data, self.length, self.data_id, self.spec, self.gains, self._out)
+        return status, self._out.tolist()
+
+    def write(self, values: np.ndarray, counter: int = 0) -> bytes:
+        """The payload of ``values`` (in the order of the names), protected when the
+        message is."""
+        write_frame(self.length, self.data_id, counter, self.spec, self.gains, values,
+                    self._frame)
+        return self._frame.tobytes()
 
 
 def load_dbc(path: str | Path | None = None,
@@ -351,10 +457,15 @@ class GatewayCodec:
     """
 
     def __init__(self, db: cantools.database.can.Database,
-                 profile: "DeviceProfile | None" = None) -> None:
+                 profile: "DeviceProfile | None" = None, compiled: bool = True) -> None:
+        """``compiled``: the loop's frames (the sensors' and the command) read and written
+        by :func:`read_frame` and :func:`write_frame` where they apply; False keeps
+        them on the Python path (:class:`FrameLayout`), which gives the same bytes and
+        values (``tests/test_codec.py`` holds them equal on a recorded run)."""
         from .profile import default_profile
 
         self.db = db
+        self.compiled = compiled
         self.profile = p = profile if profile is not None else default_profile(db)
         names = {msg.name for msg in db.messages}
         m = db.get_message_by_name
@@ -441,9 +552,17 @@ class GatewayCodec:
         #: J1939's AVC name none: they answer the latest).
         self.command_names_sample = self._cmd_source is not None
         self._cmd_counter = self._counter_signal(self.command)
+        self._cmd_count, self._cmd_modulus = 0, 16  # a counter signal of its own width
         if self._cmd_counter and self._cmd_counter != e2e.counter_signal(self.command.name):
-            self._cmd_count = 0  # a counter signal of its own width: it counts alone
             self._cmd_modulus = 1 << self.command.get_signal_by_name(self._cmd_counter).length
+        # The command in one compiled call (not J1939's AVC: a flow and a direction).
+        self._cmd_e2e = self._cmd_counter == e2e.counter_signal(self.command.name)
+        names = [n for n in (cmd.signal, self._cmd_mode, self._cmd_source, self._cmd_counter)
+                 if n]
+        self._cmd_packed = None if self._avc or not compiled or len(set(names)) < len(names) \
+            else self._layouts[self.command.frame_id].packed(
+            tuple(names), self.e2e.data_id(self.command.frame_id) if self._cmd_e2e else -1)
+        self._cmd_values = np.zeros(len(names))
 
     def _counter_signal(self, msg) -> str | None:
         spec = self.profile.messages.get(msg.name)
@@ -459,9 +578,9 @@ class GatewayCodec:
         mapped = [sm for sm in maps if sm is not None]
         valid = next((sm.valid for sm in mapped if sm.valid), None)
         counter = self._counter_signal(msg) if integrity == "counter" else None
-        decode = self._layouts[fid].decoder(*(sm.signal for sm in mapped),
-                                            *([valid] if valid else []),
-                                            *([counter] if counter else []))
+        names = (*(sm.signal for sm in mapped), *([valid] if valid else []),
+                 *([counter] if counter else []))
+        decode = self._layouts[fid].decoder(*names)
         build = build(self._slots(maps, valid))
         length, e2e = msg.length, integrity == "e2e"
         # With a SYNC, the two sample messages are numbered by it (devices with counters
@@ -470,13 +589,22 @@ class GatewayCodec:
         by_sync = self.sync is not None and msg.name in (self.encoder.name,
                                                          self.pressures.name)
         own = [0, None]  # frames numbered as received; the last alive counter
+        # The length, the CRC and the signals in one compiled call where it applies.
+        packed = self._layouts[fid].packed(names, self.e2e.data_id(fid) if e2e else -1) \
+            if self.compiled else None
 
         def run(data: bytes) -> Decoded:
-            if len(data) != length:
+            if packed is not None:
+                status, raw = packed.read(data)
+            else:
+                status = READ_LENGTH if len(data) != length else \
+                    READ_CRC if e2e and not self.e2e.ok(fid, data) else READ_OK
+            if status == READ_LENGTH:
                 raise LengthError(f"frame 0x{fid:03X} has {len(data)} bytes, expected {length}")
-            if e2e and not self.e2e.ok(fid, data):
+            if status == READ_CRC:
                 raise CrcError(f"frame 0x{fid:03X} fails its E2E CRC")
-            raw = decode(data)
+            if packed is None:
+                raw = decode(data)
             if e2e:
                 c = data[1] & 0x0F
             elif counter is not None:
@@ -742,11 +870,18 @@ class GatewayCodec:
             values[self._cmd_mode] = self._mode_values[mode]
         if self._cmd_source:
             values[self._cmd_source] = source_counter & 0x0F
-        if self._cmd_counter == e2e.counter_signal(self.command.name):
-            return self._build(self.command, counter, values)
         if self._cmd_counter:
-            values[self._cmd_counter] = self._cmd_count
-            self._cmd_count = (self._cmd_count + 1) % self._cmd_modulus
+            if self._cmd_e2e:
+                values[self._cmd_counter] = counter & 0x0F
+            else:
+                values[self._cmd_counter] = self._cmd_count
+                self._cmd_count = (self._cmd_count + 1) % self._cmd_modulus
+        if self._cmd_packed is not None:  # the values in the order the packing names them
+            v = self._cmd_values
+            v[:] = tuple(values.values())
+            return self._cmd_packed.write(v, counter)
+        if self._cmd_e2e:
+            return self._build(self.command, counter, values)
         return bytes(self._layouts[self.command.frame_id].encode(values))
 
     def encode_status(self, counter: int, mode: int, fault_flags: int, safe_entries: int,

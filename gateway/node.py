@@ -50,6 +50,7 @@ from .codec import (CrcError, DiagnosticFrame, EncoderFrame, FrameError, Gateway
 from .config import ConfigError, GatewayConfig
 from .cycle import ControlCycle, with_period
 from .j1939 import J1939Link
+from .kernel import LIMITS, REFUSED, SampleKernel, unavailable
 from .measurement import Measurement
 from .simulate import RunResult, Trace, changes_detected
 from .socketcan import ForeignFrames, kernel_drops, loop_filters
@@ -145,6 +146,10 @@ class GatewayOptions:
     # socket, and a second socket counts them (gateway.socketcan): a flood costs the
     # loop nothing. Off: the loop's socket gets (and the traffic log holds) every frame.
     kernel_filters: bool = True
+    # The steady loop's samples through the compiled sample kernel (gateway.kernel): the
+    # same bytes as the Python cycle, in a fraction of its time. Off: every sample runs
+    # ControlCycle (``gateway run --python-cycle``).
+    compiled_cycle: bool = True
 
 
 class GatewayNode:
@@ -182,6 +187,17 @@ class GatewayNode:
                                   codec.command_as_sent)
         self.actuator, self.controller = self.cycle.actuator, self.cycle.controller
         self.supervisor, self.checks = self.cycle.supervisor, self.cycle.checks
+        #: The steady samples' compiled path (None: every sample runs ``self.cycle``).
+        self.kernel: SampleKernel | None = None
+        if options.compiled_cycle:
+            # (J1939: the command's ID is the address claimed, and only once it may be used.)
+            why = "a dry run" if options.dry_run else "J1939" if self.j1939 else \
+                unavailable(self.cycle, codec)
+            if why is None:
+                self.kernel = SampleKernel(self.cycle, codec)
+            else:
+                log.info("every sample on the Python cycle (the compiled one does not "
+                         "serve %s)", why)
         watched = {m.frame_id: (m.name, codec.cycle_s(m.frame_id))
                    for m in (codec.encoder, codec.pressures, codec.valve_status)
                    if m is not None}
@@ -262,6 +278,7 @@ class GatewayNode:
         return c
 
     def _send_command(self, mode: int, u: float, source_counter: int) -> float | None:
+        self._python_state()
         self.cycle.sent(u)
         fid = self.codec.command.frame_id
         data = self.codec.encode_command(self._next_counter(fid), mode, u, source_counter)
@@ -425,6 +442,7 @@ class GatewayNode:
         fault = self.checks.valve(frame.state == ValveState.FOLLOWING, frame.spool_position_v,
                                   self.supervisor.mode == GatewayMode.RUN) or self._valve_dtc
         if fault and not self._conditions & FAULT_BITS.VALVE_NOT_FOLLOWING:
+            self._python_state()  # (the last command, for the warning)
             self.counts["valve_faults"] += 1
             starved = self._starved()
             self.counts["valve_faults_starved"] += starved
@@ -462,6 +480,7 @@ class GatewayNode:
 
     def _supervise(self, healthy: bool) -> GatewayMode:
         """The supervisor's mode after this judgement; a safe-state entry is noted."""
+        self._python_state()
         mode, entered_safe, _ = self.cycle.supervise(healthy)
         if entered_safe:
             self._note("safe_state")
@@ -491,10 +510,29 @@ class GatewayNode:
         """The last sample's index (-1 before the first)."""
         return self.samples.k
 
+    def _python_state(self) -> None:
+        """The loop's state back in the cycle's Python objects, where the compiled kernel
+        held it: before anything but the kernel reads or changes it."""
+        if self.kernel is not None and self.kernel.held:
+            self._tx_counter[self.codec.command.frame_id] = self.kernel.release()
+
     def _cycle(self, s: Sample[EncoderFrame, PressureFrame]) -> None:
-        """One assembled sample: the control cycle, the command sent, the trace."""
+        """One assembled sample: the control cycle (compiled while the loop is steady),
+        the command sent, the trace."""
         t0 = time.perf_counter()
-        enc, prs, rx_t, step, k = s.encoder, s.pressures, s.t_s, s.steps, s.k
+        enc, prs, step = s.encoder, s.pressures, s.steps
+        kernel = self.kernel
+        if kernel is not None and kernel.held and step == 1 and not self._conditions:
+            limited = kernel.step(s.k * self.period_s, enc.angle_rad, enc.velocity_rad_s,
+                                  prs.pressure_a_pa, prs.pressure_b_pa,
+                                  prs.pressure_supply_pa, enc.counter)
+            if limited != REFUSED:
+                if limited:
+                    self.counts[f"limited_{LIMITS[limited]}"] += 1
+                ref, u, _ = kernel.out.tolist()
+                self._finish(s, t0, GatewayMode.RUN, ref, u, kernel.frame())
+                return
+        self._python_state()
         self._set(FAULT_BITS.NO_COMPLETE_SAMPLE, False)
         sample = Measurement(s.k * self.period_s, enc.angle_rad, enc.velocity_rad_s,
                              prs.pressure_a_pa, prs.pressure_b_pa, prs.pressure_supply_pa, step)
@@ -513,19 +551,31 @@ class GatewayNode:
             self._note("safe_state")
         if out.limited is not None:
             self.counts[f"limited_{out.limited}"] += 1
-        mode, u, cmd_mode = out.mode, out.command_v, out.command_mode
+        u = out.command_v
         # What the valve holds: ours, or (dry run) whatever it held, nothing of ours.
         self.cycle.applied(0.0 if self.opt.dry_run else u)
+        self._finish(s, t0, out.mode, out.reference.angle_rad, u, None, out.command_mode)
+        kernel = self.kernel
+        if kernel is not None and not self._conditions and kernel.steady():
+            kernel.take(self._tx_counter[self.codec.command.frame_id])
+
+    def _finish(self, s: Sample[EncoderFrame, PressureFrame], t0: float, mode: GatewayMode,
+                ref_rad: float, u: float, frame: bytes | None,
+                command_mode: CommandMode = CommandMode.CONTROL) -> None:
+        """A cycle's end: the command out (``frame``, the kernel's, or one encoded now),
+        its timing, the trace, the diagnostics due."""
         compute = time.perf_counter() - t0
         self._compute_max_s = max(self._compute_max_s, compute)
-        tx_t = self._send_command(cmd_mode, u, enc.counter)
+        enc, k, step = s.encoder, s.k, s.steps
+        tx_t = self._send_command(command_mode, u, enc.counter) if frame is None else \
+            self._send(self.codec.command.frame_id, frame)
         if tx_t is not None:
-            if self.stats.on_cycle(rx_t, tx_t, compute, check_deadline=not self.lockstep):
+            if self.stats.on_cycle(s.t_s, tx_t, compute, check_deadline=not self.lockstep):
                 self._events |= FAULT_BITS.DEADLINE_MISS
                 self._note("deadline_miss")
         tr = self._trace
-        tr["t"].append(sample.t_s)
-        tr["ref"].append(out.reference.angle_rad)
+        tr["t"].append(k * self.period_s)
+        tr["ref"].append(ref_rad)
         tr["q"].append(enc.angle_rad if mode == GatewayMode.RUN else float("nan"))
         tr["u"].append(u)
         self._theta_trace.append(np.array(self.controller.theta))
@@ -590,6 +640,7 @@ class GatewayNode:
                 self._note("stale")
             self._set(FAULT_BITS.NO_COMPLETE_SAMPLE, True)
         if self._conditions & _NO_SAMPLES:
+            self._python_state()
             self._supervise(False)
             give_up = self.cfg.supervision.give_up_s
             if give_up > 0 and now - self.samples.last_t_s > give_up:
@@ -769,6 +820,7 @@ class GatewayNode:
 
     def result(self, wall_s: float) -> RunResult:
         """The run as a :class:`RunResult`, for the same plots as ``gateway simulate``."""
+        self._python_state()
         tr = self._trace
         theta = np.array(self._theta_trace) if self._theta_trace else \
             np.empty((0, len(PARAMETER_NAMES)))

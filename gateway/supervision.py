@@ -10,6 +10,8 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 from hydraulic_hil_dbc.values import GatewayMode
 
 from .config import SafetyConfig, SupervisionConfig
@@ -110,7 +112,8 @@ class SampleChecks:
         self._stuck = [False, False, False]
         self._valve_mismatch = self._valve_ok = 0
         self._valve_fault = False
-        self._commands = [0.0] * max(1, round(sup.valve_response_s / period_s))
+        # An array: the compiled sample kernel (gateway.kernel) books into it too.
+        self._commands = np.zeros(max(1, round(sup.valve_response_s / period_s)))
         self._ci = 0
 
     def sample(self, angle_rad: float, p1_pa: float, p2_pa: float, supply_pa: float,
@@ -163,7 +166,7 @@ class SampleChecks:
         ``valve_response_s`` (a spool takes that long to get there), and the valve must
         say it follows while ``commanding``."""
         tol = self.sup.valve_tolerance_v
-        lo, hi = min(self._commands), max(self._commands)
+        lo, hi = float(self._commands.min()), float(self._commands.max())
         ok = lo - tol <= spool_v <= hi + tol and (following or not commanding)
         if ok:
             self._valve_ok += 1

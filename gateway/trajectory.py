@@ -10,6 +10,8 @@ from __future__ import annotations
 
 from typing import NamedTuple
 
+from numba import njit
+
 from .config import TrajectoryConfig
 
 
@@ -22,7 +24,8 @@ class Reference(NamedTuple):  # a per-sample record: see gateway.measurement.Mea
     jerk_rad_s3: float
 
 
-def septic(tau: float) -> tuple[float, float, float, float]:
+@njit(cache=True)
+def septic(tau: float) -> tuple[float, float, float, float]:  # pragma: no cover - compiled
     """``s(tau)`` and its first three derivatives with respect to ``tau`` in [0, 1]."""
     t2 = tau * tau
     t3 = t2 * tau
@@ -46,21 +49,30 @@ class PointToPoint:
 
     def at(self, t_s: float) -> Reference:
         """The reference at time ``t_s`` (s); constant at ``low`` for ``t_s < 0``."""
-        if t_s < 0.0:
-            return Reference(self.low, 0.0, 0.0, 0.0)
-        phase = t_s % self.period
-        half = self.dwell + self.move
-        up = phase < half
-        local = phase if up else phase - half
-        if local < self.dwell:
-            return Reference(self.low if up else self.low + self.span, 0.0, 0.0, 0.0)
-        tau = (local - self.dwell) / self.move
-        s, ds, d2s, d3s = septic(tau)
-        sign = 1.0 if up else -1.0
-        start = self.low if up else self.low + self.span
-        k = sign * self.span
-        m = self.move
-        return Reference(start + k * s, k * ds / m, k * d2s / m**2, k * d3s / m**3)
+        return Reference(*point_to_point(self.low, self.span, self.dwell, self.move,
+                                         self.period, float(t_s)))
+
+
+@njit(cache=True)
+def point_to_point(low: float, span: float, dwell: float, move: float, period: float,
+                   t_s: float) -> tuple:  # pragma: no cover - compiled
+    """:meth:`PointToPoint.at` as ``(angle, velocity, acceleration, jerk)`` (rad,
+    rad/s^n): compiled, so that the compiled sample kernel (:mod:`gateway.kernel`) runs
+    this same rule. ``period = 2 (dwell + move)`` (s)."""
+    if t_s < 0.0:
+        return low, 0.0, 0.0, 0.0
+    phase = t_s % period
+    half = dwell + move
+    up = phase < half
+    local = phase if up else phase - half
+    if local < dwell:
+        return (low if up else low + span), 0.0, 0.0, 0.0
+    s, ds, d2s, d3s = septic((local - dwell) / move)
+    sign = 1.0 if up else -1.0
+    start = low if up else low + span
+    k = sign * span
+    m = move
+    return start + k * s, k * ds / m, k * d2s / m ** 2.0, k * d3s / m ** 3.0
 
 
 def resume(reference_at, tau0_s: float, offset_rad: float, ramp_s: float,

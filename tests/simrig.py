@@ -53,12 +53,13 @@ class SimRig:
                  options: GatewayOptions | None = None, config: str = "default",
                  traffic_log: can.Listener | None = None, dbc: str | None = None,
                  profile=None, bridge=None,
-                 stalls: tuple[tuple[float, float], ...] = ()) -> None:
+                 stalls: tuple[tuple[float, float], ...] = (), compiled: bool = True) -> None:
         """``profile`` (a DeviceProfile) is the gateway's; ``bridge`` translates between
         it and the emulator's frames: ``to_gateway(msg)`` and ``to_plant(msg)``, each a
         list of frames for one frame. ``stalls``: spans of sample time ``(t0, t1)`` in
         which the gateway gets no CPU (a starved machine): it reads nothing, and at the
-        end of the span reads what waited, late."""
+        end of the span reads what waited, late. ``compiled``: the gateway's codec
+        reads and writes the loop's frames in compiled code (False: the Python path)."""
         self.stalls = stalls
         channel = f"simrig-{next(_channels)}"
         self.clock = SimClock()
@@ -69,7 +70,7 @@ class SimRig:
                                  EmulatorOptions(mode="realtime"), clock=self.clock,
                                  faults=Scenario(tuple(faults), seed), stamp_clock=self.clock)
         opts = options or GatewayOptions(controller=controller, duration_s=1e9)
-        gw_codec = GatewayCodec(profile.db, profile) if profile else GatewayCodec(load_dbc(dbc))
+        gw_codec = GatewayCodec(profile.db if profile else load_dbc(dbc), profile, compiled)
         self.node = GatewayNode(self.gateway_bus, gw_codec, load_config(config),
                                 opts, traffic_log=traffic_log, clock=self.clock)
         self.bridge = bridge

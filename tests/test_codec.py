@@ -196,6 +196,116 @@ def test_frame_layout_encodes_and_decodes_as_cantools_byte_for_byte():
                 assert got[k] == v or abs(got[k] - v) <= 1e-9 * abs(v), (msg.name, k)
 
 
+def test_compiled_frames_read_and_write_as_the_python_path():
+    """read_frame / write_frame (one compiled call a frame) against FrameLayout, every
+    integer signal of every DBC in dbc/ and a big-endian message: random payloads decode
+    to the same values, the values encode back to the same bytes; with a data ID the
+    CRC is checked and set as hydraulic_hil_dbc.e2e does."""
+    import os
+    import random
+
+    import numpy as np
+
+    from gateway.codec import READ_CRC, READ_LENGTH, READ_OK, DBC_DIR, FrameLayout
+    from hydraulic_hil_dbc import e2e
+    big = cantools.database.load_string(
+        'VERSION ""\nBO_ 100 M: 8 X\n SG_ A : 7|12@0- (0.5,-3) [0|0] "" X\n'
+        ' SG_ B : 11|20@0+ (1e-3,0) [0|0] "" X\n SG_ C : 39|17@0- (1,0) [0|0] "" X\n'
+        ' SG_ D : 56|3@1+ (1,0) [0|0] "" X\n', strict=False)
+    rng = random.Random(11)
+    messages = list(big.messages)
+    for path in sorted(DBC_DIR.glob("*.dbc")):
+        messages += cantools.database.load_file(str(path), strict=False).messages
+    checked = 0
+    for msg in messages:
+        layout = FrameLayout(msg)
+        names = tuple(s.name for s in msg.signals if not s.is_float and s.length <= 53)
+        if not names or msg.length > 8:
+            assert layout.packed(tuple(s.name for s in msg.signals)) is None
+            continue
+        packed, decode = layout.packed(names), layout.decoder(*names)
+        for _ in range(200):
+            data = bytes(rng.randrange(256) for _ in range(msg.length))
+            status, values = packed.read(data)
+            assert status == READ_OK and values == decode(data), msg.name
+            want = bytes(layout.encode(dict(zip(names, values))))
+            assert packed.write(np.array(values)) == want, msg.name
+            checked += 1
+        assert packed.read(bytes(msg.length + 1))[0] == READ_LENGTH
+    assert checked > 7000
+    # With the E2E check: Encoder's data ID, every counter, and every single-bit flip.
+    enc = load_dbc().get_message_by_name("Encoder")
+    names = tuple(s.name for s in enc.signals)
+    data_id = GW.e2e.data_id(enc.frame_id)
+    packed = FrameLayout(enc).packed(names, data_id)
+    for counter in range(16):
+        layout = FrameLayout(enc)  # random signals (the unused bits zero, as sent)
+        payload = layout.encode(dict(zip(names, layout.decoder(*names)(os.urandom(8)))))
+        want = e2e.protect(data_id, payload, counter)
+        values = np.array(layout.decoder(*names)(want))
+        assert packed.write(values, counter) == want
+        assert packed.read(want)[0] == READ_OK
+        for bit in range(64):
+            bad = bytearray(want)
+            bad[bit // 8] ^= 1 << (bit % 8)
+            assert packed.read(bytes(bad))[0] == READ_CRC
+
+
+def test_the_compiled_loop_sends_the_python_paths_bytes_on_a_recorded_run():
+    """Two closed-loop runs of 3 s, the gateway's codec compiled in one and on the Python
+    path in the other, with bad CRCs, corrupted and dropped frames and an out-of-range
+    angle (a safe state and back): the same frames on the bus, byte for byte; and every
+    recorded frame, and each with a bit flipped or a byte short, decodes alike."""
+    from dataclasses import replace
+
+    from simrig import SimRig
+
+    from plant_emulator.faults import Fault
+
+    faults = (Fault("bad_crc", "Encoder", 0.5, 0.7, rate=0.2),
+              Fault("corrupt", "Pressures", 1.0, 1.2, rate=0.2),
+              Fault("drop", "sensors", 1.4, 1.6, rate=0.3),
+              Fault("out_of_range", "angle", 2.0, 2.05))
+    logs = {}
+    for compiled in (True, False):
+        frames: list = []
+
+        class Keep(can.Listener):
+            def on_message_received(self, msg, frames=frames):
+                frames.append((msg.arbitration_id, bytes(msg.data)))
+
+        rig = SimRig(faults=faults, traffic_log=Keep(), compiled=compiled).run(3.0)
+        report = rig.report()
+        rig.close()
+        logs[compiled] = frames
+    python = GatewayCodec(load_dbc(), compiled=False)
+    status_id = GW.status.frame_id
+
+    def comparable(frames):  # a status frame's compute time is the wall clock's
+        return [(fid, replace(python.decode_own(fid, d), compute_time_max_s=0.0)
+                 if fid == status_id else d) for fid, d in frames]
+
+    assert comparable(logs[True]) == comparable(logs[False])
+    assert report["loop"]["safe_state_entries"] >= 1 and report["loop"]["crc_errors"] > 0
+    sent = [d for fid, d in logs[True] if fid == GW.command.frame_id]
+    assert len(sent) > 2800
+    for fid, data in logs[True]:
+        for d in (data, bytes([data[0] ^ 0x10]) + data[1:], data[:-1]):
+            outcome = []
+            for codec in (GW, python):
+                try:
+                    outcome.append(codec.decode(fid, d) if not codec.is_own(fid)
+                                   else codec.decode_own(fid, d))
+                except FrameError as exc:
+                    outcome.append(type(exc))
+            assert outcome[0] == outcome[1], (hex(fid), d.hex())
+    for data in sent:  # each command re-encoded from what it carries, by both codecs
+        c = python.decode_own(GW.command.frame_id, data)
+        for codec in (GW, python):
+            assert codec.encode_command(c.counter, c.mode, c.command_v,
+                                        c.source_counter) == data
+
+
 # -- E2E data IDs: one per message (dbc/e2e.py) ---------------------------------------
 def _protected(db):
     from hydraulic_hil_dbc import e2e

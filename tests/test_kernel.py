@@ -1,0 +1,155 @@
+"""The compiled sample kernel (gateway.kernel) against the Python cycle it stands in for:
+the same frames on the bus, byte for byte, over closed-loop runs with faults that take
+the loop out of its steady state and back, on the project's profile and a machine's."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import can
+import numpy as np
+import pytest
+from simrig import SimRig
+
+from gateway.codec import GatewayCodec, load_dbc
+from gateway.config import load_config
+from gateway.cycle import ControlCycle
+from gateway.kernel import REFUSED, SampleKernel, unavailable
+from gateway.node import GatewayOptions
+from gateway.profile import DBC_DIR, load_profile
+from plant_emulator.faults import Fault
+
+CODEC = GatewayCodec(load_dbc())
+FAULTS = (Fault("bad_crc", "Encoder", 0.5, 0.7, rate=0.2),
+          Fault("corrupt", "Pressures", 0.8, 0.9, rate=0.2),
+          Fault("drop", "sensors", 1.0, 1.2, rate=0.3),
+          Fault("out_of_range", "angle", 1.4, 1.45),
+          Fault("stuck", "pressure_a", 1.8, 2.3),
+          Fault("supply_drop", "", 2.5, 2.7, value=0.5),
+          Fault("payload", "", 2.0, value=150.0))
+
+
+def _frames(compiled: bool, seconds: float, **rig) -> tuple[list, SimRig]:
+    """Every frame the gateway sent over a closed-loop run; a status frame's compute
+    time (the wall clock's) set to 0."""
+    sent: list[tuple[int, object]] = []
+    status_id = CODEC.status.frame_id
+
+    class Keep(can.Listener):
+        def on_message_received(self, msg: can.Message) -> None:
+            if msg.is_rx:
+                return
+            data = bytes(msg.data)
+            if msg.arbitration_id == status_id:
+                data = replace(CODEC.decode_own(status_id, data), compute_time_max_s=0.0)
+            sent.append((msg.arbitration_id, data))
+
+    options = rig.pop("options", GatewayOptions(duration_s=1e9))
+    r = SimRig(traffic_log=Keep(), options=replace(options, compiled_cycle=compiled), **rig)
+    r.run(seconds)
+    r.close()
+    return sent, r
+
+
+def _same_run(seconds: float, **rig) -> SimRig:
+    """The kernel's run against the Python cycle's: the same frames, the same report;
+    the kernel's rig."""
+    ours, rig_k = _frames(True, seconds, **dict(rig))
+    theirs, rig_p = _frames(False, seconds, **dict(rig))
+    assert rig_p.node.kernel is None
+    assert len(ours) == len(theirs) > 0
+    for j, (a, b) in enumerate(zip(ours, theirs)):
+        assert a == b, f"frame {j} of {len(ours)} differs: {a} against {b}"
+    rep_k, rep_p = rig_k.report(), rig_p.report()
+    for key in ("compute_us",):
+        rep_k["loop"].pop(key), rep_p["loop"].pop(key)
+    rep_k.pop("wall_s", None), rep_p.pop("wall_s", None)
+    assert rep_k["loop"] == rep_p["loop"] and rep_k["tracking"] == rep_p["tracking"]
+    assert rep_k["parameters"] == rep_p["parameters"]
+    return rig_k
+
+
+def test_a_clean_run_is_all_kernel_and_the_same_bytes():
+    rig = _same_run(3.0)
+    k = rig.node.kernel
+    assert k.takes == 1 and k.cycles >= 3000 - 5  # from the second sample in control
+
+
+def test_faults_in_and_out_of_the_steady_state_give_the_same_bytes():
+    """CRC errors, corrupted and lost frames, an out-of-range angle (a safe state and
+    back along the resume ramp), a stuck pressure, a supply drop and a payload change."""
+    rig = _same_run(3.5, faults=FAULTS)
+    k, loop = rig.node.kernel, rig.report()["loop"]
+    assert loop["safe_state_entries"] >= 1 and loop["crc_errors"] > 0
+    assert loop["supply_low_events"] >= 1 and loop["samples_lost"] > 0
+    assert k.takes >= 10 and 1000 < k.cycles < 3000
+
+
+@pytest.mark.parametrize("setup", ["realistic", "first_order", "ideal_sensing", "2khz"])
+def test_valve_models_sensing_and_rates_give_the_same_bytes(setup, tmp_path):
+    """A compensated second-order spool (realistic), a first-order one, an encoder that
+    reports velocity (the observer passes it through), a 2 kHz loop."""
+    rig: dict = {}
+    if setup == "realistic":
+        rig = {"config": "realistic", "params": "realistic"}
+    elif setup == "first_order":
+        text = (load_config.__globals__["PRESET_DIR"] / "realistic.toml").read_text()
+        text = text.replace("order = 2 ", "order = 1 ").replace("damping = 0.7", "damping = 0.0")
+        path = tmp_path / "first_order.toml"
+        path.write_text(text)
+        assert load_config(path).valve.order == 1
+        rig = {"config": str(path), "params": "realistic"}
+    elif setup == "ideal_sensing":
+        rig = {"sensing": "ideal"}
+    else:
+        rig = {"dbc": str(DBC_DIR / "hydraulic_hil_2khz.dbc")}
+    rig = _same_run(1.5, faults=FAULTS[:4], **rig)
+    assert rig.node.kernel.cycles > 1000
+
+
+def test_a_machine_profile_with_a_counter_of_its_own_gives_the_same_bytes():
+    """The example machine (a SYNC, a setpoint with a 2-bit counter of its own)."""
+    from test_profile import MACHINE, MachineBridge
+
+    profile = load_profile(MACHINE)
+    ours, rig = _frames(True, 2.0, profile=profile, bridge=MachineBridge())
+    theirs, _ = _frames(False, 2.0, profile=profile, bridge=MachineBridge())
+    assert ours == theirs and rig.node.kernel.cycles > 1500
+
+
+def test_a_sample_the_kernel_refuses_changes_nothing():
+    """An implausible sample (an angle jump) and a low supply: REFUSED, and the state,
+    the estimator and the ring of commands as they were."""
+    cfg = load_config()
+    cycle = ControlCycle(cfg, "diarc", as_sent=CODEC.command_as_sent)
+    kernel = SampleKernel(cycle, CODEC)
+    from gateway.measurement import Measurement
+
+    for j in range(300):  # in control, past the ramp-in
+        cycle.step(Measurement(j * 1e-3, 0.17, None, 3.0e6, 1.5e6, 7.0e6))
+    assert kernel.steady()
+    kernel.take(5)
+    before = (kernel.f.copy(), kernel.i.copy(), cycle.controller.estimator._st.copy(),
+              cycle.checks._commands.copy())
+    for sample in ((0.3, 0.27, 3.0e6, 1.5e6, 7.0e6),  # a jump
+                   (0.3, 0.17, 3.0e6, 1.5e6, 2.0e6),  # a low supply
+                   (0.3, math.nan, 3.0e6, 1.5e6, 7.0e6)):
+        t, q, p1, p2, ps = sample
+        assert kernel.step(t, q, None, p1, p2, ps, 3) == REFUSED
+    after = (kernel.f, kernel.i, cycle.controller.estimator._st, cycle.checks._commands)
+    for a, b in zip(before, after):
+        np.testing.assert_array_equal(a, b)
+    assert kernel.step(0.3, 0.17, None, 3.0e6, 1.5e6, 7.0e6, 3) != REFUSED
+    assert kernel.release() == 6  # the command's counter stepped once
+
+
+def test_what_the_kernel_does_not_serve_is_said():
+    cfg = load_config()
+    assert unavailable(ControlCycle(cfg, "darc", as_sent=CODEC.command_as_sent),
+                       CODEC) == "controller darc"
+    with pytest.raises(ValueError, match="controller darc"):
+        SampleKernel(ControlCycle(cfg, "darc", as_sent=CODEC.command_as_sent), CODEC)
+    rig = SimRig(options=GatewayOptions(duration_s=1e9, dry_run=True))
+    assert rig.node.kernel is None
+    rig.close()
