@@ -11,8 +11,8 @@ the ratio (peer / ours) holds on a noisy machine where the absolute figures do n
   plausibility, observer, DIARC with the estimator, encode the command with counter and
   CRC, hand it to a bus whose ``send`` does nothing (what a real bus's send costs is
   ``io``'s). The steady samples run the compiled sample kernel (``gateway.kernel``)
-  and the frames the codec's compiled reader and writer; beside it
-  (``cycle_python``) the same cycle all on the Python path, which gives the same bytes.
+  and the frames the codec's compiled reader and writer; beside it, in turns on the
+  same samples, the same cycle all on the Python path, which gives the same bytes.
 - ``io``: python-can's own cost per frame, the rest of a cycle: ``send`` and ``recv``
   of one 8-byte frame between two buses of one channel, on the virtual bus, on
   udp_multicast (in a network namespace of its own) and on SocketCAN's vcan0 where
@@ -42,7 +42,9 @@ the ratio (peer / ours) holds on a noisy machine where the absolute figures do n
 CPU-bound processes at normal priority (and, with ``--flood HZ``, a third node sending
 frames of unknown IDs at that rate), once by default, once with ``--realtime`` on both
 processes, once with ``--realtime --busy-poll`` (downgraded on a machine without an
-isolated core), once with ``--realtime`` and each process on a CPU of its own (``--cpu``:
+isolated core), once with ``--realtime --python-cycle`` (every sample on the Python
+cycle: what the compiled kernel buys), once with ``--realtime`` and each process on a CPU
+of its own (``--cpu``:
 the gateway on 1, the emulator on 0), each beside the machine's floor under the same load (the 1 ms sleeper,
 at normal priority and under SCHED_FIFO).
 """
@@ -50,6 +52,7 @@ at normal priority and under SCHED_FIFO).
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import os
 import platform
@@ -141,35 +144,49 @@ class NullBus(can.BusABC):
         return None, False
 
 
-def bench_cycle(reps: int, warmup: int = 2000, compiled: bool = True) -> dict:
+def bench_cycle(reps: int, warmup: int = 2000, block: int = 500) -> dict:
     """The node's cycle on a recorded run as long as the repetitions: every sample is a
     fresh, plausible one in control (a recording replayed from its start again would
-    jump and put the node in its safe state, a cheaper path). ``compiled``: the sample
-    kernel and the codec's compiled frames (False: the Python cycle and codec)."""
+    jump and put the node in its safe state, a cheaper path). Two nodes take the same
+    samples in turns of ``block``: one as ``gateway run`` does (the steady samples
+    through the compiled kernel, the frames through the codec's compiled reader and
+    writer), one all on the Python path (``python``), so that both see the same
+    machine: on this VM the same figure moved by 1.5x from one minute to the next."""
     seconds = (reps + warmup) * 1e-3 + 0.5
     frames = [m for m in _recorded_frames(seconds) if m.arbitration_id in (0x101, 0x102)]
     pairs = [(frames[i], frames[i + 1]) for i in range(0, len(frames) - 1, 2)]
-    bus = NullBus()
     now = [0.0]
-    node = GatewayNode(bus, GatewayCodec(load_dbc(), compiled=compiled), load_config(),
-                       GatewayOptions(duration_s=1e9, compiled_cycle=compiled),
-                       clock=lambda: now[0])
-
-    def cycle(i: int) -> None:
-        enc, prs = pairs[i]
-        now[0] = enc.timestamp
-        node.on_message(enc)
-        node.on_message(prs)
-
-    order = iter(range(len(pairs)))
-    res = timeit(lambda i: cycle(next(order)), reps, warmup=warmup)
-    res["cycles"] = node.stats.cycles
-    res["kernel_cycles"] = node.kernel.cycles if node.kernel is not None else 0
-    res["implausible_samples"] = sum(v for k, v in node.counts.items()
-                                     if k.startswith("implausible_"))
-    res["safe_entries"] = node.supervisor.safe_entries
-    bus.shutdown()
-    return res
+    nodes = [GatewayNode(NullBus(), GatewayCodec(load_dbc(), compiled=compiled), load_config(),
+                         GatewayOptions(duration_s=1e9, compiled_cycle=compiled),
+                         clock=lambda: now[0]) for compiled in (True, False)]
+    times = [np.empty(reps), np.empty(reps)]
+    clock = time.perf_counter_ns
+    gc.collect()
+    gc.disable()  # as GatewayNode.run has it: collected between cycles, not inside one
+    for start in range(0, warmup + reps, block):
+        gc.collect(0)
+        for node, out in zip(nodes, times):
+            for i in range(start, min(start + block, warmup + reps)):
+                enc, prs = pairs[i]
+                now[0] = enc.timestamp
+                t0 = clock()
+                node.on_message(enc)
+                node.on_message(prs)
+                if i >= warmup:
+                    out[i - warmup] = clock() - t0
+    gc.enable()
+    res = {}
+    for (node, out), key in zip(zip(nodes, times), ("ours", "python")):
+        res[key] = {"median_us": float(np.median(out)) / 1e3,
+                    "p99_us": float(np.percentile(out, 99)) / 1e3, "reps": reps,
+                    "cycles": node.stats.cycles,
+                    "kernel_cycles": node.kernel.cycles if node.kernel is not None else 0,
+                    "implausible_samples": sum(v for k, v in node.counts.items()
+                                               if k.startswith("implausible_")),
+                    "safe_entries": node.supervisor.safe_entries}
+        node.bus.shutdown()
+    return {**res["ours"], "python": res["python"],
+            "ratio": res["python"]["median_us"] / res["ours"]["median_us"]}
 
 
 _IO_CHILD = """
@@ -498,10 +515,8 @@ def table(doc: dict) -> str:
 
     r = doc["results"]
     if "cycle" in r:
-        rows.append(("gateway cycle without I/O (median / p99)", us(r["cycle"]), "", ""))
-    if "cycle_python" in r:
-        rows.append(("the same on the Python path (cycle and codec)", us(r["cycle_python"]),
-                     "", ""))
+        rows.append(("gateway cycle without I/O (median / p99)", us(r["cycle"]),
+                     us(r["cycle"]["python"]) + " all Python", f"{r['cycle']['ratio']:.1f}x"))
     if "io" in r:
         for name, v in r["io"].items():
             if name == "can_message":
@@ -590,7 +605,6 @@ def main() -> None:
     only = set(args.only.split(",")) if args.only else None
     plan = {
         "cycle": lambda: bench_cycle(reps),
-        "cycle_python": lambda: bench_cycle(reps, compiled=False),
         "io": lambda: bench_io(reps),
         "codec": lambda: bench_codec(reps),
         "controller": lambda: bench_controller(reps),
@@ -661,6 +675,8 @@ def _hogs(n: int) -> list[subprocess.Popen]:
 #: The load plan's loops: (gateway run arguments, plant-emulator run arguments).
 LOAD_CASES = {"default": ((), ""),
               "realtime": (("--realtime",), "--realtime"),
+              # the same on the Python cycle: what the compiled kernel buys under load
+              "realtime_python_cycle": (("--realtime", "--python-cycle"), "--realtime"),
               "realtime_busy_poll": (("--realtime", "--busy-poll"), "--realtime"),
               "realtime_pinned": (("--realtime", "--cpu", "1"), "--realtime --cpu 0")}
 

@@ -640,8 +640,7 @@ class GatewayNode:
                 self._note("stale")
             self._set(FAULT_BITS.NO_COMPLETE_SAMPLE, True)
         if self._conditions & _NO_SAMPLES:
-            self._python_state()
-            self._supervise(False)
+            self._supervise(False)  # (the cycle's state in its Python objects from here)
             give_up = self.cfg.supervision.give_up_s
             if give_up > 0 and now - self.samples.last_t_s > give_up:
                 self._fail(f"no sensor sample for {now - self.samples.last_t_s:.1f} s: stopped")

@@ -24,7 +24,9 @@ shift 3
 cd "$(dirname "$0")/../.."
 PY=${PYTHON:-.venv/bin/python}
 group=239.74.163.2
-plant_s=$("$PY" -c "print($duration + 1)")
+# The plant outlives the gateway's start-up (imports, numba's cache, the pre-flight
+# check: 1-2 s); it is stopped as soon as the gateway is done.
+plant_s=$("$PY" -c "print($duration + 4)")
 logs=${HIL_LOGS:-1}
 gateway_log=()
 if [ "$logs" = 1 ]; then
