@@ -3,6 +3,12 @@
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 for m in can can_raw can_bcm vcan can-j1939; do modprobe "$m"; done
+# Python's standard library and packages from the image run_vcan.sh made (see there).
+modprobe ext4
+mkdir -p /run/hil-python
+mount -o ro LABEL=hil-python /run/hil-python
+mount --bind /run/hil-python/stdlib "$HIL_VM_STDLIB"
+mount --bind /run/hil-python/site "$HIL_VM_SITE"
 ip link add dev vcan0 type vcan
 ip link set up vcan0
 export HIL_IN_VM=1
