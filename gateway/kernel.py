@@ -31,7 +31,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from numba import njit, typeof
 
 from hydraulic_hil_dbc.values import CommandMode, GatewayMode
 
@@ -318,9 +318,12 @@ class SampleKernel:
                       law.constants, law._gains, law._psi, codec._cmd_packed.spec,
                       codec._cmd_packed.gains, self._values, self._frame, self.out)
         # Compile (or load from numba's cache) now, not at the first steady sample: on
-        # copies, the shared arrays untouched.
-        sample_step(*(a.copy() for a in self._args), 0.0, 0.0, 0.0, False, 1.0, 1.0, 1.0,
-                    True, 0)
+        # copies, the shared arrays untouched. Then the compiled function itself, past
+        # numba's dispatcher, which types all 24 arguments at every call (0.45 us of the
+        # 1.5 us a call took): these never change type.
+        warm = (*(a.copy() for a in self._args), 0.0, 0.0, 0.0, False, 1.0, 1.0, 1.0, True, 0)
+        sample_step(*warm)
+        self._step = sample_step.overloads[tuple(typeof(a) for a in warm)].entry_point
         #: Whether the kernel holds the loop's state (the Python objects' copy is old).
         self.held = False
         #: Samples it took; times it took and gave back the state.
@@ -393,11 +396,11 @@ class SampleKernel:
         """One steady sample (one period after the last): :data:`REFUSED` (nothing
         changed: the Python path's), or the soft limit that acted (:data:`LIMITS`); the
         command is in :attr:`out` and its frame in :meth:`frame`."""
-        why = sample_step(*self._args, t_s, angle_rad,
-                          0.0 if velocity_rad_s is None else velocity_rad_s,
-                          velocity_rad_s is not None, pressure_a_pa, pressure_b_pa,
-                          0.0 if pressure_supply_pa is None else pressure_supply_pa,
-                          pressure_supply_pa is not None, counter)
+        why = self._step(*self._args, t_s, angle_rad,
+                         0.0 if velocity_rad_s is None else velocity_rad_s,
+                         velocity_rad_s is not None, pressure_a_pa, pressure_b_pa,
+                         0.0 if pressure_supply_pa is None else pressure_supply_pa,
+                         pressure_supply_pa is not None, counter)
         if why != REFUSED:
             self.cycles += 1
             if self.out[O_RESET]:

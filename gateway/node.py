@@ -236,6 +236,9 @@ class GatewayNode:
         self._trace: dict[str, array] = {n: array("d") for n in ("t", "ref", "q", "u")}
         self._theta_trace: list[np.ndarray] = []
         self._channel = None  # the bus's channel name, as received frames carry it
+        # Per-frame logging as set when the node starts (logging's own check per frame
+        # took 0.5 us of a 15 us cycle).
+        self._log_frames = log.isEnabledFor(FRAME_LOG_LEVEL)
         self._last_null_t = -1.0  # null commands while stale go out once per period
         self._starved_at: float | None = None  # wall time of the last sample read late
         self._stall_max_s = 0.0  # lockstep: the longest time this process did not run
@@ -358,7 +361,8 @@ class GatewayNode:
                 return
         if self.codec.is_own(fid):
             return
-        log.log(FRAME_LOG_LEVEL, "rx %s", msg)
+        if self._log_frames:
+            log.log(FRAME_LOG_LEVEL, "rx %s", msg)
         if fid in self._link_ids:
             self.valve_link.notify(msg)  # heartbeat, SDO, EMCY: the CANopen stack's
             return
