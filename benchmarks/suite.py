@@ -667,6 +667,28 @@ def bench_loop_udp(duration_s: float, *gateway_args: str, plant_args: str = "",
         return _loop_figures(json.loads(report.read_text()), plant["round_trip_us"], plant)
 
 
+def _steal_s() -> float | None:
+    """CPU time the hypervisor gave to others while this VM wanted it (all CPUs, s):
+    ``/proc/stat``'s steal column; None where there is none."""
+    try:
+        fields = Path("/proc/stat").read_text().split("\n", 1)[0].split()
+        return int(fields[8]) / os.sysconf("SC_CLK_TCK")
+    except (OSError, IndexError, ValueError):
+        return None
+
+
+def _with_steal(fn, *args, **kwargs) -> dict:
+    """``fn``'s result with the host's steal over it, in percent of this machine's CPU
+    time (``host_steal_percent``): a VM's vCPU taken away is no starvation a process
+    in it can prevent, at any priority."""
+    s0, t0 = _steal_s(), time.monotonic()
+    out = fn(*args, **kwargs)
+    s1, wall = _steal_s(), time.monotonic() - t0
+    if s0 is not None and s1 is not None and wall > 0:
+        out["host_steal_percent"] = 100.0 * (s1 - s0) / (wall * (os.cpu_count() or 1))
+    return out
+
+
 def _hogs(n: int) -> list[subprocess.Popen]:
     """``n`` CPU-bound processes at normal priority: the controller PC's other work."""
     return [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(n)]
@@ -686,12 +708,13 @@ def bench_load(duration_s: float, hogs: int, flood_hz: float = 0.0) -> dict:
     procs = _hogs(hogs)
     try:
         out: dict = {"hogs": hogs, "flood_hz": flood_hz,
-                     "floor": bench_floor(min(duration_s, 30.0)),
-                     "floor_realtime": bench_floor(min(duration_s, 30.0), priority=50)}
+                     "floor": _with_steal(bench_floor, min(duration_s, 30.0)),
+                     "floor_realtime": _with_steal(bench_floor, min(duration_s, 30.0),
+                                                   priority=50)}
         for name, (gw, plant) in LOAD_CASES.items():
             print(f"  load {hogs} hogs: {name} ...", file=sys.stderr, flush=True)
-            out[name] = bench_loop_udp(duration_s, *gw, "--preflight", "0",
-                                       plant_args=plant, flood_hz=flood_hz)
+            out[name] = _with_steal(bench_loop_udp, duration_s, *gw, "--preflight", "0",
+                                    plant_args=plant, flood_hz=flood_hz)
     finally:
         for p in procs:
             p.kill()
@@ -699,24 +722,28 @@ def bench_load(duration_s: float, hogs: int, flood_hz: float = 0.0) -> dict:
     return out
 
 
+def _steal(case: dict) -> str:
+    return f"{case['host_steal_percent']:.2f} %" if "host_steal_percent" in case else "-"
+
+
 def load_table(doc: dict) -> str:
     """The load plan's table: one row per case."""
     r = doc["results"]
     rows = [("setup", "misses (valve's view)", "latency p50 / p99", "gateway reads late",
-             "emulator late / overruns", "outcome")]
+             "emulator late / overruns", "host steal", "outcome")]
     for key in ("floor", "floor_realtime"):
         f = r.get(key, {})
         if "p50_us" in f:
             rows.append((f"machine floor, {'SCHED_FIFO 50' if 'realtime' in key else 'normal'}",
                          f"{f['over_0.8_period_percent']:.3f} % woke > 0.8 T late",
-                         f"{f['p50_us']:.0f} / {f['p99_us']:.0f} us", "", "",
+                         f"{f['p50_us']:.0f} / {f['p99_us']:.0f} us", "", "", _steal(f),
                          f"max {f['max_us'] / 1e3:.1f} ms"))
     for name in LOAD_CASES:
         lp = r.get(name)
         if lp is None:
             continue
         if "latency_us" not in lp:
-            rows.append((name, "-", "-", "-", "-", lp.get("error", "?")))
+            rows.append((name, "-", "-", "-", "-", _steal(lp), lp.get("error", "?")))
             continue
         own = ((lp.get("plant") or {}).get("own_timing") or {})
         warn = "; ".join((lp.get("realtime") or {}).get("warnings") or [])
@@ -726,7 +753,8 @@ def load_table(doc: dict) -> str:
         rows.append((name, f"{lp['miss_percent']:.3f} % of {lp['samples']}",
                      f"{lp['latency_us']['p50']:.0f} / {lp['latency_us']['p99']:.0f} us",
                      str(lp.get("samples_read_late")),
-                     f"{own.get('late_periods')} / {own.get('overruns')}", outcome))
+                     f"{own.get('late_periods')} / {own.get('overruns')}", _steal(lp),
+                     outcome))
     widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]
     return "\n".join("  ".join(c.ljust(w) for c, w in zip(row, widths)) for row in rows)
 

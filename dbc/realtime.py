@@ -77,6 +77,7 @@ _MCL_CURRENT, _MCL_FUTURE, _MCL_ONFAULT = 1, 2, 4
 _RT_RUNTIME = Path("/proc/sys/kernel/sched_rt_runtime_us")
 _RT_PERIOD = Path("/proc/sys/kernel/sched_rt_period_us")
 _ISOLATED = Path("/sys/devices/system/cpu/isolated")
+_PROC_STAT = Path("/proc/stat")
 
 
 class RealtimeError(ValueError):
@@ -113,6 +114,39 @@ class RealtimeState:
                 "rt_throttling_us": None if self.rt_runtime_us is None else
                 [self.rt_runtime_us, self.rt_period_us],
                 "isolated_cpus": list(self.isolated_cpus), "warnings": list(self.warnings)}
+
+
+def parse_steal_s(stat: str, ticks_per_s: float) -> float | None:
+    """The steal time of ``/proc/stat``'s text (its first line, all CPUs), in s: CPU
+    time the hypervisor gave to others while this virtual machine's CPUs wanted it. No
+    priority inside the machine gets it back: a loop that stalls through it is starved
+    by the host, not by a process beside it. None where the line has no such column
+    (before Linux 2.6.11) or is not a ``cpu`` line."""
+    fields = stat.split("\n", 1)[0].split()
+    if len(fields) < 9 or fields[0] != "cpu":
+        return None
+    try:
+        return int(fields[8]) / ticks_per_s
+    except ValueError:
+        return None
+
+
+def steal_s() -> float | None:
+    """:func:`parse_steal_s` of this machine now; None where there is no ``/proc/stat``
+    (not Linux)."""
+    try:
+        return parse_steal_s(_PROC_STAT.read_text(), os.sysconf("SC_CLK_TCK"))
+    except (OSError, ValueError):
+        return None
+
+
+def steal_percent(steal0_s: float | None, steal1_s: float | None,
+                  wall_s: float) -> float | None:
+    """The host's steal between two :func:`steal_s` readings ``wall_s`` apart, in percent
+    of this machine's CPU time over it (all CPUs); None where either is unknown."""
+    if steal0_s is None or steal1_s is None or wall_s <= 0:
+        return None
+    return 100.0 * max(0.0, steal1_s - steal0_s) / (wall_s * (os.cpu_count() or 1))
 
 
 def parse_cpu_list(text: str) -> tuple[int, ...]:

@@ -172,6 +172,7 @@ def run_gateway(bus: can.BusABC, codec: "GatewayCodec", settings: RunSettings,
     if rt.busy_poll != options.busy_poll:
         node.opt = replace(node.opt, busy_poll=rt.busy_poll)
     shown = None if progress is None else progress(node)
+    steal0 = realtime.steal_s()
     try:
         report = node.run(stop)
     finally:
@@ -182,7 +183,8 @@ def run_gateway(bus: can.BusABC, codec: "GatewayCodec", settings: RunSettings,
             link.stop()  # after the last command (DISABLED): NMT stop
         if traffic is not None:
             traffic.stop()  # flushes and closes: the file is complete after any clean stop
-    report["realtime"] = rt.as_dict()
+    report["realtime"] = {**rt.as_dict(), "host_steal_percent": realtime.steal_percent(
+        steal0, realtime.steal_s(), report["wall_time_s"])}
     report["bus"] = bus_info
     if wire is not None:  # what a modelled wire carried (plant_emulator.bus)
         bus_info["wire"] = wire()

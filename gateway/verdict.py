@@ -29,6 +29,10 @@ MISS_SHARE_LIMIT = 0.01
 #: is trouble.
 LOST_SHARE_LIMIT = 0.01
 
+#: Steal above this share of the machine's CPU time is named beside timing trouble: a
+#: virtual machine's host took the CPUs away, which no priority inside it prevents.
+STEAL_LIMIT_PERCENT = 1.0
+
 #: The timing events of ``report["loop"]["first_events_s"]``, in the words of the verdict.
 TIMING_EVENTS = {"deadline_miss": "deadline misses", "late_sample": "late samples",
                  "stale": "stale sensor frames", "samples_lost": "samples lost",
@@ -136,6 +140,10 @@ def verdict(report: Mapping[str, Any]) -> Verdict:
     safe = int(loop.get("safe_state_entries") or 0)
     lockstep = report.get("plant_clock") == "lockstep"
     trouble = [] if lockstep else _timing(loop)
+    steal = (report.get("realtime") or {}).get("host_steal_percent")
+    if trouble and steal is not None and steal > STEAL_LIMIT_PERCENT:
+        trouble.append(f"the host took {steal:.1f} % of this machine's CPU time (steal: "
+                       f"a virtual machine's CPUs given to others)")
     first = loop.get("first_events_s") or {}
     timing_at = _first(first, TIMING_EVENTS)
     fault_at = _first(first, FAULT_EVENTS)

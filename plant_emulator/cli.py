@@ -14,6 +14,7 @@ import re
 import signal
 import sys
 import threading
+import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Sequence
 
@@ -290,7 +291,12 @@ def _cmd_run(args: argparse.Namespace) -> int:
         for warning in rt.warnings:
             print(f"warning: {warning}", file=sys.stderr)
         emulator.stats.realtime = rt.as_dict()
-        emulator.run(stop)
+        steal0, t0 = realtime.steal_s(), time.monotonic()
+        try:
+            emulator.run(stop)
+        finally:
+            emulator.stats.realtime["host_steal_percent"] = realtime.steal_percent(
+                steal0, realtime.steal_s(), time.monotonic() - t0)
     except BusDown as exc:
         error = exc
     finally:

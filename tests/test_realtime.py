@@ -11,7 +11,8 @@ from gateway.timing import READ_FLOOR_DRIFT, LoopStats
 from gateway.verdict import Cause, verdict
 from hydraulic_hil_dbc import realtime
 from hydraulic_hil_dbc.realtime import (HOW_TO_GRANT, RealtimeError, RealtimeRequest,
-                                        busy_poll_refusal, parse_cpu_list)
+                                        busy_poll_refusal, parse_cpu_list, parse_steal_s,
+                                        steal_percent)
 from hydraulic_hil_dbc.values import FaultFlag, ValveState
 from simrig import SimRig
 
@@ -22,6 +23,32 @@ def test_cpu_lists_read_as_the_kernel_writes_them():
     assert parse_cpu_list("3") == (3,)
     with pytest.raises(ValueError):
         parse_cpu_list("2-1")
+
+
+def test_the_hosts_steal_is_read_from_proc_stat_and_put_beside_timing_trouble():
+    stat = ("cpu  3513330 123221 705513 3199764 6503 0 9319 486167 0 0\n"
+            "cpu0 1569952 43442 338767 1819475 1127 0 3518 245560 0 0\n")
+    assert parse_steal_s(stat, 100.0) == pytest.approx(4861.67)
+    assert parse_steal_s("cpu  1 2 3 4 5 6 7\n", 100.0) is None  # no steal column
+    assert parse_steal_s("intr 1 2 3 4 5 6 7 8 9\n", 100.0) is None
+    assert steal_percent(None, 3.0, 10.0) is None and steal_percent(1.0, 1.0, 0.0) is None
+    assert steal_percent(1.0, 1.0 + 0.2 * os.cpu_count(), 10.0) == pytest.approx(2.0)
+    now = realtime.steal_s()  # this machine: a number, never less than it was
+    assert now is None or realtime.steal_s() >= now >= 0.0
+    # The verdict names it only beside timing trouble, above 1 %.
+    starved = {"error": None, "plant_clock": "realtime",
+               "realtime": {"host_steal_percent": 3.25},
+               "loop": {"cycles": 10000, "deadline_misses": 0, "samples_read_late": 500,
+                        "read_delay_us": {"max": 6000.0}, "first_events_s": {}}}
+    v = verdict(starved)
+    assert v.cause is Cause.CPU_STARVATION
+    assert v.line.endswith("the host took 3.2 % of this machine's CPU time (steal: a "
+                           "virtual machine's CPUs given to others)")
+    starved["realtime"]["host_steal_percent"] = 0.5
+    assert "host" not in verdict(starved).line
+    clean = {**starved, "loop": {"cycles": 10000, "first_events_s": {}},
+             "realtime": {"host_steal_percent": 30.0}}
+    assert verdict(clean).healthy
 
 
 def test_busy_polling_under_fifo_needs_an_isolated_core_and_no_throttling():
