@@ -16,11 +16,11 @@ import os
 import struct
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Callable
+from typing import TYPE_CHECKING, Any, Callable
 
 import cantools
 import numpy as np
-from numba import njit
+from numba import njit, typeof
 
 from hydraulic_hil_dbc import DBC_DIR, cycle_time_s, read_dbc
 from hydraulic_hil_dbc import e2e, j1939
@@ -293,6 +293,15 @@ def write_frame(length: int, data_id: int, counter: int, spec: np.ndarray,
         out[0] = e2e.crc_compiled(e2e.CRC8_TABLE, data_id, out)
 
 
+def entry_point(compiled: Callable, *args: Any) -> Callable:
+    """``compiled`` (a numba function) called once on ``args``, compiling it or loading
+    it from numba's cache; then its compiled code for those arguments' types, to be
+    called past numba's dispatcher, which types every argument at each call (0.45 us of
+    the sample kernel's 1.5 us): for calls whose arguments never change type."""
+    compiled(*args)
+    return compiled.overloads[tuple(typeof(a) for a in args)].entry_point
+
+
 class PackedSignals:
     """Some signals of one message in the arrays :func:`read_frame` and
     :func:`write_frame` take: the loop's frames read and written in one compiled call."""
@@ -301,18 +310,21 @@ class PackedSignals:
         self.length, self.data_id, self.spec, self.gains = length, data_id, spec, gains
         self._out = np.zeros(spec.shape[0])
         self._frame = np.zeros(length, dtype=np.uint8)
-        self.read(bytes(length))  # compile (or load from numba's cache) now, not in the loop
-        self.write(self._out)
+        # Compiled (or loaded from numba's cache) now, not in the loop.
+        self._read = entry_point(read_frame, bytes(length), length, data_id, spec, gains,
+                                 self._out)
+        self._write = entry_point(write_frame, length, data_id, 0, spec, gains, self._out,
+                                  self._frame)
 
     def read(self, data: bytes) -> tuple[int, list[float]]:
         """``(status, values)``: :func:`read_frame` on ``data``."""
-        status = read_frame(data, self.length, self.data_id, self.spec, self.gains, self._out)
+        status = self._read(data, self.length, self.data_id, self.spec, self.gains, self._out)
         return status, self._out.tolist()
 
     def write(self, values: np.ndarray, counter: int = 0) -> bytes:
         """The payload of ``values`` (in the order of the names), protected when the
         message is."""
-        write_frame(self.length, self.data_id, counter, self.spec, self.gains, values,
+        self._write(self.length, self.data_id, counter, self.spec, self.gains, values,
                     self._frame)
         return self._frame.tobytes()
 

@@ -31,11 +31,11 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit, typeof
+from numba import njit
 
 from hydraulic_hil_dbc.values import CommandMode, GatewayMode
 
-from .codec import GatewayCodec, write_frame
+from .codec import GatewayCodec, entry_point, write_frame
 from .controller import Diarc, backstepping_law
 from .cycle import ControlCycle
 from .estimator import _TH, update_step
@@ -318,12 +318,9 @@ class SampleKernel:
                       law.constants, law._gains, law._psi, codec._cmd_packed.spec,
                       codec._cmd_packed.gains, self._values, self._frame, self.out)
         # Compile (or load from numba's cache) now, not at the first steady sample: on
-        # copies, the shared arrays untouched. Then the compiled function itself, past
-        # numba's dispatcher, which types all 24 arguments at every call (0.45 us of the
-        # 1.5 us a call took): these never change type.
-        warm = (*(a.copy() for a in self._args), 0.0, 0.0, 0.0, False, 1.0, 1.0, 1.0, True, 0)
-        sample_step(*warm)
-        self._step = sample_step.overloads[tuple(typeof(a) for a in warm)].entry_point
+        # copies, the shared arrays untouched.
+        self._step = entry_point(sample_step, *(a.copy() for a in self._args), 0.0, 0.0,
+                                 0.0, False, 1.0, 1.0, 1.0, True, 0)
         #: Whether the kernel holds the loop's state (the Python objects' copy is old).
         self.held = False
         #: Samples it took; times it took and gave back the state.
