@@ -4,7 +4,9 @@ set -euo pipefail
 cd "$(dirname "$0")/../.."
 for m in can can_raw can_bcm vcan can-j1939; do modprobe "$m"; done
 # Python's standard library and packages from the image run_vcan.sh made (see there).
-modprobe ext4
+# virtme-ng gives it as a virtio disk (vda here) or a SCSI one, whose scan is not instant.
+modprobe -a ext4 virtio_scsi sd_mod
+for _ in $(seq 50); do blkid -L hil-python >/dev/null 2>&1 && break; sleep 0.2; done
 mkdir -p /run/hil-python
 mount -o ro LABEL=hil-python /run/hil-python
 mount --bind /run/hil-python/stdlib "$HIL_VM_STDLIB"
