@@ -176,10 +176,11 @@ def test_arming_needs_a_passing_preflight_check(tmp_path, capsys):
     assert code == 1 and "pre-flight check failed" in capsys.readouterr().err
     assert not seen  # nothing sent
     # An emulator thread beside the gateway in one process keeps its 1 ms only roughly on
-    # a busy machine: the pre-flight here is lenient on cycle time, jitter and gaps (its
-    # start-up stalls it), strict on the rest.
-    code, seen, _ = run_gateway(tmp_path, "arm-plant", "--arm", "--cycle-tolerance", "0.5",
-                                 "--jitter-limit", "20", "--timeout-cycles", "300")
+    # a busy machine (1.82 ms in a clean-clone run here, the host slow by 1.5x): the
+    # pre-flight here is as lenient on cycle time, jitter and gaps as it can be, strict on
+    # the rest. Its timing rules are held on recorded timestamps above and below.
+    code, seen, _ = run_gateway(tmp_path, "arm-plant", "--arm", "--cycle-tolerance", "0.99",
+                                 "--jitter-limit", "50", "--timeout-cycles", "1000")
     assert code == 0
     assert len([m for m in seen if m.arbitration_id == 0x080]) >= 100
     assert main(["run", "-i", "virtual", "-c", "x", "--arm", "--dry-run"]) == 2
