@@ -79,6 +79,7 @@ from gateway.controller import Diarc, StateEstimate  # noqa: E402
 from gateway.estimator import Estimator  # noqa: E402
 from gateway.node import GatewayNode, GatewayOptions  # noqa: E402
 from gateway.trajectory import PointToPoint  # noqa: E402
+from hydraulic_hil_dbc import realtime  # noqa: E402
 
 
 def machine() -> dict:
@@ -667,25 +668,15 @@ def bench_loop_udp(duration_s: float, *gateway_args: str, plant_args: str = "",
         return _loop_figures(json.loads(report.read_text()), plant["round_trip_us"], plant)
 
 
-def _steal_s() -> float | None:
-    """CPU time the hypervisor gave to others while this VM wanted it (all CPUs, s):
-    ``/proc/stat``'s steal column; None where there is none."""
-    try:
-        fields = Path("/proc/stat").read_text().split("\n", 1)[0].split()
-        return int(fields[8]) / os.sysconf("SC_CLK_TCK")
-    except (OSError, IndexError, ValueError):
-        return None
-
-
 def _with_steal(fn, *args, **kwargs) -> dict:
-    """``fn``'s result with the host's steal over it, in percent of this machine's CPU
-    time (``host_steal_percent``): a VM's vCPU taken away is no starvation a process
-    in it can prevent, at any priority."""
-    s0, t0 = _steal_s(), time.monotonic()
+    """``fn``'s result with the host's steal over it (``host_steal_percent``,
+    :func:`hydraulic_hil_dbc.realtime.steal_percent`): a VM's vCPU taken away is no
+    starvation a process in it can prevent, at any priority."""
+    s0, t0 = realtime.steal_s(), time.monotonic()
     out = fn(*args, **kwargs)
-    s1, wall = _steal_s(), time.monotonic() - t0
-    if s0 is not None and s1 is not None and wall > 0:
-        out["host_steal_percent"] = 100.0 * (s1 - s0) / (wall * (os.cpu_count() or 1))
+    steal = realtime.steal_percent(s0, realtime.steal_s(), time.monotonic() - t0)
+    if steal is not None:
+        out["host_steal_percent"] = steal
     return out
 
 
