@@ -10,9 +10,9 @@ the ratio (peer / ours) holds on a noisy machine where the absolute figures do n
   (recorded from a real run) handed to ``GatewayNode.on_message``: decode and check,
   plausibility, observer, DIARC with the estimator, encode the command with counter and
   CRC, hand it to a bus whose ``send`` does nothing (what a real bus's send costs is
-  ``io``'s). The steady samples run the compiled sample kernel (``gateway.kernel``)
-  and the frames the codec's compiled reader and writer; beside it, in turns on the
-  same samples, the same cycle all on the Python path, which gives the same bytes.
+  ``io``'s). The steady samples run in the compiled sample kernel (``gateway.kernel``)
+  from their two frames' bytes to the command's (``kernel_pairs``); beside it, in turns
+  on the same samples, the same cycle all on the Python path, which gives the same bytes.
 - ``io``: python-can's own cost per frame, the rest of a cycle: ``send`` and ``recv``
   of one 8-byte frame between two buses of one channel, on the virtual bus, on
   udp_multicast (in a network namespace of its own) and on SocketCAN's vcan0 where
@@ -182,6 +182,7 @@ def bench_cycle(reps: int, warmup: int = 2000, block: int = 500) -> dict:
                     "p99_us": float(np.percentile(out, 99)) / 1e3, "reps": reps,
                     "cycles": node.stats.cycles,
                     "kernel_cycles": node.kernel.cycles if node.kernel is not None else 0,
+                    "kernel_pairs": node.kernel.pairs if node.kernel is not None else 0,
                     "implausible_samples": sum(v for k, v in node.counts.items()
                                                if k.startswith("implausible_")),
                     "safe_entries": node.supervisor.safe_entries}

@@ -98,7 +98,8 @@ class SampleAssembler(Generic[E, P]):
         self._enc: tuple[E, float, Any] | None = None  # waiting for its pressures
         self.pending_since: float | None = None
         self._prs: tuple[P, float, Any] | None = None  # waiting for its encoder
-        self._last_prs: P | None = None  # the last good pressures
+        #: The last good pressures (held in for a Pressures frame that does not come).
+        self.last_pressures: P | None = None
 
     @property
     def waiting(self) -> bool:
@@ -107,7 +108,7 @@ class SampleAssembler(Generic[E, P]):
 
     def pressures(self, frame: P, t_s: float, ref: Any = None) -> list[Sample[E, P]]:
         """A fresh Pressures frame received at ``t_s``: the samples it completes."""
-        self._last_prs = frame
+        self.last_pressures = frame
         enc = self._enc
         if enc is not None and enc[0].counter == frame.counter:
             self._enc = self.pending_since = None
@@ -136,13 +137,21 @@ class SampleAssembler(Generic[E, P]):
             return []
         enc, t_s, ref = self._enc
         self._enc = self.pending_since = None
-        held = self._last_prs
+        held = self.last_pressures
         age = None if held is None else (enc.counter - held.counter) % 16
         if age is not None and 1 <= age <= self.hold_samples:
             self.counts["held_pressures"] += 1
             return self._number(enc, held, t_s, ref, True)
         self.counts["incomplete_samples"] += 1
         return []
+
+    def took(self, counter: int, t_s: float) -> None:
+        """A sample paired and numbered elsewhere (the gateway's compiled pair path, on
+        what this takes as the plain case: the next counter, in time): booked as
+        :meth:`_number` books it. Its pressures are the caller's to set in
+        :attr:`last_pressures` before this is asked to hold them in."""
+        self.k += 1
+        self.last_counter, self.last_t_s = counter, t_s
 
     def _pair(self, enc: E, prs: P, t_first: float, t_last: float, ref: Any,
               held: bool) -> list[Sample[E, P]]:

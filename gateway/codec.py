@@ -45,6 +45,8 @@ _NEEDED = {  # after each message's E2E CRC and counter (dbc/e2e.py names them)
     "ParameterEstimate": ("EstimateIndex", *(f"Estimate_{n}" for n in PARAMETER_NAMES)),
     "PlantTruth": ("TruthIndex", *(f"True_{n}" for n in PARAMETER_NAMES)),
 }
+_STATUS_SIGNALS = _NEEDED["GatewayStatus"]
+_FLOAT32 = struct.Struct("<f")
 
 
 class FrameError(GatewayError):
@@ -194,17 +196,22 @@ class FrameLayout:
 
         return decode
 
-    def packed(self, names: tuple[str, ...], data_id: int = -1) -> PackedSignals | None:
+    def packed(self, names: tuple[str, ...], data_id: int = -1,
+               float_bits: bool = False) -> PackedSignals | None:
         """``names`` for the compiled :func:`read_frame` and :func:`write_frame`
         (``data_id`` >= 0: with the E2E check and protection), or None where they do
         not apply: a payload over 8 bytes, an IEEE float signal or one wider than a
-        double's 53-bit mantissa (the Python path serves those)."""
+        double's 53-bit mantissa (the Python path serves those). With ``float_bits`` a
+        32-bit float signal is taken as its raw bits (what ``struct`` packs it to, an
+        unsigned integer), for the caller to convert."""
         rows = [self.fields[n] for n in names]
-        if self.length > 8 or any(kind == 2 or n > 53 for _, _, n, kind, *_ in rows):
+        if self.length > 8 or any((kind == 2 and not (float_bits and n == 32)) or n > 53
+                                  for _, _, n, kind, *_ in rows):
             return None
         spec = np.array([(shift, n, kind == 1, big) for shift, _, n, kind, big, _, _ in rows],
                         dtype=np.int64).reshape(len(rows), 4)
-        gains = np.array([(scale, offset) for *_, scale, offset in rows],
+        gains = np.array([(1.0, 0.0) if kind == 2 else (scale, offset)
+                          for _, _, _, kind, _, scale, offset in rows],
                          dtype=np.float64).reshape(len(rows), 2)
         return PackedSignals(self.length, data_id, spec, gains)
 
@@ -513,9 +520,28 @@ class GatewayCodec:
             raise ConfigError(str(exc)) from exc
         self._cycles = {msg.frame_id: cycle_time_s(msg) for msg in db.messages
                         if cycle_time_s(msg)}
+        #: GatewayStatus in one compiled call (as the valve command): 3 of a 6 us cycle.
+        self._status_packed = None if self.status is None or not compiled else \
+            self._layouts[self.status.frame_id].packed(
+                _STATUS_SIGNALS, self.e2e.data_id(self.status.frame_id))
+        self._status_values = np.zeros(len(_STATUS_SIGNALS))
+        #: ParameterEstimate in one compiled call per multiplexed value (its float32 as
+        #: the bits struct packs it to): 4 of a cycle's 6 us where one goes out.
+        self._estimate_packed = None if self.estimate is None or not compiled else [
+            self._layouts[self.estimate.frame_id].packed(
+                ("EstimateIndex", f"Estimate_{n}"), self.e2e.data_id(self.estimate.frame_id),
+                float_bits=True) for n in PARAMETER_NAMES]
+        if self._estimate_packed is not None and (
+                None in self._estimate_packed or self.estimate.get_signal_by_name(
+                    f"Estimate_{PARAMETER_NAMES[0]}").length != 32):
+            self._estimate_packed = None
+        self._estimate_values = np.zeros(2)
         for spec in p.messages.values():
             if spec.cycle_ms is not None:
                 self._cycles[m(spec.name).frame_id] = spec.cycle_ms / 1000.0
+        # A sensor message read in one compiled call, its counter the E2E one: its layout
+        # and the slots of its record (sample_layouts).
+        self._sensor_packed: dict[int, tuple[PackedSignals, list]] = {}
         self._decoders: dict[int, Callable[[bytes], Decoded]] = {
             self.encoder.frame_id: self._sensor_decoder(
                 self.encoder, [inp["angle"], inp.get("velocity")], self._encoder),
@@ -604,6 +630,8 @@ class GatewayCodec:
         # The length, the CRC and the signals in one compiled call where it applies.
         packed = self._layouts[fid].packed(names, self.e2e.data_id(fid) if e2e else -1) \
             if self.compiled else None
+        if packed is not None and e2e and not by_sync:
+            self._sensor_packed[fid] = (packed, self._slots(maps, valid))
 
         def run(data: bytes) -> Decoded:
             if packed is not None:
@@ -650,6 +678,16 @@ class GatewayCodec:
         except ValueError as exc:
             raise LengthError(f"DM1: {exc}") from None
         return DiagnosticFrame(tuple((d.spn, d.fmi, d.occurrences) for d in dm1.dtcs))
+
+    def sample_layouts(self) -> tuple[tuple[PackedSignals, list], tuple[PackedSignals, list]] | None:
+        """The Encoder's and the Pressures' compiled layouts and record slots, for reading
+        a sample's two frames in one compiled call (:func:`gateway.kernel.pair_step`);
+        None where one of them is not read so: no E2E protection, a SYNC numbering the
+        samples, a layout the compiled reader does not take, J1939 (IDs by address)."""
+        if self.j1939 is not None:
+            return None
+        e, p = (self._sensor_packed.get(m.frame_id) for m in (self.encoder, self.pressures))
+        return None if e is None or p is None else (e, p)
 
     def canonical_id(self, frame_id: int, is_extended: bool) -> int | None:
         """The DBC's ID of a received frame: the ID itself on an 11-bit bus; on a J1939
@@ -901,11 +939,14 @@ class GatewayCodec:
         """GatewayStatus; ``deadline_misses`` and ``compute_time_max_s`` over the status
         period (the DBC's comments), each held at its signal's maximum."""
         top = self._status_max
-        return self._build(self.status, counter, {
-            "GatewayMode": mode, "FaultFlags": fault_flags & 0xFFFF,
-            "SafeStateEntries": min(safe_entries, top["SafeStateEntries"]),
-            "DeadlineMisses": min(deadline_misses, top["DeadlineMisses"]),
-            "ComputeTimeMax": min(max(compute_time_max_s, 0.0), top["ComputeTimeMax"])})
+        values = (mode, fault_flags & 0xFFFF, min(safe_entries, top["SafeStateEntries"]),
+                  min(deadline_misses, top["DeadlineMisses"]),
+                  min(max(compute_time_max_s, 0.0), top["ComputeTimeMax"]))
+        if self._status_packed is not None:
+            v = self._status_values
+            v[0], v[1], v[2], v[3], v[4] = values
+            return self._status_packed.write(v, counter & 0x0F)
+        return self._build(self.status, counter, dict(zip(_STATUS_SIGNALS, values)))
 
     def encode_stop_request(self, counter: int, reason: int) -> bytes:
         """StopRequest, for ``gateway stop`` (an operator's panel sends the same)."""
@@ -914,6 +955,11 @@ class GatewayCodec:
         return self._build(self.stop_request, counter, {"Reason": reason & 0xFF})
 
     def encode_estimate(self, counter: int, index: int, value: float) -> bytes:
+        """ParameterEstimate: estimate ``index`` (:data:`PARAMETER_NAMES`) as float32."""
+        if self._estimate_packed is not None:
+            v = self._estimate_values
+            v[0], v[1] = index, int.from_bytes(_FLOAT32.pack(value), "little")
+            return self._estimate_packed[index].write(v, counter & 0x0F)
         return self._build(self.estimate, counter, {
             "EstimateIndex": index, f"Estimate_{PARAMETER_NAMES[index]}": float(value)})
 

@@ -20,6 +20,12 @@ a low supply) it leaves untouched and says so; the node then gives the state bac
 the Python objects (:meth:`SampleKernel.release`) and runs :class:`ControlCycle` on it,
 and takes the state again (:meth:`SampleKernel.take`) once the loop is steady again.
 
+While it holds the state it also takes the plain sample from its two frames' bytes
+(:func:`pair_step`, :meth:`SampleKernel.pair`): the length and CRC of each, their
+counters against the frame monitor's and the sample assembler's last ones, the pair's
+timing, the signals, then the step above, in one call; anything else it leaves to the
+node's Python path as it came (:meth:`gateway.node.GatewayNode.on_message`).
+
 While the kernel holds the state, the Python objects' copies of it are old: whoever
 reads them (the node's health checks, its reports) releases it first. The estimator's
 state vector, the control law's constants and the valve check's ring of recent
@@ -35,7 +41,8 @@ from numba import njit
 
 from hydraulic_hil_dbc.values import CommandMode, GatewayMode
 
-from .codec import GatewayCodec, entry_point, write_frame
+from .assembler import WRAP_PERIODS
+from .codec import READ_OK, GatewayCodec, entry_point, read_frame, write_frame
 from .controller import Diarc, backstepping_law
 from .cycle import ControlCycle
 from .estimator import _TH, update_step
@@ -69,7 +76,15 @@ REFUSED, LIMIT_NONE, LIMIT_COMMAND, LIMIT_ANGLE, LIMIT_RAMP = -1, 0, 1, 2, 3
 LIMITS = (None, "command", "angle", "ramp")
 # The outputs: the reference angle (rad), the command sent (V), the estimator's change
 # detector reset (1.0) or not.
-O_REF, O_U, O_RESET, N_O = range(4)
+O_REF, O_U, O_RESET, O_ANGLE, N_O = range(5)
+# The receive side's constants (float64, :meth:`SampleKernel.reads`): each sensor
+# frame's length and E2E data ID; the Encoder record's angle gain and bias, velocity
+# slot (-1: none), gain and bias, validity slot (-1: none); the Pressures record's
+# gains and biases of A and B, supply slot (-1: none), gain and bias; the period, half
+# of it (a pair parted by more is stale) and the silence after which the counter may
+# have wrapped (s), as the sample assembler has them.
+(R_E_LEN, R_E_ID, R_P_LEN, R_P_ID, R_GA, R_BA, R_IV, R_GV, R_BV, R_IOK, R_GPA, R_BPA,
+ R_GPB, R_BPB, R_JS, R_GS, R_BS, R_T, R_HALF_T, R_WRAP, N_R) = range(21)
 
 
 @njit(cache=True)
@@ -239,6 +254,52 @@ def sample_step(f, i, k, ring, est_st, est_c, act, law_act, gains, psi, spec, pa
     return why
 
 
+@njit(cache=True)
+def pair_step(f, i, k, ring, est_st, est_c, act, law_act, gains, psi, spec, packing,
+              values, frame, out, r, e_spec, e_gains, p_spec, p_gains, read, data_e, data_p,
+              t_e, t_p, k_last, last_ce, last_cp, last_c,
+              last_t):  # pragma: no cover - compiled
+    """A steady sample from its two frames' bytes, as the node's receive path, the frame
+    monitor and the sample assembler take them, then :func:`sample_step`.
+
+    ``r``: the receive side's constants above; ``e_spec``, ``e_gains``, ``p_spec``,
+    ``p_gains``: the Encoder's and the Pressures' layouts (:meth:`gateway.codec.
+    FrameLayout.packed`), ``read`` a scratch row; the rest before them as in
+    :func:`sample_step`. The frames: ``data_e`` received at ``t_e`` and ``data_p`` at
+    ``t_p`` (s). The state around it, the node's: the last sample's index ``k_last``,
+    counter ``last_c`` and receive time ``last_t`` (s), the last counters of the two
+    messages ``last_ce``, ``last_cp`` (-1: none yet). Only the plain case is taken: both
+    frames whole and of the same alive counter, one more than each message's last and
+    the last sample's, the second within half a period of the first, no silence long
+    enough for the counter to have wrapped. Returns :data:`REFUSED` with nothing changed
+    (the Python path's), or the soft limit that acted; the angle in ``out[O_ANGLE]``.
+    """
+    if read_frame(data_e, int(r[R_E_LEN]), int(r[R_E_ID]), e_spec, e_gains, read) != READ_OK:
+        return REFUSED
+    c = data_e[1] & 0x0F
+    if last_ce < 0 or last_cp < 0 or last_c < 0 or (c - last_ce) % 16 != 1 \
+            or (c - last_cp) % 16 != 1 or (c - last_c) % 16 != 1:
+        return REFUSED
+    if t_p - t_e > r[R_HALF_T] or t_e - last_t > r[R_WRAP]:
+        return REFUSED
+    q = r[R_GA] * read[0] + r[R_BA]
+    iv, iok = int(r[R_IV]), int(r[R_IOK])
+    has_w = iv >= 0 and (iok < 0 or read[iok] != 0.0)
+    w = r[R_GV] * read[iv] + r[R_BV] if has_w else 0.0
+    if read_frame(data_p, int(r[R_P_LEN]), int(r[R_P_ID]), p_spec, p_gains, read) != READ_OK:
+        return REFUSED
+    if data_p[1] & 0x0F != c:
+        return REFUSED
+    p1 = r[R_GPA] * read[0] + r[R_BPA]
+    p2 = r[R_GPB] * read[1] + r[R_BPB]
+    js = int(r[R_JS])
+    ps = r[R_GS] * read[js] + r[R_BS] if js >= 0 else 0.0
+    out[O_ANGLE] = q
+    return sample_step(f, i, k, ring, est_st, est_c, act, law_act, gains, psi, spec,
+                       packing, values, frame, out, (k_last + 1) * r[R_T], q, w, has_w,
+                       p1, p2, ps, js >= 0, c)
+
+
 def unavailable(cycle: ControlCycle, codec: GatewayCodec) -> str | None:
     """Why the kernel cannot serve this loop (None: it can): what it does not compile."""
     if not isinstance(cycle.controller, Diarc):
@@ -323,8 +384,9 @@ class SampleKernel:
                                  0.0, False, 1.0, 1.0, 1.0, True, 0)
         #: Whether the kernel holds the loop's state (the Python objects' copy is old).
         self.held = False
-        #: Samples it took; times it took and gave back the state.
-        self.cycles = self.takes = 0
+        #: Samples it took (of them from their frames' bytes, :meth:`pair`); times it
+        #: took and gave back the state.
+        self.cycles = self.pairs = self.takes = 0
 
     def steady(self) -> bool:
         """Whether the loop is where the kernel gives what :class:`ControlCycle` would:
@@ -405,5 +467,45 @@ class SampleKernel:
         return why
 
     def frame(self) -> bytes:
-        """The valve command frame the last :meth:`step` wrote."""
+        """The valve command frame the last :meth:`step` or :meth:`pair` wrote."""
         return self._frame.tobytes()
+
+    def reads(self, layouts: tuple | None, period_s: float) -> bool:
+        """Set up :meth:`pair`, the steady sample from its frames' bytes, on the Encoder's
+        and the Pressures' compiled layouts (:meth:`gateway.codec.GatewayCodec.
+        sample_layouts`; None: not read so) and the sample period (s) the node's
+        assembler numbers the samples by; whether it applies."""
+        if layouts is None:
+            return False
+        (enc, e_slots), (prs, p_slots) = layouts
+        (_, ga, ba), (iv, gv, bv), (iok, _, _) = e_slots
+        (_, gpa, bpa), (_, gpb, bpb), (js, gs, bs), _ = p_slots
+        r = np.array([enc.length, enc.data_id, prs.length, prs.data_id, ga, ba,
+                      -1 if iv is None else iv, gv, bv, -1 if iok is None else iok,
+                      gpa, bpa, gpb, bpb, -1 if js is None else js, gs, bs, period_s,
+                      0.5 * period_s, WRAP_PERIODS * period_s], dtype=np.float64)
+        assert r.shape == (N_R,)
+        read = np.zeros(max(enc.spec.shape[0], prs.spec.shape[0]))
+        self._pair_args = (*self._args, r, enc.spec, enc.gains, prs.spec, prs.gains, read)
+        # Compiled (or loaded from numba's cache) now, on copies.
+        self._pair = entry_point(pair_step, *(a.copy() for a in self._pair_args),
+                                 bytes(enc.length), bytes(prs.length), 0.0, 0.0, 0, -1, -1,
+                                 -1, 0.0)
+        return True
+
+    def pair(self, data_e: bytes, data_p: bytes, t_e: float, t_p: float, k_last: int,
+             last_ce: int, last_cp: int, last_c: int, last_t: float) -> int:
+        """One steady sample from its Encoder frame ``data_e`` received at ``t_e`` (s) and
+        its Pressures frame ``data_p`` at ``t_p``, after the last sample ``k_last`` of
+        counter ``last_c`` received at ``last_t`` and the messages' last counters
+        ``last_ce``, ``last_cp`` (-1: none): :func:`pair_step`. :data:`REFUSED` (nothing
+        changed: the frames are the Python path's), or the soft limit that acted; the
+        command in :attr:`out`, its frame in :meth:`frame`."""
+        why = self._pair(*self._pair_args, data_e, data_p, t_e, t_p, k_last, last_ce,
+                         last_cp, last_c, last_t)
+        if why != REFUSED:
+            self.cycles += 1
+            self.pairs += 1
+            if self.out[O_RESET]:
+                self.cycle.controller.estimator._count_change()
+        return why

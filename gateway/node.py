@@ -215,6 +215,9 @@ class GatewayNode:
             if codec.status else 0
         self.estimate_every = max(1, round(codec.cycle_s(codec.estimate.frame_id) /
                                            self.period_s)) if codec.estimate else 0
+        # The estimates half a status period after the status: two frames encoded on the
+        # same sample made every tenth cycle twice as long as the others (the cycle's p99).
+        self._estimate_phase = self.status_every // 2
         self.error: str | None = None  # set when the loop stops on an error
         self.stop_request: int | None = None  # a StopRequest's reason, once one came
         #: Pairs the sensor frames into samples and numbers them (as the log reader does).
@@ -239,6 +242,14 @@ class GatewayNode:
         # Per-frame logging as set when the node starts (logging's own check per frame
         # took 0.5 us of a 15 us cycle).
         self._log_frames = log.isEnabledFor(FRAME_LOG_LEVEL)
+        # A steady sample's two frames read in the kernel too (SampleKernel.pair): the
+        # Encoder frame waits here (_stash) for its Pressures frame, and the Pressures
+        # record the assembler would hold is decoded only if it is needed (_lazy_pressures).
+        self._pairs = self.kernel is not None and not self._log_frames and \
+            not set(self._pair_ids) & self._link_ids and \
+            self.kernel.reads(codec.sample_layouts(), self.period_s)
+        self._stash: can.Message | None = None
+        self._lazy_pressures: bytes | None = None
         self._last_null_t = -1.0  # null commands while stale go out once per period
         self._starved_at: float | None = None  # wall time of the last sample read late
         self._stall_max_s = 0.0  # lockstep: the longest time this process did not run
@@ -309,7 +320,7 @@ class GatewayNode:
 
     def _send_estimate(self) -> None:
         fid = self.codec.estimate.frame_id
-        index = (self._k // self.estimate_every) % len(PARAMETER_NAMES)
+        index = ((self._k + self._estimate_phase) // self.estimate_every) % len(PARAMETER_NAMES)
         self._send(fid, self.codec.encode_estimate(self._next_counter(fid), index,
                                                    float(self.controller.theta[index])))
 
@@ -345,6 +356,59 @@ class GatewayNode:
         if self.traffic_log is not None:
             self.traffic_log.on_message_received(msg)
         self._channel = msg.channel
+        if self._pairs and self.kernel.held and not self._conditions and \
+                not (msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame):
+            fid = msg.arbitration_id
+            if fid == self._pair_ids[0] and self._stash is None and not self.samples.waiting:
+                self._stash = msg  # the assembler's place: waiting for its pressures
+                return
+            if fid == self._pair_ids[1] and self._stash is not None and self._pair(msg):
+                return
+        self._to_python()
+        self._dispatch(msg)
+
+    def _pair(self, msg: can.Message) -> bool:
+        """The stashed Encoder frame and its Pressures frame ``msg`` as one steady sample
+        in the kernel (:meth:`SampleKernel.pair`); whether it took them. Then the frame
+        monitor and the assembler book them as their own paths would have."""
+        t0 = time.perf_counter()
+        enc, mon, s = self._stash, self.monitor.tracks, self.samples
+        fe, fp = self._pair_ids
+        t_e, t_p = enc.timestamp, msg.timestamp
+        last_e, last_p = mon[fe].last_counter, mon[fp].last_counter
+        data = bytes(msg.data)
+        limited = self.kernel.pair(bytes(enc.data), data, t_e, t_p, s.k,
+                                   -1 if last_e is None else last_e,
+                                   -1 if last_p is None else last_p,
+                                   -1 if s.last_counter is None else s.last_counter,
+                                   s.last_t_s)
+        if limited == REFUSED:
+            return False
+        self._stash = None
+        c = data[1] & 0x0F
+        self.monitor.on_frame(fe, t_e, c)
+        self.monitor.on_frame(fp, t_p, c)
+        s.took(c, t_e)
+        self._lazy_pressures = data
+        if limited:
+            self.counts[f"limited_{LIMITS[limited]}"] += 1
+        ref, u, _, q = self.kernel.out.tolist()
+        self._finish(t_e, s.k, 1, q, c, t0, GatewayMode.RUN, ref, u, self.kernel.frame())
+        return True
+
+    def _to_python(self) -> None:
+        """What the compiled pair path holds back, given to the Python path: the last
+        Pressures record to the assembler, then a stashed Encoder frame dispatched."""
+        if self._lazy_pressures is not None:
+            self.samples.last_pressures = self.codec.decode(self._pair_ids[1],
+                                                            self._lazy_pressures)
+            self._lazy_pressures = None
+        if self._stash is not None:
+            msg, self._stash = self._stash, None
+            self._dispatch(msg)
+
+    def _dispatch(self, msg: can.Message) -> None:
+        """One frame (logged already) by CAN ID, on the Python path."""
         if msg.is_error_frame:
             self.counts["error_frames"] += 1
             return
@@ -434,6 +498,7 @@ class GatewayNode:
     def _on_plant_clock(self, lockstep: bool) -> None:
         if lockstep and not self.lockstep:
             self.lockstep = self.samples.lockstep = True
+            self._pairs = False  # (the pair path takes the real-time rules only)
             for fid in self.monitor.tracks:
                 self.monitor.set_timeout(fid, self.opt.lockstep_timeout_s)
             self._sample_timeout_s = self.opt.lockstep_timeout_s
@@ -525,6 +590,7 @@ class GatewayNode:
         the command sent, the trace."""
         t0 = time.perf_counter()
         enc, prs, step = s.encoder, s.pressures, s.steps
+        done = (s.t_s, s.k, step, enc.angle_rad, enc.counter, t0)
         kernel = self.kernel
         if kernel is not None and kernel.held and step == 1 and not self._conditions:
             limited = kernel.step(s.k * self.period_s, enc.angle_rad, enc.velocity_rad_s,
@@ -533,8 +599,8 @@ class GatewayNode:
             if limited != REFUSED:
                 if limited:
                     self.counts[f"limited_{LIMITS[limited]}"] += 1
-                ref, u, _ = kernel.out.tolist()
-                self._finish(s, t0, GatewayMode.RUN, ref, u, kernel.frame())
+                ref, u, _, _ = kernel.out.tolist()
+                self._finish(*done, GatewayMode.RUN, ref, u, kernel.frame())
                 return
         self._python_state()
         self._set(FAULT_BITS.NO_COMPLETE_SAMPLE, False)
@@ -558,41 +624,44 @@ class GatewayNode:
         u = out.command_v
         # What the valve holds: ours, or (dry run) whatever it held, nothing of ours.
         self.cycle.applied(0.0 if self.opt.dry_run else u)
-        self._finish(s, t0, out.mode, out.reference.angle_rad, u, None, out.command_mode)
+        self._finish(*done, out.mode, out.reference.angle_rad, u, None, out.command_mode)
         kernel = self.kernel
         if kernel is not None and not self._conditions and kernel.steady():
             kernel.take(self._tx_counter[self.codec.command.frame_id])
 
-    def _finish(self, s: Sample[EncoderFrame, PressureFrame], t0: float, mode: GatewayMode,
-                ref_rad: float, u: float, frame: bytes | None,
+    def _finish(self, t_s: float, k: int, step: int, angle_rad: float, counter: int,
+                t0: float, mode: GatewayMode, ref_rad: float, u: float, frame: bytes | None,
                 command_mode: CommandMode = CommandMode.CONTROL) -> None:
         """A cycle's end: the command out (``frame``, the kernel's, or one encoded now),
-        its timing, the trace, the diagnostics due."""
+        its timing, the trace, the diagnostics due. The sample: received at ``t_s``,
+        index ``k``, ``step`` periods after the last, its angle and counter; ``t0``: when
+        its cycle began (``time.perf_counter``)."""
         compute = time.perf_counter() - t0
         self._compute_max_s = max(self._compute_max_s, compute)
-        enc, k, step = s.encoder, s.k, s.steps
-        tx_t = self._send_command(command_mode, u, enc.counter) if frame is None else \
+        tx_t = self._send_command(command_mode, u, counter) if frame is None else \
             self._send(self.codec.command.frame_id, frame)
         if tx_t is not None:
-            if self.stats.on_cycle(s.t_s, tx_t, compute, check_deadline=not self.lockstep):
+            if self.stats.on_cycle(t_s, tx_t, compute, check_deadline=not self.lockstep):
                 self._events |= FAULT_BITS.DEADLINE_MISS
                 self._note("deadline_miss")
         tr = self._trace
         tr["t"].append(k * self.period_s)
         tr["ref"].append(ref_rad)
-        tr["q"].append(enc.angle_rad if mode == GatewayMode.RUN else float("nan"))
+        tr["q"].append(angle_rad if mode == GatewayMode.RUN else float("nan"))
         tr["u"].append(u)
         self._theta_trace.append(np.array(self.controller.theta))
         n = self.status_every
         if n and k // n != (k - step) // n:
             self._send_status()
-        n = self.estimate_every
+        n, k = self.estimate_every, k + self._estimate_phase
         if n and k // n != (k - step) // n:
             self._send_estimate()
 
     def idle(self, now: float) -> None:
         """Nothing left to read at ``now``: settle a sample still waiting for its
         pressures, then check health."""
+        if self._stash is not None:
+            self._to_python()  # (its pressures are late: the assembler settles it)
         pending = self.samples.pending_since
         if pending is not None and now - max(pending, self._quiet_from) >= self._pair_wait_s:
             for sample in self.samples.resolve():
@@ -675,7 +744,8 @@ class GatewayNode:
 
     def _first_half(self, msg: can.Message) -> bool:
         """Whether ``msg`` is a sensor frame now waiting for the other of its sample."""
-        return self.samples.waiting and msg.arbitration_id in self._pair_ids
+        return (self.samples.waiting or self._stash is not None) and \
+            msg.arbitration_id in self._pair_ids
 
     def _claim_address(self, stop: threading.Event) -> None:
         """J1939-81 at start: claim the address, then hear the bus for 250 ms, sending
@@ -715,7 +785,7 @@ class GatewayNode:
                 self.valve_link.notify(msg)  # a heartbeat is news whenever it came
 
     def _recv_timeout(self) -> float:
-        pending = self.samples.pending_since
+        pending = self.samples.pending_since if self._stash is None else self._stash.timestamp
         if pending is None:
             return self.period_s
         # wake up when its pressures are due
@@ -794,6 +864,7 @@ class GatewayNode:
                     young += 1
                     gc.collect(1 if young % GC_MIDDLE_EVERY == 0 else 0)
         finally:
+            self._to_python()
             self._close_watch()
             if automatic:
                 gc.enable()

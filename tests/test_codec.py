@@ -506,3 +506,39 @@ def test_the_shared_enums_are_the_dbcs_value_tables(dbc):
     for message, signal in (("ParameterEstimate", "EstimateIndex"),
                             ("PlantTruth", "TruthIndex")):
         assert {int(m): m.name for m in Parameter} == table(message, signal)
+
+
+def test_the_compiled_status_frame_is_the_python_paths():
+    """GatewayStatus written in one compiled call: byte for byte what the Python path
+    encodes, for random modes, flags, counts (held at their signals' maxima) and
+    compute times (rounded to the signal's resolution, held at its top)."""
+    import random
+
+    python = GatewayCodec(load_dbc(), compiled=False)
+    assert GW._status_packed is not None and python._status_packed is None
+    rng = random.Random(5)
+    for _ in range(3000):
+        args = (rng.randrange(64), rng.randrange(3), rng.randrange(1 << 20),
+                rng.randrange(400), rng.randrange(70000),
+                rng.choice((0.0, -1e-6, 1.0, rng.uniform(0.0, 0.07), rng.expovariate(1e3))))
+        assert GW.encode_status(*args) == python.encode_status(*args), args
+
+
+def test_the_compiled_estimate_frame_is_the_python_paths():
+    """ParameterEstimate written in one compiled call, its float32 as struct's bits:
+    byte for byte the Python path's, for every index and values of every magnitude,
+    sign, zero, a subnormal, infinity-free extremes and NaN."""
+    import random
+
+    python = GatewayCodec(load_dbc(), compiled=False)
+    assert GW._estimate_packed is not None and python._estimate_packed is None
+    rng = random.Random(9)
+    values = [0.0, -0.0, 1e-40, -3.4e38, 3.4e38, float("nan"), 1.0 / 3.0]
+    values += [rng.choice((-1, 1)) * 10 ** rng.uniform(-30, 30) for _ in range(2000)]
+    for j, value in enumerate(values):
+        args = (j % 16, j % len(PARAMETER_NAMES), value)
+        assert GW.encode_estimate(*args) == python.encode_estimate(*args), args
+    with pytest.raises(OverflowError):
+        GW.encode_estimate(0, 0, 1e39)  # as the Python path: struct cannot pack it
+    with pytest.raises(OverflowError):
+        python.encode_estimate(0, 0, 1e39)

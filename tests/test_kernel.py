@@ -74,6 +74,34 @@ def test_a_clean_run_is_all_kernel_and_the_same_bytes():
     rig = _same_run(3.0)
     k = rig.node.kernel
     assert k.takes == 1 and k.cycles >= 3000 - 5  # from the second sample in control
+    assert k.pairs >= k.cycles - 2  # from the frames' bytes, but the first after a take
+
+
+#: What the pair path (a sample from its two frames' bytes) leaves to the Python path
+#: and how: a late Pressures frame (a stale pair), a lost one (the Encoder frame waits,
+#: then the assembler holds the last pressures in: decoded late), lost Encoder frames,
+#: repeats, swapped samples, a CRC error on the second frame of a pair (the first
+#: replayed), a frozen and a skipping counter, a foreign frame between the two halves.
+PAIR_FAULTS = (Fault("delay", "Pressures", 0.4, 0.45, rate=0.3, value=1),
+               Fault("drop", "Pressures", 0.6, 0.8, rate=0.2),
+               Fault("drop", "Encoder", 0.9, 1.0, rate=0.2),
+               Fault("duplicate", "sensors", 1.1, 1.2, rate=0.3),
+               Fault("reorder", "Encoder", 1.3, 1.35, rate=0.5),
+               Fault("bad_crc", "Pressures", 1.5, 1.6, rate=0.3),
+               Fault("freeze_counter", "Pressures", 1.7, 1.72),
+               Fault("skip_counter", "Encoder", 1.9, 1.93),
+               Fault("unknown_frame", "", 2.1, 2.2, frame_id=0x123))
+
+
+def test_frame_faults_around_the_pair_path_give_the_same_bytes():
+    rig = _same_run(2.6, faults=PAIR_FAULTS)
+    k, counts = rig.node.kernel, rig.node.counts
+    assert k.pairs > 1200 and k.takes >= 5 and k.cycles - k.pairs > 20
+    for key in ("held_pressures", "late_samples", "crc_errors", "samples_lost",
+                "incomplete_samples"):
+        assert counts[key] > 0, key
+    tracks = rig.node.monitor.tracks.values()
+    assert sum(t.repeats for t in tracks) > 0 and sum(t.out_of_order for t in tracks) > 0
 
 
 def test_faults_in_and_out_of_the_steady_state_give_the_same_bytes():
@@ -153,3 +181,61 @@ def test_what_the_kernel_does_not_serve_is_said():
     rig = SimRig(options=GatewayOptions(duration_s=1e9, dry_run=True))
     assert rig.node.kernel is None
     rig.close()
+
+
+def test_a_late_pressures_frame_and_a_silence_on_the_pair_path_as_on_the_python_path():
+    """Frames of a clean run fed to two nodes straight (no health checks between, as a
+    node reads a backlog): one Pressures frame 0.6 periods after its Encoder frame (a
+    stale pair), then 16 samples missing: the next one's counter one more than the last
+    one's, but after a silence in which it may have wrapped (the clock numbers it). The same frames sent, the same counts."""
+    from gateway.node import GatewayNode
+
+    recorded: list[can.Message] = []
+
+    class Keep(can.Listener):
+        def on_message_received(self, msg: can.Message) -> None:
+            if msg.arbitration_id in (CODEC.encoder.frame_id, CODEC.pressures.frame_id):
+                recorded.append(msg)
+
+    SimRig(traffic_log=Keep()).run(2.5).close()
+    T = 1e-3
+    feed, late = [], None
+    for msg in recorded:
+        k = round(msg.timestamp / T)
+        if 1200 <= k < 1216:  # (the boom slow: the angle moves less than a jump)
+            continue  # the silence
+        if k == 900 and msg.arbitration_id == CODEC.pressures.frame_id:
+            msg = can.Message(timestamp=msg.timestamp + 0.6 * T, arbitration_id=msg.arbitration_id,
+                              data=msg.data, is_extended_id=False)
+            late = msg
+        feed.append(msg)
+    assert late is not None
+
+    class Sent(can.BusABC):
+        def __init__(self) -> None:
+            super().__init__(channel="sent")
+            self.frames: list = []
+
+        def send(self, msg: can.Message, timeout: float | None = None) -> None:
+            self.frames.append((msg.arbitration_id, bytes(msg.data)))
+
+        def _recv_internal(self, timeout):
+            return None, False
+
+    runs = {}
+    for compiled in (True, False):
+        now = [0.0]
+        node = GatewayNode(Sent(), GatewayCodec(load_dbc()), load_config(),
+                           GatewayOptions(duration_s=1e9, compiled_cycle=compiled),
+                           clock=lambda: now[0])
+        for msg in feed:
+            now[0] = msg.timestamp
+            node.on_message(msg)
+        runs[compiled] = node
+    ours, theirs = runs[True], runs[False]
+    status_id = CODEC.status.frame_id
+    a, b = ([(f, d) for f, d in n.bus.frames if f != status_id] for n in (ours, theirs))
+    assert a == b and len(a) > 2000
+    assert ours.counts == theirs.counts and ours.counts["late_samples"] == 1
+    assert ours.samples.k == theirs.samples.k and ours.counts["samples_lost"] == 17  # (and the stale pair)
+    assert ours.kernel.pairs > 2000
