@@ -25,6 +25,7 @@ import argparse
 import ctypes
 import ctypes.util
 import errno
+import math
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -92,6 +93,8 @@ class RealtimeRequest:
     priority: int | None = None  # SCHED_FIFO priority 1..99; None: normal scheduling
     cpu: int | None = None  # run on this CPU only; None: wherever the kernel likes
     busy_poll: bool = False  # poll the bus instead of sleeping between frames
+    # sleep until this long (s) before the next frame is due, then poll for it
+    wake_early_s: float = 0.0
 
 
 @dataclass(frozen=True)
@@ -103,6 +106,7 @@ class RealtimeState:
     cpus: tuple[int, ...] = ()
     memory_locked: bool = False
     busy_poll: bool = False
+    wake_early_s: float = 0.0
     rt_runtime_us: int | None = None  # the kernel's RT throttling (-1: off)
     rt_period_us: int | None = None
     isolated_cpus: tuple[int, ...] = ()
@@ -111,6 +115,7 @@ class RealtimeState:
     def as_dict(self) -> dict[str, Any]:
         return {"policy": self.policy, "priority": self.priority, "cpus": list(self.cpus),
                 "memory_locked": self.memory_locked, "busy_poll": self.busy_poll,
+                "wake_early_us": self.wake_early_s * 1e6,
                 "rt_throttling_us": None if self.rt_runtime_us is None else
                 [self.rt_runtime_us, self.rt_period_us],
                 "isolated_cpus": list(self.isolated_cpus), "warnings": list(self.warnings)}
@@ -234,8 +239,12 @@ def check(request: RealtimeRequest) -> None:
     Raises
     ------
     RealtimeError
-        A CPU this process may not run on, or a priority out of range.
+        A CPU this process may not run on, a priority out of range, a negative or
+        non-finite ``--wake-early``.
     """
+    if not 0.0 <= request.wake_early_s < math.inf:
+        raise RealtimeError(f"--wake-early {request.wake_early_s * 1e6:g}: microseconds, "
+                            "0 or more")
     allowed = tuple(sorted(os.sched_getaffinity(0)))
     if request.cpu is not None and request.cpu not in allowed:
         raise RealtimeError(f"--cpu {request.cpu}: not one of the CPUs this process may "
@@ -284,7 +293,8 @@ def apply(request: RealtimeRequest) -> RealtimeState:
             warnings.append(why_not_locked)
     return RealtimeState(policy=policy, priority=priority,
                          cpus=tuple(sorted(os.sched_getaffinity(0))), memory_locked=locked,
-                         busy_poll=busy_poll, rt_runtime_us=runtime, rt_period_us=period,
+                         busy_poll=busy_poll, wake_early_s=request.wake_early_s,
+                         rt_runtime_us=runtime, rt_period_us=period,
                          isolated_cpus=isolated, warnings=tuple(warnings))
 
 
@@ -305,9 +315,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--cpu", type=int, default=None, metavar="N",
                         help="run on CPU N only (with --realtime: a core of its own, "
                              "isolcpus=N, lets it poll the bus)")
+    parser.add_argument("--wake-early", dest="wake_early_us", type=float, default=0.0,
+                        metavar="US",
+                        help="sleep until US microseconds before the next frame is due, "
+                             "then poll the bus for it (for at most 2 US): no late wake-up "
+                             "of an idle CPU when it comes, for a fraction of --busy-poll's "
+                             "CPU time (default 0: sleep until a frame comes)")
 
 
 def request_from(args: argparse.Namespace, busy_poll: bool = False) -> RealtimeRequest:
     """The request of :func:`add_arguments`' options."""
     return RealtimeRequest(priority=getattr(args, "realtime", None),
-                           cpu=getattr(args, "cpu", None), busy_poll=busy_poll)
+                           cpu=getattr(args, "cpu", None), busy_poll=busy_poll,
+                           wake_early_s=getattr(args, "wake_early_us", 0.0) * 1e-6)

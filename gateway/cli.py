@@ -253,6 +253,7 @@ def _settings(args: argparse.Namespace) -> RunSettings:
     options = GatewayOptions(controller=args.controller, duration_s=args.duration,
                              timeout_cycles=args.timeout_cycles,
                              busy_poll=getattr(args, "busy_poll", False),
+                             wake_early_s=getattr(args, "wake_early_us", 0.0) * 1e-6,
                              dry_run=not getattr(args, "arm", True),
                              first_sample_s=args.give_up or 0.0,
                              kernel_filters=getattr(args, "kernel_filters", True),

@@ -136,6 +136,11 @@ class GatewayOptions:
     # core's time. For a machine with a core to spare; not on python-can's in-process
     # virtual bus, whose other thread would then wait for the interpreter.
     busy_poll: bool = False
+    # Sleep until this long (s) before the next sample's Encoder frame is due, then poll
+    # for it (and for its Pressures frame) until it came or as long again after it was
+    # due; 0: sleep in the kernel until a frame comes. An idle virtual CPU, or a core
+    # in a deep C-state, wakes up late when a frame arrives; one awake early need not.
+    wake_early_s: float = 0.0
     # Compute, check and log every frame the gateway would send, and send none of them
     # (an unarmed gateway): the traffic log shows them as sent, the bus never sees them.
     dry_run: bool = False
@@ -170,9 +175,13 @@ class GatewayNode:
         self._foreign_count = 0  # counted by the watch, once closed
         if options.kernel_filters:
             self._filter_bus()
-        if options.busy_poll and isinstance(bus, VirtualBus):
-            raise ConfigError("busy polling needs the plant in another process: the "
+        if (options.busy_poll or options.wake_early_s > 0) and isinstance(bus, VirtualBus):
+            raise ConfigError("polling the bus needs the plant in another process: the "
                               "in-process virtual bus shares one interpreter with it")
+        if not 0.0 <= options.wake_early_s < 0.5 * cfg.loop.period_s:
+            raise ConfigError(f"wake-early must be 0 or more and under half the period "
+                              f"({0.5e6 * cfg.loop.period_s:g} us), got "
+                              f"{options.wake_early_s * 1e6:g} us")
         self.traffic_log = traffic_log
         self.clock = clock
         self.period_s = codec.cycle_s(codec.encoder.frame_id)
@@ -807,8 +816,39 @@ class GatewayNode:
             log.info("lockstep: this process did not run for %.0f ms: not the plant's "
                      "silence", 1e3 * stall)
 
+    def _poll_from(self, timeout: float) -> float:
+        """With ``wake_early_s``: how long to sleep (of ``timeout``) before polling; all
+        of it where no frame is due within it."""
+        early = self.opt.wake_early_s
+        if self._stash is not None or self.samples.waiting:
+            return 0.0  # the other half of a sample: due now
+        if self._k < 0 or self.lockstep:
+            return timeout
+        due = self.samples.last_t_s + self.period_s - self.clock()
+        if due + early < 0.0:  # late already beyond the window: sleep for it
+            return timeout
+        return min(timeout, max(0.0, due - early))
+
     def _recv(self, timeout: float) -> can.Message | None:
         try:
+            if self.opt.wake_early_s > 0.0:
+                sleep = self._poll_from(timeout)
+                if sleep > 0.0:
+                    msg = self.bus.recv(timeout=sleep)
+                    if msg is not None or sleep >= timeout:
+                        return msg
+                    timeout -= sleep
+                # Poll until a frame, for at most 2 * wake_early_s, then sleep again.
+                t0 = time.perf_counter()
+                end = t0 + min(timeout, 2.0 * self.opt.wake_early_s)
+                while True:
+                    msg = self.bus.recv(timeout=0.0)
+                    if msg is not None:
+                        return msg
+                    now = time.perf_counter()
+                    if now >= end:
+                        break
+                return self.bus.recv(timeout=max(0.0, timeout - (now - t0)))
             if not self.opt.busy_poll:
                 return self.bus.recv(timeout=timeout)
             deadline = time.perf_counter() + timeout

@@ -21,6 +21,7 @@ import signal
 import subprocess
 import sys
 import threading
+import time
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Callable
@@ -172,7 +173,7 @@ def run_gateway(bus: can.BusABC, codec: "GatewayCodec", settings: RunSettings,
     if rt.busy_poll != options.busy_poll:
         node.opt = replace(node.opt, busy_poll=rt.busy_poll)
     shown = None if progress is None else progress(node)
-    steal0 = realtime.steal_s()
+    steal0, cpu0 = realtime.steal_s(), time.process_time()
     try:
         report = node.run(stop)
     finally:
@@ -183,8 +184,14 @@ def run_gateway(bus: can.BusABC, codec: "GatewayCodec", settings: RunSettings,
             link.stop()  # after the last command (DISABLED): NMT stop
         if traffic is not None:
             traffic.stop()  # flushes and closes: the file is complete after any clean stop
-    report["realtime"] = {**rt.as_dict(), "host_steal_percent": realtime.steal_percent(
-        steal0, realtime.steal_s(), report["wall_time_s"])}
+    wall_s = report["wall_time_s"]
+    report["realtime"] = {**rt.as_dict(),
+                          # the process's CPU time over the run (all its threads), in
+                          # percent of one CPU: what the waiting strategy costs
+                          "cpu_percent": 100.0 * (time.process_time() - cpu0) / wall_s
+                          if wall_s > 0 else None,
+                          "host_steal_percent": realtime.steal_percent(
+                              steal0, realtime.steal_s(), wall_s)}
     report["bus"] = bus_info
     if wire is not None:  # what a modelled wire carried (plant_emulator.bus)
         bus_info["wire"] = wire()

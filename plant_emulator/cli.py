@@ -251,7 +251,8 @@ def _cmd_run(args: argparse.Namespace) -> int:
     scenario = Scenario(scenario.faults + tuple(parse_fault(f) for f in args.fault),
                         scenario.seed)
     options = EmulatorOptions(mode=args.mode, null_after_periods=args.null_after,
-                              lockstep_timeout_s=args.lockstep_timeout, duration_s=args.duration)
+                              lockstep_timeout_s=args.lockstep_timeout, duration_s=args.duration,
+                              wake_early_s=args.wake_early_us * 1e-6)
     stop = signals.stop  # SIGINT/SIGTERM end the loop (caught since main() started)
     # A valve listens to its command and the gateway's status only: on SocketCAN the
     # kernel drops the rest, so other traffic (a flood) costs this process nothing.
@@ -276,7 +277,11 @@ def _cmd_run(args: argparse.Namespace) -> int:
         from .bus import WireTimeBus
 
         bus = WireTimeBus(bus, wire_bps)
-    emulator = Emulator(bus, codec, plant, options, faults=scenario)
+    try:
+        emulator = Emulator(bus, codec, plant, options, faults=scenario)
+    except BaseException:  # a bad option: the bus closed all the same
+        bus.shutdown()
+        raise
     error = None
     try:
         signals.check()  # one that came while it started up: no loop at all

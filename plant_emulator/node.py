@@ -55,7 +55,7 @@ from .codec import FMI_STUCK, FMI_UPDATE_RATE, SPN_VALVE_FLOW, CommandError, Pla
 from .cia408 import Cia408Valve
 from .faults import FaultInjector, ParameterSchedule, Scenario, check_address_claims
 from .j1939_devices import DeviceEvent, J1939Devices
-from .params import PlantEmulatorError, PlantParams
+from .params import ConfigError, PlantEmulatorError, PlantParams
 from .sensors import SensedPlant
 
 log = logging.getLogger(__name__)
@@ -80,6 +80,9 @@ class EmulatorOptions:
     null_after_periods: int = 10
     lockstep_timeout_s: float = 1.0
     duration_s: float | None = None  # simulated seconds; None runs until stopped
+    # Realtime: sleep until this long (s) before each period's deadline, then poll the
+    # bus until it (an idle CPU woken by its timer wakes up late: the frames would).
+    wake_early_s: float = 0.0
 
 
 @dataclass
@@ -183,6 +186,10 @@ class Emulator:
         self.opt = options
         self.clock = clock
         self.period_s = codec.sample_cycle_s
+        if not 0.0 <= options.wake_early_s < 0.5 * self.period_s:
+            raise ConfigError(f"wake-early must be 0 or more and under half the period "
+                              f"({0.5e6 * self.period_s:g} us), got "
+                              f"{options.wake_early_s * 1e6:g} us")
         self.status_every = max(1, round(codec.status_cycle_s / self.period_s))
         #: With a CiA 408 DBC: the CANopen side of the valve (NMT, SDO, heartbeat).
         self.valve = Cia408Valve(bus) if codec.cia408 else None
@@ -491,11 +498,13 @@ class Emulator:
             return None
 
     def _drain_until(self, deadline: float, stop: threading.Event) -> None:
+        early = self.opt.wake_early_s
         while not stop.is_set():
             remaining = deadline - self.clock()
             if remaining <= 0.0:
                 return
-            msg = self._recv(remaining)
+            # (with wake_early_s: asleep until that long before the deadline, then polling)
+            msg = self._recv(0.0 if remaining <= early else remaining - early)
             if msg is not None:
                 self.on_message(msg)
 

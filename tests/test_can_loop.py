@@ -438,10 +438,58 @@ def test_busy_polling_is_refused_on_the_in_process_virtual_bus():
     from gateway.config import ConfigError
 
     bus = can.Bus(interface="virtual", channel="busy")
-    with pytest.raises(ConfigError, match="another process"):
-        GatewayNode(bus, GatewayCodec(load_dbc()), load_config(),
-                    GatewayOptions(busy_poll=True))
+    for options in (GatewayOptions(busy_poll=True), GatewayOptions(wake_early_s=2e-4)):
+        with pytest.raises(ConfigError, match="another process"):
+            GatewayNode(bus, GatewayCodec(load_dbc()), load_config(), options)
     bus.shutdown()
+
+
+def test_waking_early_sleeps_until_the_next_sample_is_nearly_due_then_polls():
+    """``wake_early_s``: before the first sample, and beyond the window after a sample
+    was due, the node sleeps the whole timeout; otherwise until ``wake_early_s`` before
+    the next Encoder frame is due (the last sample's time + T), and not at all while
+    half a sample waits. A value of half the period or more is refused."""
+    from gateway.config import ConfigError
+
+    class Quiet(can.BusABC):
+        def __init__(self) -> None:
+            super().__init__(channel="quiet")
+
+        def send(self, msg, timeout=None) -> None:
+            pass
+
+        def _recv_internal(self, timeout):
+            return None, False
+
+    now = [10.0]
+    codec = GatewayCodec(load_dbc())
+    node = GatewayNode(Quiet(), codec, load_config(), GatewayOptions(wake_early_s=2e-4),
+                       clock=lambda: now[0])
+    assert node._poll_from(1e-3) == 1e-3  # no sample yet
+    plant = PlantCodec(load_plant_dbc())
+    frames = [(codec.encoder.frame_id, plant.encode_encoder(0, 0.1, None)),
+              (codec.pressures.frame_id, plant.encode_pressures(0, 3e6, 2e6, 7e6))]
+    for fid, data in frames:
+        node.on_message(can.Message(timestamp=now[0], arbitration_id=fid, data=data,
+                                    is_extended_id=False))
+    assert node._k == 0 and not node.samples.waiting
+    now[0] += 3e-4  # 0.7 ms before the next is due: sleep 0.5 ms of a 1 ms timeout
+    assert node._poll_from(1e-3) == pytest.approx(5e-4)
+    assert node._poll_from(2e-4) == 2e-4
+    now[0] += 6e-4  # 0.1 ms before: poll now
+    assert node._poll_from(1e-3) == 0.0
+    now[0] += 5e-4  # 0.4 ms late, past the 0.2 ms window: sleep for it
+    assert node._poll_from(1e-3) == 1e-3
+    enc = next(d for fid, d in frames if fid == codec.encoder.frame_id)
+    node.on_message(can.Message(timestamp=now[0], arbitration_id=codec.encoder.frame_id,
+                                data=enc, is_extended_id=False))
+    assert node._poll_from(1e-3) == 0.0  # its pressures: due now
+    node.bus.shutdown()
+    for bad in (-1e-6, 5e-4):
+        bus = Quiet()
+        with pytest.raises(ConfigError, match="wake-early"):
+            GatewayNode(bus, codec, load_config(), GatewayOptions(wake_early_s=bad))
+        bus.shutdown()
 
 
 def test_frames_from_before_the_loop_are_logged_not_answered():
@@ -505,3 +553,41 @@ def test_a_run_is_a_library_call_with_its_files_and_verdict(tmp_path):
     assert (tmp_path / "p.png").stat().st_size > 0
     (run,) = read_runs(tmp_path / "t.blf", open_codec(), load_config("default"))
     assert len(run) == 500 and run.counts["unanswered_samples"] == 0
+
+
+def test_an_emulator_waking_early_sleeps_to_just_before_the_deadline_then_polls():
+    """``EmulatorOptions.wake_early_s``: in a period it sleeps until that long before the
+    deadline, then polls the bus (timeout 0) until the deadline; without it, it sleeps
+    to the deadline. A value of half the period or more is refused."""
+    from plant_emulator.params import ConfigError
+
+    now = [0.0]
+    waits: list[float] = []
+
+    class Clocked(can.BusABC):
+        def __init__(self) -> None:
+            super().__init__(channel="clocked")
+
+        def send(self, msg, timeout=None) -> None:
+            pass
+
+        def recv(self, timeout=None):  # (python-can's own loop times on the wall clock)
+            waits.append(timeout)
+            now[0] += timeout if timeout else 50e-6  # a poll takes 50 us here
+            return None
+
+        def _recv_internal(self, timeout):
+            return None, False
+
+    codec = PlantCodec(load_plant_dbc())
+    for early, want in ((2e-4, [pytest.approx(8e-4)] + [0.0] * 4), (0.0, [pytest.approx(1e-3)])):
+        now[0], waits[:] = 0.0, []
+        emulator = Emulator(Clocked(), codec, make_plant("dbc", 0),
+                            EmulatorOptions(wake_early_s=early), clock=lambda: now[0])
+        emulator._drain_until(1e-3, threading.Event())
+        assert waits == want and now[0] >= 1e-3
+        emulator.bus.shutdown()
+    bus = Clocked()
+    with pytest.raises(ConfigError, match="wake-early"):
+        Emulator(bus, codec, make_plant("dbc", 0), EmulatorOptions(wake_early_s=5e-4))
+    bus.shutdown()
