@@ -42,7 +42,8 @@ the ratio (peer / ours) holds on a noisy machine where the absolute figures do n
 CPU-bound processes at normal priority (and, with ``--flood HZ``, a third node sending
 frames of unknown IDs at that rate), once by default, once with ``--realtime`` on both
 processes, once with ``--realtime --busy-poll`` (downgraded on a machine without an
-isolated core), once with ``--realtime --python-cycle`` (every sample on the Python
+isolated core), once with ``--realtime --wake-early 300`` on both (asleep until 300 us
+before their frames are due, polling from then), once with ``--realtime --python-cycle`` (every sample on the Python
 cycle: what the compiled kernel buys), once with ``--realtime`` and each process on a CPU
 of its own (``--cpu``:
 the gateway on 1, the emulator on 0), each beside the machine's floor under the same load (the 1 ms sleeper,
@@ -692,6 +693,9 @@ LOAD_CASES = {"default": ((), ""),
               # the same on the Python cycle: what the compiled kernel buys under load
               "realtime_python_cycle": (("--realtime", "--python-cycle"), "--realtime"),
               "realtime_busy_poll": (("--realtime", "--busy-poll"), "--realtime"),
+              # both awake 300 us before their frames are due, polling from then
+              "realtime_wake_early": (("--realtime", "--wake-early", "300"),
+                                      "--realtime --wake-early 300"),
               "realtime_pinned": (("--realtime", "--cpu", "1"), "--realtime --cpu 0")}
 
 
@@ -714,6 +718,10 @@ def bench_load(duration_s: float, hogs: int, flood_hz: float = 0.0) -> dict:
     return out
 
 
+def _cpu(percent: float | None) -> str:
+    return "-" if percent is None else f"{percent:.0f} %"
+
+
 def _steal(case: dict) -> str:
     return f"{case['host_steal_percent']:.2f} %" if "host_steal_percent" in case else "-"
 
@@ -722,20 +730,20 @@ def load_table(doc: dict) -> str:
     """The load plan's table: one row per case."""
     r = doc["results"]
     rows = [("setup", "misses (valve's view)", "latency p50 / p99", "gateway reads late",
-             "emulator late / overruns", "host steal", "outcome")]
+             "emulator late / overruns", "gateway CPU", "host steal", "outcome")]
     for key in ("floor", "floor_realtime"):
         f = r.get(key, {})
         if "p50_us" in f:
             rows.append((f"machine floor, {'SCHED_FIFO 50' if 'realtime' in key else 'normal'}",
                          f"{f['over_0.8_period_percent']:.3f} % woke > 0.8 T late",
-                         f"{f['p50_us']:.0f} / {f['p99_us']:.0f} us", "", "", _steal(f),
+                         f"{f['p50_us']:.0f} / {f['p99_us']:.0f} us", "", "", "", _steal(f),
                          f"max {f['max_us'] / 1e3:.1f} ms"))
     for name in LOAD_CASES:
         lp = r.get(name)
         if lp is None:
             continue
         if "latency_us" not in lp:
-            rows.append((name, "-", "-", "-", "-", _steal(lp), lp.get("error", "?")))
+            rows.append((name, "-", "-", "-", "-", "-", _steal(lp), lp.get("error", "?")))
             continue
         own = ((lp.get("plant") or {}).get("own_timing") or {})
         warn = "; ".join((lp.get("realtime") or {}).get("warnings") or [])
@@ -745,7 +753,8 @@ def load_table(doc: dict) -> str:
         rows.append((name, f"{lp['miss_percent']:.3f} % of {lp['samples']}",
                      f"{lp['latency_us']['p50']:.0f} / {lp['latency_us']['p99']:.0f} us",
                      str(lp.get("samples_read_late")),
-                     f"{own.get('late_periods')} / {own.get('overruns')}", _steal(lp),
+                     f"{own.get('late_periods')} / {own.get('overruns')}",
+                     _cpu((lp.get("realtime") or {}).get("cpu_percent")), _steal(lp),
                      outcome))
     widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]
     return "\n".join("  ".join(c.ljust(w) for c, w in zip(row, widths)) for row in rows)

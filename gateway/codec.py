@@ -521,20 +521,17 @@ class GatewayCodec:
         self._cycles = {msg.frame_id: cycle_time_s(msg) for msg in db.messages
                         if cycle_time_s(msg)}
         #: GatewayStatus in one compiled call (as the valve command): 3 of a 6 us cycle.
-        self._status_packed = None if self.status is None or not compiled else \
-            self._layouts[self.status.frame_id].packed(
-                _STATUS_SIGNALS, self.e2e.data_id(self.status.frame_id))
+        self._status_packed = self._packed(self.status, _STATUS_SIGNALS) if compiled else None
         self._status_values = np.zeros(len(_STATUS_SIGNALS))
         #: ParameterEstimate in one compiled call per multiplexed value (its float32 as
         #: the bits struct packs it to): 4 of a cycle's 6 us where one goes out.
-        self._estimate_packed = None if self.estimate is None or not compiled else [
-            self._layouts[self.estimate.frame_id].packed(
-                ("EstimateIndex", f"Estimate_{n}"), self.e2e.data_id(self.estimate.frame_id),
-                float_bits=True) for n in PARAMETER_NAMES]
-        if self._estimate_packed is not None and (
-                None in self._estimate_packed or self.estimate.get_signal_by_name(
-                    f"Estimate_{PARAMETER_NAMES[0]}").length != 32):
-            self._estimate_packed = None
+        self._estimate_packed = [self._packed(self.estimate, ("EstimateIndex", f"Estimate_{n}"),
+                                              float_bits=True)
+                                 for n in PARAMETER_NAMES] if compiled else None
+        if self._estimate_packed is not None and (None in self._estimate_packed or any(
+                not (s.is_float and s.length == 32) for s in self.estimate.signals
+                if s.name.startswith("Estimate_"))):
+            self._estimate_packed = None  # (the values are converted to float32's bits)
         self._estimate_values = np.zeros(2)
         for spec in p.messages.values():
             if spec.cycle_ms is not None:
@@ -678,6 +675,16 @@ class GatewayCodec:
         except ValueError as exc:
             raise LengthError(f"DM1: {exc}") from None
         return DiagnosticFrame(tuple((d.spn, d.fmi, d.occurrences) for d in dm1.dtcs))
+
+    def _packed(self, msg, names: tuple[str, ...],
+                float_bits: bool = False) -> PackedSignals | None:
+        """One of the gateway's own E2E-protected messages in one compiled call (with
+        ``float_bits``, its 32-bit floats as their bits), or None where the DBC has not
+        the message or the signals, or the compiled writer does not take them."""
+        if msg is None or not set(names) <= {s.name for s in msg.signals}:
+            return None
+        return self._layouts[msg.frame_id].packed(names, self.e2e.data_id(msg.frame_id),
+                                                  float_bits)
 
     def sample_layouts(self) -> tuple[tuple[PackedSignals, list], tuple[PackedSignals, list]] | None:
         """The Encoder's and the Pressures' compiled layouts and record slots, for reading
