@@ -47,7 +47,10 @@ before their frames are due, polling from then), once with ``--realtime --python
 cycle: what the compiled kernel buys), once with ``--realtime`` and each process on a CPU
 of its own (``--cpu``:
 the gateway on 1, the emulator on 0), each beside the machine's floor under the same load (the 1 ms sleeper,
-at normal priority and under SCHED_FIFO).
+at normal priority and under SCHED_FIFO). ``--runs N`` runs the plan N times over and
+gives each case's median and worst over the runs (misses, latency p99, the emulator's
+late periods, the host's steal) beside each run's table: on a shared host one run
+says little.
 """
 
 from __future__ import annotations
@@ -595,14 +598,29 @@ def main() -> None:
                     help="with --load: a third node floods the bus at this many frames/s")
     ap.add_argument("--duration", type=float, default=None, metavar="S",
                     help="seconds per loop (default 60; --quick 5)")
+    ap.add_argument("--runs", type=int, default=1, metavar="N",
+                    help="with --load: the plan N times over; each case's median and "
+                         "worst over the runs beside the runs (default 1)")
     args = ap.parse_args()
     reps = 5000 if args.quick else 30000
     loop_s = args.duration or (5.0 if args.quick else 60.0)
     if args.load is not None:
+        if args.runs < 1:
+            ap.error(f"--runs must be 1 or more, got {args.runs}")
         doc = {"machine": machine(), "when": time.strftime("%Y-%m-%d %H:%M:%S"),
-               "duration_s": loop_s,
-               "results": bench_load(loop_s, args.load, args.flood)}
-        print(load_table(doc))
+               "duration_s": loop_s, "runs": []}
+        for run in range(args.runs):
+            print(f"  load plan, run {run + 1} of {args.runs} ...", file=sys.stderr, flush=True)
+            doc["runs"].append({"when": time.strftime("%Y-%m-%d %H:%M:%S"),
+                                "results": bench_load(loop_s, args.load, args.flood)})
+        doc["results"] = doc["runs"][-1]["results"]
+        doc["over_runs"] = over_runs([r["results"] for r in doc["runs"]])
+        for j, r in enumerate(doc["runs"]):
+            print(f"run {j + 1} ({r['when']}):")
+            print(load_table(r))
+        if args.runs > 1:
+            print(f"over the {args.runs} runs:")
+            print(over_runs_table(doc["over_runs"]))
         _write(doc, args.json)
         return
     only = set(args.only.split(",")) if args.only else None
@@ -724,6 +742,56 @@ def _cpu(percent: float | None) -> str:
 
 def _steal(case: dict) -> str:
     return f"{case['host_steal_percent']:.2f} %" if "host_steal_percent" in case else "-"
+
+
+def over_runs(runs: list[dict]) -> dict:
+    """Each load case's median and worst over ``runs`` (the plans' results): misses,
+    latency p99, the emulator's late periods (percent of its periods), the host's steal;
+    the worst is the highest. A run whose case failed counts as its worst."""
+    out = {}
+    for name in ("floor", "floor_realtime", *LOAD_CASES):
+        figures: dict[str, list[float]] = {"miss_percent": [], "latency_p99_us": [],
+                                           "emulator_late_percent": [],
+                                           "host_steal_percent": []}
+        failed = 0
+        for r in runs:
+            case = r.get(name)
+            if case is None:
+                continue
+            if name.startswith("floor"):
+                if "p50_us" in case:
+                    figures["miss_percent"].append(case["over_0.8_period_percent"])
+                    figures["latency_p99_us"].append(case["p99_us"])
+            elif "latency_us" in case:
+                own = ((case.get("plant") or {}).get("own_timing") or {})
+                figures["miss_percent"].append(case["miss_percent"])
+                figures["latency_p99_us"].append(case["latency_us"]["p99"])
+                if own.get("late_periods") is not None and case["samples"]:
+                    figures["emulator_late_percent"].append(
+                        100.0 * own["late_periods"] / case["samples"])
+            else:
+                failed += 1
+            if "host_steal_percent" in case:
+                figures["host_steal_percent"].append(case["host_steal_percent"])
+        out[name] = {"runs": len(runs), "failed": failed, **{
+            key: {"median": statistics.median(v), "worst": max(v)} if v else None
+            for key, v in figures.items()}}
+    return out
+
+
+def over_runs_table(summary: dict) -> str:
+    """:func:`over_runs` as a table: median / worst of each figure."""
+    def mw(d: dict | None, fmt: str) -> str:
+        return "-" if d is None else f"{d['median']:{fmt}} / {d['worst']:{fmt}}"
+
+    rows = [("setup", "misses % (median / worst)", "latency p99 us", "emulator late %",
+             "host steal %", "failed runs")]
+    for name, s in summary.items():
+        rows.append((name, mw(s["miss_percent"], ".3f"), mw(s["latency_p99_us"], ".0f"),
+                     mw(s["emulator_late_percent"], ".3f"), mw(s["host_steal_percent"], ".2f"),
+                     f"{s['failed']} of {s['runs']}"))
+    widths = [max(len(row[i]) for row in rows) for i in range(len(rows[0]))]
+    return "\n".join("  ".join(c.ljust(w) for c, w in zip(row, widths)) for row in rows)
 
 
 def load_table(doc: dict) -> str:
