@@ -89,8 +89,20 @@ def protect(frame_id: int, data: bytes, counter: int) -> bytes:
     return e2e.protect(e2e.folded_data_id(frame_id), bytearray(data), counter)
 
 
+#: The signals the emulator writes or reads of each E2E-protected message, after its CRC
+#: and counter: what a DBC must have for the emulator to build and parse its frames.
+_SIGNALS = {
+    "Encoder": ("Angle", "VelocityValid", "Velocity"),
+    "Pressures": ("PressureA", "PressureB", "PressureSupply"),
+    "ValveStatus": ("State", "Lockstep", "SpoolPosition", "CommandsMissed", "CommandsInvalid"),
+    "ValveCommand": ("CommandMode", "Command", "SourceCounter"),
+    "PlantTruth": ("TruthIndex", *(f"True_{n}" for n in PARAMETER_NAMES)),
+}
+
+
 def load_dbc(path: str | Path | None = None) -> cantools.database.can.Database:
-    """Load the DBC strictly; a missing message raises :class:`ConfigError` naming it."""
+    """Load the DBC strictly; a missing message, or a missing signal of one the emulator
+    builds or parses, raises :class:`ConfigError` naming it."""
     path = Path(path or os.environ.get("HIL_DBC") or DEFAULT_DBC)
     db = read_dbc(path, ConfigError)
     if protocol_type(db) == PROTOCOL_J1939:
@@ -99,9 +111,16 @@ def load_dbc(path: str | Path | None = None) -> cantools.database.can.Database:
     valve = (CIA408_RPDO, CIA408_TPDO) if cia408 else ("ValveCommand", "ValveStatus")
     for name in (*valve, "Encoder", "Pressures", "PlantTruth", "GatewayStatus"):
         try:
-            db.get_message_by_name(name)
+            msg = db.get_message_by_name(name)
         except KeyError:
             raise ConfigError(f"{path}: DBC has no message {name!r}") from None
+        signals = _SIGNALS.get(name)
+        if signals is None or (cia408 and name in ("ValveCommand", "ValveStatus")):
+            continue
+        have = {sig.name for sig in msg.signals}
+        for sig in (e2e.crc_signal(name), e2e.counter_signal(name), *signals):
+            if sig not in have:
+                raise ConfigError(f"{path}: message {name} has no signal {sig!r}")
     return db
 
 

@@ -292,6 +292,25 @@ def test_a_binary_file_as_dbc_is_one_line_naming_it(tmp_path, capsys, cli, argv)
     assert capsys.readouterr().err == f"error: {bad}: not a DBC file (binary data at byte 0)\n"
 
 
+@pytest.mark.parametrize("signal", ["Encoder_CRC", "Pressures_Counter", "PressureSupply",
+                                    "SourceCounter", "True_G0"])
+def test_an_emulator_dbc_without_a_signal_it_uses_is_one_line_naming_it(tmp_path, capsys,
+                                                                        signal):
+    """A DBC whose message lacks a signal the emulator builds or parses (a renamed CRC
+    signal, found by the fuzz test): refused when it is read, never a KeyError in the
+    loop's first period."""
+    from gateway.codec import DEFAULT_DBC
+
+    text = DEFAULT_DBC.read_text()
+    assert f" {signal} " in text
+    bad = tmp_path / "x.dbc"
+    bad.write_text(text.replace(f" {signal} ", f" X{signal} "))
+    assert _cli("pe")(["run", "-i", "virtual", "-c", "b17", "--duration", "0.01",
+                       "--dbc", str(bad)]) == 2
+    err = capsys.readouterr().err
+    assert err.endswith(f"has no signal {signal!r}\n") and err.count("\n") == 1, err
+
+
 def test_an_error_quoting_a_file_is_one_printable_line(tmp_path, capsys):
     from gateway.cli import main
 
