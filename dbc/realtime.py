@@ -174,6 +174,15 @@ def parse_cpu_list(text: str) -> tuple[int, ...]:
     return tuple(sorted(cpus))
 
 
+def wake_early_refusal(wake_early_s: float, period_s: float) -> str | None:
+    """Why ``--wake-early`` (s) cannot serve a loop of ``period_s``, or None: it must be
+    0 or more and under half the period (the poll window is twice it)."""
+    if 0.0 <= wake_early_s < 0.5 * period_s:
+        return None
+    return (f"wake-early must be 0 or more and under half the period "
+            f"({0.5e6 * period_s:g} us), got {wake_early_s * 1e6:g} us")
+
+
 def busy_poll_refusal(priority: int | None, cpu: int | None, isolated: tuple[int, ...],
                       rt_runtime_us: int | None) -> str | None:
     """Why a process asked to poll must sleep instead, or None when it may poll.

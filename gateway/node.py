@@ -39,7 +39,7 @@ from can.interfaces.virtual import VirtualBus
 import numpy as np
 
 from hydraulic_hil_dbc.j1939 import CLAIM_WAIT_S, parse_id
-from hydraulic_hil_dbc.realtime import lockstep_stall_s
+from hydraulic_hil_dbc.realtime import lockstep_stall_s, wake_early_refusal
 from hydraulic_hil_dbc.values import (FAULT_BITS, PARAMETER_NAMES, CommandMode, GatewayMode,
                                       ValveState, mode_name)
 
@@ -178,10 +178,9 @@ class GatewayNode:
         if (options.busy_poll or options.wake_early_s > 0) and isinstance(bus, VirtualBus):
             raise ConfigError("polling the bus needs the plant in another process: the "
                               "in-process virtual bus shares one interpreter with it")
-        if not 0.0 <= options.wake_early_s < 0.5 * cfg.loop.period_s:
-            raise ConfigError(f"wake-early must be 0 or more and under half the period "
-                              f"({0.5e6 * cfg.loop.period_s:g} us), got "
-                              f"{options.wake_early_s * 1e6:g} us")
+        why = wake_early_refusal(options.wake_early_s, cfg.loop.period_s)
+        if why is not None:
+            raise ConfigError(why)
         self.traffic_log = traffic_log
         self.clock = clock
         self.period_s = codec.cycle_s(codec.encoder.frame_id)
@@ -829,6 +828,14 @@ class GatewayNode:
             return timeout
         return min(timeout, max(0.0, due - early))
 
+    def _poll(self, timeout: float) -> can.Message | None:
+        """Poll the bus (never sleeping in the kernel) for up to ``timeout`` s."""
+        deadline = time.perf_counter() + timeout
+        while True:
+            msg = self.bus.recv(timeout=0.0)
+            if msg is not None or time.perf_counter() >= deadline:
+                return msg
+
     def _recv(self, timeout: float) -> can.Message | None:
         try:
             if self.opt.wake_early_s > 0.0:
@@ -839,23 +846,13 @@ class GatewayNode:
                         return msg
                     timeout -= sleep
                 # Poll until a frame, for at most 2 * wake_early_s, then sleep again.
-                t0 = time.perf_counter()
-                end = t0 + min(timeout, 2.0 * self.opt.wake_early_s)
-                while True:
-                    msg = self.bus.recv(timeout=0.0)
-                    if msg is not None:
-                        return msg
-                    now = time.perf_counter()
-                    if now >= end:
-                        break
-                return self.bus.recv(timeout=max(0.0, timeout - (now - t0)))
+                window = min(timeout, 2.0 * self.opt.wake_early_s)
+                msg = self._poll(window)
+                return msg if msg is not None or window >= timeout else \
+                    self.bus.recv(timeout=timeout - window)
             if not self.opt.busy_poll:
                 return self.bus.recv(timeout=timeout)
-            deadline = time.perf_counter() + timeout
-            while True:
-                msg = self.bus.recv(timeout=0.0)
-                if msg is not None or time.perf_counter() >= deadline:
-                    return msg
+            return self._poll(timeout)
         except can.CanOperationError as exc:
             self.counts["rx_errors"] += 1
             self._events |= FAULT_BITS.BUS_ERROR

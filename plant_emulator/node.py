@@ -48,7 +48,7 @@ import can
 import numpy as np
 
 from hydraulic_hil_dbc import j1939
-from hydraulic_hil_dbc.realtime import lockstep_stall_s
+from hydraulic_hil_dbc.realtime import lockstep_stall_s, wake_early_refusal
 from hydraulic_hil_dbc.values import PARAMETER_NAMES, CommandMode, ValveState
 
 from .codec import FMI_STUCK, FMI_UPDATE_RATE, SPN_VALVE_FLOW, CommandError, PlantCodec
@@ -186,10 +186,9 @@ class Emulator:
         self.opt = options
         self.clock = clock
         self.period_s = codec.sample_cycle_s
-        if not 0.0 <= options.wake_early_s < 0.5 * self.period_s:
-            raise ConfigError(f"wake-early must be 0 or more and under half the period "
-                              f"({0.5e6 * self.period_s:g} us), got "
-                              f"{options.wake_early_s * 1e6:g} us")
+        why = wake_early_refusal(options.wake_early_s, self.period_s)
+        if why is not None:
+            raise ConfigError(why)
         self.status_every = max(1, round(codec.status_cycle_s / self.period_s))
         #: With a CiA 408 DBC: the CANopen side of the valve (NMT, SDO, heartbeat).
         self.valve = Cia408Valve(bus) if codec.cia408 else None
