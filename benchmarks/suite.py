@@ -601,18 +601,24 @@ def main() -> None:
     ap.add_argument("--runs", type=int, default=1, metavar="N",
                     help="with --load: the plan N times over; each case's median and "
                          "worst over the runs beside the runs (default 1)")
+    ap.add_argument("--cases", metavar="NAMES",
+                    help="with --load: comma-separated setups of the plan (default all: "
+                         f"{','.join(LOAD_CASES)})")
     args = ap.parse_args()
     reps = 5000 if args.quick else 30000
     loop_s = args.duration or (5.0 if args.quick else 60.0)
     if args.load is not None:
         if args.runs < 1:
             ap.error(f"--runs must be 1 or more, got {args.runs}")
+        cases = tuple(args.cases.split(",")) if args.cases else tuple(LOAD_CASES)
+        if unknown := [c for c in cases if c not in LOAD_CASES]:
+            ap.error(f"unknown --cases {','.join(unknown)}; the plan's: {','.join(LOAD_CASES)}")
         doc = {"machine": machine(), "when": time.strftime("%Y-%m-%d %H:%M:%S"),
                "duration_s": loop_s, "runs": []}
         for run in range(args.runs):
             print(f"  load plan, run {run + 1} of {args.runs} ...", file=sys.stderr, flush=True)
             doc["runs"].append({"when": time.strftime("%Y-%m-%d %H:%M:%S"),
-                                "results": bench_load(loop_s, args.load, args.flood)})
+                                "results": bench_load(loop_s, args.load, args.flood, cases)})
         doc["results"] = doc["runs"][-1]["results"]
         doc["over_runs"] = over_runs([r["results"] for r in doc["runs"]])
         for j, r in enumerate(doc["runs"]):
@@ -717,15 +723,18 @@ LOAD_CASES = {"default": ((), ""),
               "realtime_pinned": (("--realtime", "--cpu", "1"), "--realtime --cpu 0")}
 
 
-def bench_load(duration_s: float, hogs: int, flood_hz: float = 0.0) -> dict:
-    """The two-process loop beside ``hogs`` CPU hogs (see the module docstring)."""
+def bench_load(duration_s: float, hogs: int, flood_hz: float = 0.0,
+               cases: tuple[str, ...] = tuple(LOAD_CASES)) -> dict:
+    """The two-process loop beside ``hogs`` CPU hogs (see the module docstring), in
+    the setups ``cases`` (:data:`LOAD_CASES`' names)."""
     procs = _hogs(hogs)
     try:
         out: dict = {"hogs": hogs, "flood_hz": flood_hz,
                      "floor": _with_steal(bench_floor, min(duration_s, 30.0)),
                      "floor_realtime": _with_steal(bench_floor, min(duration_s, 30.0),
                                                    priority=50)}
-        for name, (gw, plant) in LOAD_CASES.items():
+        for name in cases:
+            gw, plant = LOAD_CASES[name]
             print(f"  load {hogs} hogs: {name} ...", file=sys.stderr, flush=True)
             out[name] = _with_steal(bench_loop_udp, duration_s, *gw, "--preflight", "0",
                                     plant_args=plant, flood_hz=flood_hz)
@@ -753,11 +762,12 @@ def over_runs(runs: list[dict]) -> dict:
         figures: dict[str, list[float]] = {"miss_percent": [], "latency_p99_us": [],
                                            "emulator_late_percent": [],
                                            "host_steal_percent": []}
-        failed = 0
+        failed, ran = 0, 0
         for r in runs:
             case = r.get(name)
             if case is None:
                 continue
+            ran += 1
             if name.startswith("floor"):
                 if "p50_us" in case:
                     figures["miss_percent"].append(case["over_0.8_period_percent"])
@@ -773,7 +783,9 @@ def over_runs(runs: list[dict]) -> dict:
                 failed += 1
             if "host_steal_percent" in case:
                 figures["host_steal_percent"].append(case["host_steal_percent"])
-        out[name] = {"runs": len(runs), "failed": failed, **{
+        if not ran:  # a setup outside the plan's --cases
+            continue
+        out[name] = {"runs": ran, "failed": failed, **{
             key: {"median": statistics.median(v), "worst": max(v)} if v else None
             for key, v in figures.items()}}
     return out

@@ -37,7 +37,8 @@ from __future__ import annotations
 import math
 
 import numpy as np
-from numba import njit
+from numba import carray, njit, types
+from numba.extending import intrinsic
 
 from hydraulic_hil_dbc.values import CommandMode, GatewayMode
 
@@ -300,6 +301,84 @@ def pair_step(f, i, k, ring, est_st, est_c, act, law_act, gains, psi, spec, pack
                        p1, p2, ps, js >= 0, c)
 
 
+# -- the arrays by address ------------------------------------------------------------
+# numba's entry point unboxes every array argument (0.08 us each: 1.7 us of the pair
+# call's 2.1 us at 21 arrays). The kernel's arrays are fixed for its life (the kernel
+# holds them, and the Python objects write into them in place), so the calls take one
+# table of their addresses and shapes instead (:func:`address_table`), and the compiled
+# side views them where they are (numba's ``carray``): the same arrays, the same code.
+
+def _pointer_to(dtype: types.Type):
+    @intrinsic
+    def at(typingctx, address):  # pragma: no cover - compiled
+        sig = types.CPointer(dtype)(types.int64)
+
+        def codegen(context, builder, signature, args):
+            return builder.inttoptr(args[0], context.get_value_type(sig.return_type))
+        return sig, codegen
+    return at
+
+
+_F64_AT, _I64_AT, _U8_AT = (_pointer_to(t) for t in (types.float64, types.int64, types.uint8))
+# Each slot's dtype and number of dimensions: sample_step's 15 arrays, then pair_step's
+# 6 more.
+_SLOTS = ((np.float64, 1), (np.int64, 1)) + ((np.float64, 1),) * 8 + \
+    ((np.int64, 2), (np.float64, 2), (np.float64, 1), (np.uint8, 1), (np.float64, 1),
+     (np.float64, 1), (np.int64, 2), (np.float64, 2), (np.int64, 2), (np.float64, 2),
+     (np.float64, 1))
+
+
+def address_table(arrays: tuple[np.ndarray, ...]) -> np.ndarray:
+    """The addresses and shapes of ``arrays`` (sample_step's or pair_step's, in order)
+    for :func:`step_call` and :func:`pair_call`: three int64 per array. The caller keeps
+    the arrays alive as long as the table is used."""
+    table = np.zeros(3 * len(arrays), dtype=np.int64)
+    for n, (a, (dtype, ndim)) in enumerate(zip(arrays, _SLOTS)):
+        if a.dtype != dtype or a.ndim != ndim or not a.flags.c_contiguous:
+            raise TypeError(f"kernel array {n}: {a.dtype} {a.shape} is not a contiguous "
+                            f"{np.dtype(dtype)} array of {ndim} dimension(s)")
+        table[3 * n] = a.ctypes.data
+        table[3 * n + 1] = a.shape[0]
+        table[3 * n + 2] = a.shape[1] if ndim == 2 else 1
+    return table
+
+
+@njit(cache=True)
+def _f(a, n):  # pragma: no cover - compiled
+    return carray(_F64_AT(a[3 * n]), (a[3 * n + 1],))
+
+
+@njit(cache=True)
+def _f2(a, n):  # pragma: no cover - compiled
+    return carray(_F64_AT(a[3 * n]), (a[3 * n + 1], a[3 * n + 2]))
+
+
+@njit(cache=True)
+def _i2(a, n):  # pragma: no cover - compiled
+    return carray(_I64_AT(a[3 * n]), (a[3 * n + 1], a[3 * n + 2]))
+
+
+@njit(cache=True)
+def step_call(a, t_s, angle_rad, w, has_w, p1, p2, ps, has_ps,
+              counter):  # pragma: no cover - compiled
+    """:func:`sample_step` on the arrays of the table ``a`` (:func:`address_table`)."""
+    return sample_step(_f(a, 0), carray(_I64_AT(a[3]), (a[4],)), _f(a, 2), _f(a, 3),
+                       _f(a, 4), _f(a, 5), _f(a, 6), _f(a, 7), _f(a, 8), _f(a, 9), _i2(a, 10),
+                       _f2(a, 11), _f(a, 12), carray(_U8_AT(a[39]), (a[40],)), _f(a, 14),
+                       t_s, angle_rad, w, has_w, p1, p2, ps, has_ps, counter)
+
+
+@njit(cache=True)
+def pair_call(a, data_e, data_p, t_e, t_p, k_last, last_ce, last_cp, last_c,
+              last_t):  # pragma: no cover - compiled
+    """:func:`pair_step` on the arrays of the table ``a`` (:func:`address_table`)."""
+    return pair_step(_f(a, 0), carray(_I64_AT(a[3]), (a[4],)), _f(a, 2), _f(a, 3),
+                     _f(a, 4), _f(a, 5), _f(a, 6), _f(a, 7), _f(a, 8), _f(a, 9), _i2(a, 10),
+                     _f2(a, 11), _f(a, 12), carray(_U8_AT(a[39]), (a[40],)), _f(a, 14),
+                     _f(a, 15), _i2(a, 16), _f2(a, 17), _i2(a, 18), _f2(a, 19), _f(a, 20),
+                     data_e, data_p, t_e, t_p, k_last, last_ce, last_cp, last_c, last_t)
+
+
 def unavailable(cycle: ControlCycle, codec: GatewayCodec) -> str | None:
     """Why the kernel cannot serve this loop (None: it can): what it does not compile."""
     if not isinstance(cycle.controller, Diarc):
@@ -378,10 +457,12 @@ class SampleKernel:
         self._args = (self.f, self.i, k, chk._commands, est._st, est._c, est.act.constants,
                       law.constants, law._gains, law._psi, codec._cmd_packed.spec,
                       codec._cmd_packed.gains, self._values, self._frame, self.out)
+        self._table = address_table(self._args)
         # Compile (or load from numba's cache) now, not at the first steady sample: on
         # copies, the shared arrays untouched.
-        self._step = entry_point(sample_step, *(a.copy() for a in self._args), 0.0, 0.0,
-                                 0.0, False, 1.0, 1.0, 1.0, True, 0)
+        copies = tuple(a.copy() for a in self._args)
+        self._step = entry_point(step_call, address_table(copies), 0.0, 0.0, 0.0, False,
+                                 1.0, 1.0, 1.0, True, 0)
         #: Whether the kernel holds the loop's state (the Python objects' copy is old).
         self.held = False
         #: Samples it took (of them from their frames' bytes, :meth:`pair`); times it
@@ -455,7 +536,7 @@ class SampleKernel:
         """One steady sample (one period after the last): :data:`REFUSED` (nothing
         changed: the Python path's), or the soft limit that acted (:data:`LIMITS`); the
         command is in :attr:`out` and its frame in :meth:`frame`."""
-        why = self._step(*self._args, t_s, angle_rad,
+        why = self._step(self._table, t_s, angle_rad,
                          0.0 if velocity_rad_s is None else velocity_rad_s,
                          velocity_rad_s is not None, pressure_a_pa, pressure_b_pa,
                          0.0 if pressure_supply_pa is None else pressure_supply_pa,
@@ -487,10 +568,11 @@ class SampleKernel:
         assert r.shape == (N_R,)
         read = np.zeros(max(enc.spec.shape[0], prs.spec.shape[0]))
         self._pair_args = (*self._args, r, enc.spec, enc.gains, prs.spec, prs.gains, read)
+        self._pair_table = address_table(self._pair_args)
         # Compiled (or loaded from numba's cache) now, on copies.
-        self._pair = entry_point(pair_step, *(a.copy() for a in self._pair_args),
-                                 bytes(enc.length), bytes(prs.length), 0.0, 0.0, 0, -1, -1,
-                                 -1, 0.0)
+        copies = tuple(a.copy() for a in self._pair_args)
+        self._pair = entry_point(pair_call, address_table(copies), bytes(enc.length),
+                                 bytes(prs.length), 0.0, 0.0, 0, -1, -1, -1, 0.0)
         return True
 
     def pair(self, data_e: bytes, data_p: bytes, t_e: float, t_p: float, k_last: int,
@@ -501,7 +583,7 @@ class SampleKernel:
         ``last_ce``, ``last_cp`` (-1: none): :func:`pair_step`. :data:`REFUSED` (nothing
         changed: the frames are the Python path's), or the soft limit that acted; the
         command in :attr:`out`, its frame in :meth:`frame`."""
-        why = self._pair(*self._pair_args, data_e, data_p, t_e, t_p, k_last, last_ce,
+        why = self._pair(self._pair_table, data_e, data_p, t_e, t_p, k_last, last_ce,
                          last_cp, last_c, last_t)
         if why != REFUSED:
             self.cycles += 1

@@ -245,8 +245,10 @@ class GatewayNode:
         self._compute_max_s = 0.0  # the longest cycle since the last status frame
         self._misses_reported = 0  # deadline misses up to the last status frame
         self._trace: dict[str, array] = {n: array("d") for n in ("t", "ref", "q", "u")}
-        self._theta_trace: list[np.ndarray] = []
+        # theta's rows one after the other (float64): 64 bytes a sample, not an array's 176
+        self._theta_trace = array("d")
         self._channel = None  # the bus's channel name, as received frames carry it
+        self._sent: dict[int, can.Message] = {}  # by CAN ID, sent again (_send)
         # Per-frame logging as set when the node starts (logging's own check per frame
         # took 0.5 us of a 15 us cycle).
         self._log_frames = log.isEnabledFor(FRAME_LOG_LEVEL)
@@ -266,9 +268,20 @@ class GatewayNode:
 
     # -- I/O wrappers ----------------------------------------------------------------
     def _send(self, frame_id: int, data: bytes) -> float | None:
-        """Send one frame (not in a dry run) and log it; its time, or None if not sent."""
-        msg = can.Message(arbitration_id=frame_id, data=data, is_extended_id=frame_id > 0x7FF,
-                          is_rx=False, channel=self._channel)
+        """Send one frame (not in a dry run) and log it; its time, or None if not sent.
+        Without a traffic log (which keeps what it is given) one message per CAN ID is
+        sent again with new bytes: python-can's buses take what they send from it in
+        ``send`` (0.5 us of a cycle's 8 us was building a new one)."""
+        msg = self._sent.get(frame_id)
+        if msg is None or self.traffic_log is not None:
+            msg = can.Message(arbitration_id=frame_id, data=data,
+                              is_extended_id=frame_id > 0x7FF, is_rx=False,
+                              channel=self._channel)
+            if self.traffic_log is None:
+                self._sent[frame_id] = msg
+        else:
+            msg.data[:] = data
+            msg.dlc, msg.channel = len(data), self._channel
         if self.opt.dry_run:
             self.counts["frames_not_sent"] += 1
         elif not self._transmit(msg):
@@ -657,7 +670,7 @@ class GatewayNode:
         tr["ref"].append(ref_rad)
         tr["q"].append(angle_rad if mode == GatewayMode.RUN else float("nan"))
         tr["u"].append(u)
-        self._theta_trace.append(np.array(self.controller.theta))
+        self._theta_trace.frombytes(self.controller.theta.tobytes())
         n = self.status_every
         if n and k // n != (k - step) // n:
             self._send_status()
@@ -933,8 +946,7 @@ class GatewayNode:
         """The run as a :class:`RunResult`, for the same plots as ``gateway simulate``."""
         self._python_state()
         tr = self._trace
-        theta = np.array(self._theta_trace) if self._theta_trace else \
-            np.empty((0, len(PARAMETER_NAMES)))
+        theta = np.array(self._theta_trace, dtype=float).reshape(-1, len(PARAMETER_NAMES))
         truth = None if any(v is None for v in self.truth) else \
             dict(zip(PARAMETER_NAMES, self.truth))
         return RunResult(self.opt.controller, "can", self.opt.duration_s, wall_s, truth,

@@ -15,7 +15,7 @@ from simrig import SimRig
 from gateway.codec import GatewayCodec, load_dbc
 from gateway.config import load_config
 from gateway.cycle import ControlCycle
-from gateway.kernel import REFUSED, SampleKernel, unavailable
+from gateway.kernel import O_U, REFUSED, SampleKernel, address_table, unavailable
 from gateway.node import GatewayOptions
 from gateway.profile import DBC_DIR, load_profile
 from plant_emulator.faults import Fault
@@ -170,6 +170,37 @@ def test_a_sample_the_kernel_refuses_changes_nothing():
         np.testing.assert_array_equal(a, b)
     assert kernel.step(0.3, 0.17, None, 3.0e6, 1.5e6, 7.0e6, 3) != REFUSED
     assert kernel.release() == 6  # the command's counter stepped once
+
+
+def test_the_kernel_calls_see_its_arrays_where_they_are():
+    """The compiled calls take the arrays by address (:func:`address_table`): the
+    table holds each array's address and shape, a write through the kernel lands in the
+    Python objects' own arrays (the estimator's state, the valve check's ring), and an
+    array of the wrong dtype, shape or layout is refused, not read as another."""
+    from gateway.measurement import Measurement
+
+    cycle = ControlCycle(load_config(), "diarc", as_sent=CODEC.command_as_sent)
+    kernel = SampleKernel(cycle, CODEC)
+    table = kernel._table.reshape(-1, 3)
+    assert [tuple(row) for row in table] == [
+        (a.ctypes.data, a.shape[0], a.shape[1] if a.ndim == 2 else 1) for a in kernel._args]
+    assert table[4, 0] == cycle.controller.estimator._st.ctypes.data
+    assert table[3, 0] == cycle.checks._commands.ctypes.data
+    for j in range(300):  # in control, past the ramp-in
+        cycle.step(Measurement(j * 1e-3, 0.17, None, 3.0e6, 1.5e6, 7.0e6))
+    kernel.take(0)
+    st, ring = cycle.controller.estimator._st, cycle.checks._commands
+    before = st.copy()
+    assert kernel.step(0.3, 0.1705, None, 3.1e6, 1.5e6, 7.0e6, 12) != REFUSED
+    assert not np.array_equal(st, before)  # the estimator's own array, updated
+    assert kernel.out[O_U] in ring  # the command sent, in the valve check's own ring
+    args = list(kernel._args)
+    for n, bad in ((0, np.zeros(3, dtype=np.float32)), (1, np.zeros(3)),
+                   (10, np.zeros(4, dtype=np.int64)), (2, np.zeros(8)[::2])):
+        wrong = args.copy()
+        wrong[n] = bad
+        with pytest.raises(TypeError, match=f"kernel array {n}"):
+            address_table(tuple(wrong))
 
 
 def test_what_the_kernel_does_not_serve_is_said():
