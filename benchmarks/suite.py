@@ -10,7 +10,9 @@ the ratio (peer / ours) holds on a noisy machine where the absolute figures do n
   (recorded from a real run) handed to ``GatewayNode.on_message``: decode and check,
   plausibility, observer, DIARC with the estimator, encode the command with counter and
   CRC, hand it to a bus whose ``send`` does nothing (what a real bus's send costs is
-  ``io``'s). The steady samples run in the compiled sample kernel (``gateway.kernel``)
+  ``io``'s), then the trace and, on one sample in five, a diagnostic frame
+  (GatewayStatus or ParameterEstimate); ``to_command``: the same samples up to the
+  command handed to the bus. The steady samples run in the compiled sample kernel (``gateway.kernel``)
   from their two frames' bytes to the command's (``kernel_pairs``); beside it, in turns
   on the same samples, the same cycle all on the Python path, which gives the same bytes.
 - ``io``: python-can's own cost per frame, the rest of a cycle: ``send`` and ``recv``
@@ -136,14 +138,17 @@ def _recorded_frames(seconds: float = 3.0) -> list[can.Message]:
 
 class NullBus(can.BusABC):
     """A bus whose ``send`` does nothing and whose ``recv`` finds nothing: the cycle
-    without python-can's I/O (``bench_io`` measures that)."""
+    without python-can's I/O (``bench_io`` measures that). ``first_send_ns``: when
+    ``send`` was first called since it was last set to None (``perf_counter_ns``)."""
 
     def __init__(self) -> None:
         super().__init__(channel="null")
         self.channel_info = "null"
+        self.first_send_ns: int | None = None
 
     def send(self, msg: can.Message, timeout: float | None = None) -> None:
-        pass
+        if self.first_send_ns is None:
+            self.first_send_ns = time.perf_counter_ns()
 
     def _recv_internal(self, timeout: float | None):
         return None, False
@@ -165,25 +170,32 @@ def bench_cycle(reps: int, warmup: int = 2000, block: int = 500) -> dict:
                          GatewayOptions(duration_s=1e9, compiled_cycle=compiled),
                          clock=lambda: now[0]) for compiled in (True, False)]
     times = [np.empty(reps), np.empty(reps)]
+    to_command = [np.empty(reps), np.empty(reps)]
     clock = time.perf_counter_ns
     gc.collect()
     gc.disable()  # as GatewayNode.run has it: collected between cycles, not inside one
     for start in range(0, warmup + reps, block):
         gc.collect(0)
-        for node, out in zip(nodes, times):
+        for node, out, cmd in zip(nodes, times, to_command):
+            bus = node.bus
             for i in range(start, min(start + block, warmup + reps)):
                 enc, prs = pairs[i]
                 now[0] = enc.timestamp
+                bus.first_send_ns = None
                 t0 = clock()
                 node.on_message(enc)
                 node.on_message(prs)
+                t1 = clock()
                 if i >= warmup:
-                    out[i - warmup] = clock() - t0
+                    out[i - warmup] = t1 - t0
+                    cmd[i - warmup] = (bus.first_send_ns or t1) - t0
     gc.enable()
     res = {}
-    for (node, out), key in zip(zip(nodes, times), ("ours", "python")):
+    for node, out, cmd, key in zip(nodes, times, to_command, ("ours", "python")):
         res[key] = {"median_us": float(np.median(out)) / 1e3,
                     "p99_us": float(np.percentile(out, 99)) / 1e3, "reps": reps,
+                    "to_command": {"median_us": float(np.median(cmd)) / 1e3,
+                                   "p99_us": float(np.percentile(cmd, 99)) / 1e3},
                     "cycles": node.stats.cycles,
                     "kernel_cycles": node.kernel.cycles if node.kernel is not None else 0,
                     "kernel_pairs": node.kernel.pairs if node.kernel is not None else 0,
@@ -493,8 +505,14 @@ TARGETS = [
      600.0),
     ("udp 1 kHz --busy-poll misses (%)", "loop_udp_1khz_busy_poll", ("miss_percent",), 0.1),
     # Issue 15's: the cycle close to its compiled cost, the loops at the machine's floor.
-    ("cycle median, issue 15 (us)", "cycle", ("median_us",), 10.0),
-    ("cycle p99, issue 15 (us)", "cycle", ("p99_us",), 25.0),
+    # The cycle as the issue states it, from the sensor frames' bytes to the command's
+    # (handed to the bus), and the sample's whole work: with the diagnostic frames that
+    # follow the command on one sample in five.
+    ("cycle median, issue 15: frames -> command (us)", "cycle", ("to_command", "median_us"),
+     10.0),
+    ("cycle p99, issue 15: frames -> command (us)", "cycle", ("to_command", "p99_us"), 25.0),
+    ("cycle median, issue 15: with the diagnostic frames (us)", "cycle", ("median_us",), 10.0),
+    ("cycle p99, issue 15: with the diagnostic frames (us)", "cycle", ("p99_us",), 25.0),
     ("udp 1 kHz misses, issue 15 (%)", "loop_udp_1khz", ("miss_percent",), 0.25),
     ("virtual 2 kHz misses, issue 15 (%)", "loop_virtual_2khz", ("miss_percent",), 0.5),
 ]
@@ -521,8 +539,12 @@ def table(doc: dict) -> str:
 
     r = doc["results"]
     if "cycle" in r:
-        rows.append(("gateway cycle without I/O (median / p99)", us(r["cycle"]),
-                     us(r["cycle"]["python"]) + " all Python", f"{r['cycle']['ratio']:.1f}x"))
+        c = r["cycle"]
+        rows.append(("gateway cycle without I/O (median / p99)", us(c),
+                     us(c["python"]) + " all Python", f"{c['ratio']:.1f}x"))
+        rows.append(("  of it: sensor frames -> command handed to the bus", us(c["to_command"]),
+                     us(c["python"]["to_command"]) + " all Python",
+                     f"{c['python']['to_command']['median_us'] / c['to_command']['median_us']:.1f}x"))
     if "io" in r:
         for name, v in r["io"].items():
             if name == "can_message":

@@ -406,6 +406,8 @@ class GatewayNode:
         if limited == REFUSED:
             return False
         self._stash = None
+        # The command first; the bookkeeping after it is out.
+        compute, tx_t = self._command_out(t0, self.kernel.frame())
         c = data[1] & 0x0F
         self.monitor.on_frame(fe, t_e, c)
         self.monitor.on_frame(fp, t_p, c)
@@ -414,7 +416,7 @@ class GatewayNode:
         if limited:
             self.counts[f"limited_{LIMITS[limited]}"] += 1
         ref, u, _, q = self.kernel.out.tolist()
-        self._finish(t_e, s.k, 1, q, c, t0, GatewayMode.RUN, ref, u, self.kernel.frame())
+        self._after_command(t_e, s.k, 1, q, compute, tx_t, GatewayMode.RUN, ref, u)
         return True
 
     def _to_python(self) -> None:
@@ -654,13 +656,29 @@ class GatewayNode:
                 t0: float, mode: GatewayMode, ref_rad: float, u: float, frame: bytes | None,
                 command_mode: CommandMode = CommandMode.CONTROL) -> None:
         """A cycle's end: the command out (``frame``, the kernel's, or one encoded now),
-        its timing, the trace, the diagnostics due. The sample: received at ``t_s``,
-        index ``k``, ``step`` periods after the last, its angle and counter; ``t0``: when
-        its cycle began (``time.perf_counter``)."""
+        then :meth:`_after_command`. The sample: received at ``t_s``, index ``k``,
+        ``step`` periods after the last, its angle and counter; ``t0``: when its cycle
+        began (``time.perf_counter``)."""
+        if frame is None:
+            compute = time.perf_counter() - t0
+            tx_t = self._send_command(command_mode, u, counter)
+        else:
+            compute, tx_t = self._command_out(t0, frame)
+        self._after_command(t_s, k, step, angle_rad, compute, tx_t, mode, ref_rad, u)
+
+    def _command_out(self, t0: float, frame: bytes) -> tuple[float, float | None]:
+        """The kernel's command ``frame`` sent: the cycle's compute time (s, since ``t0``)
+        and the send's time (None: not sent)."""
         compute = time.perf_counter() - t0
+        return compute, self._send(self.codec.command.frame_id, frame)
+
+    def _after_command(self, t_s: float, k: int, step: int, angle_rad: float,
+                       compute: float, tx_t: float | None, mode: GatewayMode, ref_rad: float,
+                       u: float) -> None:
+        """What follows a command sent at ``tx_t`` (None: not sent) for the sample of
+        :meth:`_finish`, its cycle ``compute`` s long: its timing, the trace, the
+        diagnostics due."""
         self._compute_max_s = max(self._compute_max_s, compute)
-        tx_t = self._send_command(command_mode, u, counter) if frame is None else \
-            self._send(self.codec.command.frame_id, frame)
         if tx_t is not None:
             if self.stats.on_cycle(t_s, tx_t, compute, check_deadline=not self.lockstep):
                 self._events |= FAULT_BITS.DEADLINE_MISS
