@@ -359,24 +359,28 @@ def _i2(a, n):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
+def _step_arrays(a):  # pragma: no cover - compiled
+    """:func:`sample_step`'s 15 arrays from the table ``a``."""
+    return (_f(a, 0), carray(_I64_AT(a[3]), (a[4],)), _f(a, 2), _f(a, 3), _f(a, 4), _f(a, 5),
+            _f(a, 6), _f(a, 7), _f(a, 8), _f(a, 9), _i2(a, 10), _f2(a, 11), _f(a, 12),
+            carray(_U8_AT(a[39]), (a[40],)), _f(a, 14))
+
+
+@njit(cache=True)
 def step_call(a, t_s, angle_rad, w, has_w, p1, p2, ps, has_ps,
               counter):  # pragma: no cover - compiled
     """:func:`sample_step` on the arrays of the table ``a`` (:func:`address_table`)."""
-    return sample_step(_f(a, 0), carray(_I64_AT(a[3]), (a[4],)), _f(a, 2), _f(a, 3),
-                       _f(a, 4), _f(a, 5), _f(a, 6), _f(a, 7), _f(a, 8), _f(a, 9), _i2(a, 10),
-                       _f2(a, 11), _f(a, 12), carray(_U8_AT(a[39]), (a[40],)), _f(a, 14),
-                       t_s, angle_rad, w, has_w, p1, p2, ps, has_ps, counter)
+    return sample_step(*_step_arrays(a), t_s, angle_rad, w, has_w, p1, p2, ps, has_ps,
+                       counter)
 
 
 @njit(cache=True)
 def pair_call(a, data_e, data_p, t_e, t_p, k_last, last_ce, last_cp, last_c,
               last_t):  # pragma: no cover - compiled
     """:func:`pair_step` on the arrays of the table ``a`` (:func:`address_table`)."""
-    return pair_step(_f(a, 0), carray(_I64_AT(a[3]), (a[4],)), _f(a, 2), _f(a, 3),
-                     _f(a, 4), _f(a, 5), _f(a, 6), _f(a, 7), _f(a, 8), _f(a, 9), _i2(a, 10),
-                     _f2(a, 11), _f(a, 12), carray(_U8_AT(a[39]), (a[40],)), _f(a, 14),
-                     _f(a, 15), _i2(a, 16), _f2(a, 17), _i2(a, 18), _f2(a, 19), _f(a, 20),
-                     data_e, data_p, t_e, t_p, k_last, last_ce, last_cp, last_c, last_t)
+    return pair_step(*_step_arrays(a), _f(a, 15), _i2(a, 16), _f2(a, 17), _i2(a, 18),
+                     _f2(a, 19), _f(a, 20), data_e, data_p, t_e, t_p, k_last, last_ce,
+                     last_cp, last_c, last_t)
 
 
 def unavailable(cycle: ControlCycle, codec: GatewayCodec) -> str | None:
