@@ -302,11 +302,12 @@ def pair_step(f, i, k, ring, est_st, est_c, act, law_act, gains, psi, spec, pack
 
 
 # -- the arrays by address ------------------------------------------------------------
-# numba's entry point unboxes every array argument (0.08 us each: 1.7 us of the pair
-# call's 2.1 us at 21 arrays). The kernel's arrays are fixed for its life (the kernel
-# holds them, and the Python objects write into them in place), so the calls take one
-# table of their addresses and shapes instead (:func:`address_table`), and the compiled
-# side views them where they are (numba's ``carray``): the same arrays, the same code.
+# numba's entry point unboxes every array argument (0.08 us each: the pair call, with
+# 21 of them, took 2.5 us, 1.2 us with the table). The kernel's arrays are fixed for its
+# life (it holds a reference to each, and the Python objects write into them in place),
+# so the calls take one table of their addresses and shapes instead
+# (:func:`address_table`), and the compiled side views them where they are (numba's
+# ``carray``): the same arrays, the same code.
 
 def _pointer_to(dtype: types.Type):
     @intrinsic
