@@ -12,9 +12,10 @@ the ratio (peer / ours) holds on a noisy machine where the absolute figures do n
   CRC, hand it to a bus whose ``send`` does nothing (what a real bus's send costs is
   ``io``'s), then the trace and, on one sample in five, a diagnostic frame
   (GatewayStatus or ParameterEstimate); ``to_command``: the same samples up to the
-  command handed to the bus. The steady samples run in the compiled sample kernel (``gateway.kernel``)
-  from their two frames' bytes to the command's (``kernel_pairs``); beside it, in turns
-  on the same samples, the same cycle all on the Python path, which gives the same bytes.
+  command handed to the bus. The steady samples run in the compiled sample kernel
+  (``gateway.kernel``) from their two frames' bytes to the command's (``kernel_pairs``);
+  beside it, in turns on the same samples, the same cycle all on the Python path, which
+  gives the same bytes.
 - ``io``: python-can's own cost per frame, the rest of a cycle: ``send`` and ``recv``
   of one 8-byte frame between two buses of one channel, on the virtual bus, on
   udp_multicast (in a network namespace of its own) and on SocketCAN's vcan0 where
@@ -45,11 +46,11 @@ CPU-bound processes at normal priority (and, with ``--flood HZ``, a third node s
 frames of unknown IDs at that rate), once by default, once with ``--realtime`` on both
 processes, once with ``--realtime --busy-poll`` (downgraded on a machine without an
 isolated core), once with ``--realtime --wake-early 300`` on both (asleep until 300 us
-before their frames are due, polling from then), once with ``--realtime --python-cycle`` (every sample on the Python
-cycle: what the compiled kernel buys), once with ``--realtime`` and each process on a CPU
-of its own (``--cpu``:
-the gateway on 1, the emulator on 0), each beside the machine's floor under the same load (the 1 ms sleeper,
-at normal priority and under SCHED_FIFO). ``--runs N`` runs the plan N times over and
+before their frames are due, polling from then), once with ``--realtime --python-cycle``
+(every sample on the Python cycle: what the compiled kernel buys), once with
+``--realtime`` and each process on a CPU of its own (``--cpu``: the gateway on 1, the
+emulator on 0), each beside the machine's floor under the same load (the 1 ms sleeper,
+at normal priority and under SCHED_FIFO); ``--cases`` picks some of them. ``--runs N`` runs the plan N times over and
 gives each case's median and worst over the runs (misses, latency p99, the emulator's
 late periods, the host's steal) beside each run's table: on a shared host one run
 says little.
@@ -778,7 +779,8 @@ def _steal(case: dict) -> str:
 def over_runs(runs: list[dict]) -> dict:
     """Each load case's median and worst over ``runs`` (the plans' results): misses,
     latency p99, the emulator's late periods (percent of its periods), the host's steal;
-    the worst is the highest. A run whose case failed counts as its worst."""
+    the worst is the highest. A run whose case failed (no loop figures) is counted in
+    ``failed``; a case no run had (``--cases``) is left out."""
     out = {}
     for name in ("floor", "floor_realtime", *LOAD_CASES):
         figures: dict[str, list[float]] = {"miss_percent": [], "latency_p99_us": [],

@@ -384,6 +384,14 @@ def pair_call(a, data_e, data_p, t_e, t_p, k_last, last_ce, last_cp, last_c,
                      last_cp, last_c, last_t)
 
 
+def _compiled(call, arrays: tuple[np.ndarray, ...], *args):
+    """The entry point of ``call`` (:func:`step_call` or :func:`pair_call`), compiled or
+    loaded from numba's cache by one call on copies of ``arrays`` (the shared arrays
+    untouched) and ``args``."""
+    copies = tuple(a.copy() for a in arrays)
+    return entry_point(call, address_table(copies), *args)
+
+
 def unavailable(cycle: ControlCycle, codec: GatewayCodec) -> str | None:
     """Why the kernel cannot serve this loop (None: it can): what it does not compile."""
     if not isinstance(cycle.controller, Diarc):
@@ -463,11 +471,9 @@ class SampleKernel:
                       law.constants, law._gains, law._psi, codec._cmd_packed.spec,
                       codec._cmd_packed.gains, self._values, self._frame, self.out)
         self._table = address_table(self._args)
-        # Compile (or load from numba's cache) now, not at the first steady sample: on
-        # copies, the shared arrays untouched.
-        copies = tuple(a.copy() for a in self._args)
-        self._step = entry_point(step_call, address_table(copies), 0.0, 0.0, 0.0, False,
-                                 1.0, 1.0, 1.0, True, 0)
+        # Compiled (or loaded from numba's cache) now, not at the first steady sample.
+        self._step = _compiled(step_call, self._args, 0.0, 0.0, 0.0, False, 1.0, 1.0, 1.0,
+                               True, 0)
         #: Whether the kernel holds the loop's state (the Python objects' copy is old).
         self.held = False
         #: Samples it took (of them from their frames' bytes, :meth:`pair`); times it
@@ -574,10 +580,8 @@ class SampleKernel:
         read = np.zeros(max(enc.spec.shape[0], prs.spec.shape[0]))
         self._pair_args = (*self._args, r, enc.spec, enc.gains, prs.spec, prs.gains, read)
         self._pair_table = address_table(self._pair_args)
-        # Compiled (or loaded from numba's cache) now, on copies.
-        copies = tuple(a.copy() for a in self._pair_args)
-        self._pair = entry_point(pair_call, address_table(copies), bytes(enc.length),
-                                 bytes(prs.length), 0.0, 0.0, 0, -1, -1, -1, 0.0)
+        self._pair = _compiled(pair_call, self._pair_args, bytes(enc.length),
+                               bytes(prs.length), 0.0, 0.0, 0, -1, -1, -1, 0.0)
         return True
 
     def pair(self, data_e: bytes, data_p: bytes, t_e: float, t_p: float, k_last: int,
