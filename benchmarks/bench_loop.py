@@ -1,13 +1,15 @@
 """The CAN loop in real time on python-can's in-process virtual bus.
 
     python benchmarks/bench_loop.py [--duration 20] [--sensing realistic] [--log out.blf]
-        [--dbc dbc/hydraulic_hil_2khz.dbc]
+        [--dbc dbc/hydraulic_hil_2khz.dbc] [--cpu N | --all-cpus]
 
 Runs the plant emulator (realtime, its own absolute-deadline clock) and the gateway in one
 process on a virtual bus for ``--duration`` seconds at the DBC's 1 kHz, and prints the
 gateway's loop figures and tracking error as a table and JSON, beside the same run in
 ``gateway simulate`` (no CAN) for reference. ``--dbc`` picks the contract, hence the
-rate (``dbc/hydraulic_hil_2khz.dbc``: 2 kHz).
+rate (``dbc/hydraulic_hil_2khz.dbc``: 2 kHz). Both nodes run on one CPU as ``gateway
+demo`` runs them in-process (``--cpu N``, else ``realtime.choose_cpu``'s);
+``--all-cpus`` leaves them where the kernel puts them, for the comparison.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ import threading
 
 import can
 
+from hydraulic_hil_dbc import realtime
 from gateway.session import open_traffic_log
 from gateway.codec import GatewayCodec, load_dbc
 from gateway.config import load_config
@@ -36,7 +39,17 @@ def main() -> None:
     ap.add_argument("--log", default=None, help="also log traffic (.blf, .asc, ...)")
     ap.add_argument("--dbc", default=None, help="DBC (default: the project's, 1 kHz)")
     ap.add_argument("--json")
+    where = ap.add_mutually_exclusive_group()
+    where.add_argument("--cpu", type=int, default=None, help="both nodes on CPU N")
+    where.add_argument("--all-cpus", action="store_true",
+                       help="both nodes wherever the kernel puts them")
     args = ap.parse_args()
+    try:
+        cpu = None if args.all_cpus else realtime.choose_cpu(args.cpu, os.sched_getaffinity(0))
+    except realtime.RealtimeError as exc:
+        ap.error(str(exc))
+    if cpu is not None:  # the whole process, its threads to come with it (as demo)
+        os.sched_setaffinity(0, {cpu})
     cfg = load_config()
     start = load_plant_factory("plant_emulator.node:start_in_thread")
     channel = f"bench-{os.getpid()}"
@@ -67,6 +80,7 @@ def main() -> None:
         "machine": {"cpu": platform.processor() or platform.machine(), "cores": os.cpu_count(),
                     "python": platform.python_version()},
         "duration_s": args.duration, "sensing": args.sensing, "controller": args.controller,
+        "cpus": sorted(os.sched_getaffinity(0)),
         "period_s": node.period_s,
         "logging": args.log,
         "cycles": loop["cycles"],

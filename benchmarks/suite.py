@@ -429,13 +429,15 @@ print(json.dumps({{"periods": n, "p50_us": late[n // 2] * 1e6,
     return json.loads(run.stdout) if run.returncode == 0 else {"error": run.stderr[-200:]}
 
 
-def bench_loop_virtual(duration_s: float, dbc: str | None) -> dict:
+def bench_loop_virtual(duration_s: float, dbc: str | None, *args: str) -> dict:
     """Both nodes in one process (separate threads), realtime, on the virtual bus, at the
-    rate of ``dbc``; run as a child process so that nothing else shares its interpreter."""
+    rate of ``dbc``, on one CPU as ``gateway demo`` runs them (``"--all-cpus"`` in
+    ``args``: where the kernel puts them); run as a child process so that nothing else
+    shares its interpreter."""
     with tempfile.TemporaryDirectory() as d:
         out = Path(d) / "loop.json"
         cmd = [sys.executable, str(ROOT / "benchmarks" / "bench_loop.py"), "--duration",
-               str(duration_s), "--sensing", "dbc", "--json", str(out)]
+               str(duration_s), "--sensing", "dbc", "--json", str(out), *args]
         if dbc:
             cmd += ["--dbc", dbc]
         run = subprocess.run(cmd, capture_output=True, text=True, timeout=duration_s * 5 + 120)
@@ -577,13 +579,15 @@ def table(doc: dict) -> str:
         s = r["simulate"]
         rows.append(("20 s closed-loop simulation", f"{s['wall_s_median_of_3']:.2f} s wall, "
                      f"{s['real_time_factor']:.0f}x real time", "", ""))
-    floor = r.get("floor_1khz", {})
-    for key in ("loop_virtual_1khz", "loop_virtual_2khz", "loop_udp_1khz",
-                "loop_udp_1khz_busy_poll"):
+    floors = {rate: r.get(f"floor_{rate}", {}) for rate in ("1khz", "2khz")}
+    sleeps = {"1khz": "1 ms", "2khz": "0.5 ms"}
+    for key in ("loop_virtual_1khz", "loop_virtual_2khz", "loop_virtual_2khz_all_cpus",
+                "loop_udp_1khz", "loop_udp_1khz_busy_poll"):
         if key in r and "latency_us" in r[key]:
             lp, gw = r[key], r[key]["gateway"]
             peer = ratio = ""
-            if "over_0.8_period_percent" in floor and "1khz" in key:
+            floor = floors["2khz" if "2khz" in key else "1khz"]
+            if "over_0.8_period_percent" in floor:
                 f = floor["over_0.8_period_percent"]
                 peer = f"{f:.3f} % idle loop woke > 0.8 period late"
                 ratio = f"{f / lp['miss_percent']:.1f}x" if lp["miss_percent"] else "inf"
@@ -593,10 +597,11 @@ def table(doc: dict) -> str:
                          f"{gw['latency_us']['p99']:.0f} us)", peer, ratio))
         elif key in r:
             rows.append((key.replace("_", " "), r[key].get("error", "?"), "", ""))
-    if "p50_us" in floor:
-        rows.append(("machine floor: idle 1 ms sleeper overshoot (p50 / p99 / max)",
-                     f"{floor['p50_us']:.0f} / {floor['p99_us']:.0f} / {floor['max_us']:.0f} us",
-                     "", ""))
+    for rate, floor in floors.items():
+        if "p50_us" in floor:
+            rows.append((f"machine floor: idle {sleeps[rate]} sleeper overshoot "
+                         "(p50 / p99 / max)", f"{floor['p50_us']:.0f} / {floor['p99_us']:.0f}"
+                         f" / {floor['max_us']:.0f} us", "", ""))
     if "periodic" in r:
         p = r["periodic"]
         rows.append(("1 ms sender jitter (p50 / p99)",
@@ -665,9 +670,12 @@ def main() -> None:
         "loop_virtual_1khz": lambda: bench_loop_virtual(loop_s, None),
         "loop_virtual_2khz": lambda: bench_loop_virtual(
             loop_s, str(ROOT / "dbc" / "hydraulic_hil_2khz.dbc")),
+        "loop_virtual_2khz_all_cpus": lambda: bench_loop_virtual(
+            loop_s, str(ROOT / "dbc" / "hydraulic_hil_2khz.dbc"), "--all-cpus"),
         "loop_udp_1khz": lambda: bench_loop_udp(loop_s),
         "loop_udp_1khz_busy_poll": lambda: bench_loop_udp(loop_s, "--busy-poll"),
         "floor_1khz": lambda: bench_floor(loop_s),
+        "floor_2khz": lambda: bench_floor(loop_s, 5e-4),
     }
     doc = {"machine": machine(), "when": time.strftime("%Y-%m-%d %H:%M:%S"), "results": {}}
     for name, fn in plan.items():

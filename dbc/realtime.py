@@ -27,6 +27,8 @@ import ctypes.util
 import errno
 import math
 import os
+from collections.abc import Iterable, Iterator
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -111,6 +113,8 @@ class RealtimeState:
     rt_period_us: int | None = None
     isolated_cpus: tuple[int, ...] = ()
     warnings: tuple[str, ...] = field(default_factory=tuple)
+    #: The thread's CPUs before ``--cpu`` pinned it (for :func:`release`; not reported).
+    cpus_before: tuple[int, ...] = ()
 
     def as_dict(self) -> dict[str, Any]:
         return {"policy": self.policy, "priority": self.priority, "cpus": list(self.cpus),
@@ -209,6 +213,45 @@ def busy_poll_refusal(priority: int | None, cpu: int | None, isolated: tuple[int
     return None
 
 
+def choose_cpu(cpu: int | None, allowed: Iterable[int]) -> int:
+    """The one CPU for both nodes run as threads of one interpreter: ``cpu`` (``--cpu``)
+    or, when None, the highest of ``allowed`` (CPU 0 usually serves more of the
+    machine's interrupts).
+
+    The interpreter's lock lets one of the two threads run at a time, so a second CPU
+    buys no parallelism; it only makes every hand-over (a frame put on the virtual bus,
+    the other thread woken) the wake-up of an idle CPU, which a virtual machine serves
+    late. Measured here (2 cores, in-process, 2 kHz, 15 s runs in turns): 0.15-0.40 %
+    deadline misses on one CPU against 1.5-3.9 % on two, and 8.5 % against 35.6 %
+    beside two CPU hogs.
+
+    Raises
+    ------
+    RealtimeError
+        ``cpu`` is not one of ``allowed``.
+    """
+    cpus = sorted(allowed)
+    if cpu is None:
+        return cpus[-1]
+    if cpu not in cpus:
+        raise RealtimeError(f"--cpu {cpu}: not one of the CPUs this process may use "
+                            f"({', '.join(map(str, cpus))})")
+    return cpu
+
+
+@contextmanager
+def pinned(cpu: int) -> Iterator[int]:
+    """Run the calling thread on ``cpu`` alone while inside, so that every thread it
+    starts meanwhile runs there for its life (a new thread inherits its creator's
+    affinity); the calling thread's CPUs are restored on exit."""
+    before = os.sched_getaffinity(0)
+    os.sched_setaffinity(0, {cpu})
+    try:
+        yield cpu
+    finally:
+        os.sched_setaffinity(0, before)
+
+
 def _read_int(path: Path) -> int | None:
     try:
         return int(path.read_text().strip())
@@ -254,10 +297,8 @@ def check(request: RealtimeRequest) -> None:
     if not 0.0 <= request.wake_early_s < math.inf:
         raise RealtimeError(f"--wake-early {request.wake_early_s * 1e6:g}: microseconds, "
                             "0 or more")
-    allowed = tuple(sorted(os.sched_getaffinity(0)))
-    if request.cpu is not None and request.cpu not in allowed:
-        raise RealtimeError(f"--cpu {request.cpu}: not one of the CPUs this process may "
-                            f"use ({', '.join(map(str, allowed))})")
+    if request.cpu is not None:
+        choose_cpu(request.cpu, os.sched_getaffinity(0))
     if request.priority is not None:
         lo, hi = (os.sched_get_priority_min(os.SCHED_FIFO),
                   os.sched_get_priority_max(os.SCHED_FIFO))
@@ -277,6 +318,7 @@ def apply(request: RealtimeRequest) -> RealtimeState:
     """
     check(request)
     warnings: list[str] = []
+    before = tuple(sorted(os.sched_getaffinity(0)))
     if request.cpu is not None:
         os.sched_setaffinity(0, {request.cpu})
     runtime, period = _read_int(_RT_RUNTIME), _read_int(_RT_PERIOD)
@@ -304,14 +346,18 @@ def apply(request: RealtimeRequest) -> RealtimeState:
                          cpus=tuple(sorted(os.sched_getaffinity(0))), memory_locked=locked,
                          busy_poll=busy_poll, wake_early_s=request.wake_early_s,
                          rt_runtime_us=runtime, rt_period_us=period,
-                         isolated_cpus=isolated, warnings=tuple(warnings))
+                         isolated_cpus=isolated, warnings=tuple(warnings),
+                         cpus_before=before if request.cpu is not None else ())
 
 
 def release(state: RealtimeState) -> None:
     """Back to normal scheduling after the loop, so that what follows (a report, a plot
-    that takes seconds) does not hold a real-time priority."""
+    that takes seconds) does not hold a real-time priority, and back to the CPUs the
+    thread had before ``--cpu`` (a library caller's thread is not left pinned)."""
     if state.policy == "SCHED_FIFO":
         os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    if state.cpus_before:
+        os.sched_setaffinity(0, state.cpus_before)
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:

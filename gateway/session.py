@@ -217,11 +217,12 @@ def run_demo(codec: "GatewayCodec", settings: RunSettings, stop: threading.Event
     """The gateway against the plant emulator for ``settings.options.duration_s``.
 
     On SocketCAN when ``channel`` is up (the emulator a separate process, ``python -m
-    plant_emulator run``), else on python-can's in-process virtual bus (the emulator a
-    thread of this process; ``--realtime`` and ``--cpu`` are then dropped with a warning:
-    the plant would starve). ``plant_dbc`` is the DBC the emulator impersonates (None:
-    the project's); ``mode`` its clock, ``sensing`` its sensors. ``say`` gets the line
-    that tells which it is.
+    plant_emulator run``), else on python-can's in-process virtual bus: the emulator a
+    thread of this process, every thread of the run on one CPU (``--cpu``, else
+    :func:`hydraulic_hil_dbc.realtime.choose_cpu`'s), ``--realtime`` dropped with a
+    warning (the plant would starve). ``plant_dbc`` is the DBC the emulator impersonates
+    (None: the project's); ``mode`` its clock, ``sensing`` its sensors. ``say`` gets the
+    line that tells which it is.
     """
     duration = settings.options.duration_s + 1.0
     rt = settings.realtime
@@ -248,11 +249,15 @@ def run_demo(codec: "GatewayCodec", settings: RunSettings, stop: threading.Event
                 proc.wait(timeout=10)
             except subprocess.TimeoutExpired:
                 proc.kill()
-    say(f"{channel} is not up: running both on python-can's in-process virtual bus")
-    if rt.priority or rt.cpu is not None:  # one interpreter: the plant would starve
-        warn("--realtime and --cpu ignored: on the in-process virtual bus the plant shares "
-             "this process's interpreter (bring vcan0 up for two processes)")
-        settings = replace(settings, realtime=realtime.RealtimeRequest())
+    # Both nodes on one CPU (realtime.choose_cpu: one interpreter, so a second CPU
+    # adds only the wake-up of an idle CPU at every frame handed over).
+    cpu = realtime.choose_cpu(rt.cpu, os.sched_getaffinity(0))
+    say(f"{channel} is not up: running both on python-can's in-process virtual bus, "
+        f"on CPU {cpu}")
+    if rt.priority:  # one interpreter: the plant would starve
+        warn("--realtime ignored: on the in-process virtual bus the plant shares this "
+             "process's interpreter (bring vcan0 up for two processes)")
+    settings = replace(settings, realtime=realtime.RealtimeRequest())
     start = load_plant_factory("plant_emulator.node:start_in_thread")
     # Not ending in digits: an .mf4 log takes those as the bus number (one byte).
     virtual = f"hil-demo-{os.getpid()}-{next(_demos)}-virtual"
@@ -269,9 +274,13 @@ def run_demo(codec: "GatewayCodec", settings: RunSettings, stop: threading.Event
                                                 sensing=sensing, dbc=plant_dbc)
 
     try:
-        return run_gateway(bus, codec, settings, stop, start_peer,
-                           wire=None if wire is None else wire.stats.as_dict,
-                           warn=warn, progress=progress)
+        # Every thread started inside on that CPU too: the plant's, the traffic log's
+        # writer (its Python half contends for the lock; on a CPU of its own it missed
+        # 0.5-8.5 % of 2 kHz deadlines here, against 0.35-0.40 % all on one).
+        with realtime.pinned(cpu):
+            return run_gateway(bus, codec, settings, stop, start_peer,
+                               wire=None if wire is None else wire.stats.as_dict,
+                               warn=warn, progress=progress)
     finally:
         if peer:
             peer["stop"].set()

@@ -1,6 +1,7 @@
 """The HIL loop over python-can's in-process virtual bus, and the nodes' reactions,
 driven frame by frame in simulated time."""
 
+import os
 import threading
 
 import can
@@ -543,12 +544,29 @@ def test_a_run_is_a_library_call_with_its_files_and_verdict(tmp_path):
     said, warned = [], []
     settings = RunSettings(GatewayOptions(duration_s=0.5), log=str(tmp_path / "t.blf"),
                            report=str(tmp_path / "r.json"), plot=str(tmp_path / "p.png"))
+    cpus = os.sched_getaffinity(0)
+    earlier = set(threading.enumerate()) - {threading.current_thread()}
+    threads_on: dict[str, set[int]] = {}
+
+    def progress(_node):  # called once the plant runs: where each thread of the run is
+        threads_on.update({t.name: os.sched_getaffinity(t.native_id)
+                           for t in set(threading.enumerate()) - earlier})
+        return None
+
     report, node = run_demo(open_codec(), settings, threading.Event(), mode="lockstep",
-                            channel="no-such-can0", say=said.append, warn=warned.append)
+                            channel="no-such-can0", say=said.append, warn=warned.append,
+                            progress=progress)
     assert report["error"] is None and report["verdict"]["cause"] == "healthy", report["verdict"]
     assert report["loop"]["cycles"] == node.samples.k + 1 == 500
     assert said == ["no-such-can0 is not up: running both on python-can's in-process "
-                    "virtual bus"] and warned == []
+                    f"virtual bus, on CPU {max(cpus)}"] and warned == []
+    # One interpreter: every thread of the run on that one CPU (the gateway's, the
+    # plant's, the traffic log's writer), the caller's CPUs given back after it.
+    me = threading.current_thread().name
+    assert threads_on[me] == threads_on["plant-emulator"] == {max(cpus)}
+    assert len(threads_on) >= 3 and set(map(frozenset, threads_on.values())) == {
+        frozenset({max(cpus)})}, threads_on
+    assert report["realtime"]["cpus"] == [max(cpus)] and os.sched_getaffinity(0) == cpus
     assert json.loads((tmp_path / "r.json").read_text())["loop"]["cycles"] == 500
     assert (tmp_path / "p.png").stat().st_size > 0
     (run,) = read_runs(tmp_path / "t.blf", open_codec(), load_config("default"))

@@ -4,6 +4,7 @@ import json
 import os
 import subprocess
 import sys
+import threading
 
 import pytest
 
@@ -115,7 +116,8 @@ def test_realtime_in_a_process_of_its_own_is_in_force_or_refused_with_the_way_to
             "    'kernel_cpus': sorted(os.sched_getaffinity(0)),\n"
             "    'locked_kb': [int(l.split()[1]) for l in open('/proc/self/status')\n"
             "                  if l.startswith('VmLck')][0],\n"
-            "    'after_release': (realtime.release(s), os.sched_getscheduler(0))[1]}))\n")
+            "    'after_release': (realtime.release(s), os.sched_getscheduler(0),\n"
+            "                      sorted(os.sched_getaffinity(0)))[1:]}))\n")
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True,
                        timeout=120)
     assert r.returncode == 0, r.stderr
@@ -127,7 +129,37 @@ def test_realtime_in_a_process_of_its_own_is_in_force_or_refused_with_the_way_to
     assert doc["priority"] == doc["kernel_priority"] == 10
     assert doc["cpus"] == doc["kernel_cpus"] == [cpu]
     assert doc["memory_locked"] is (doc["locked_kb"] > 0)
-    assert doc["after_release"] == os.SCHED_OTHER  # the report and plot at normal priority
+    # The report and plot at normal priority, and on the CPUs the process had.
+    assert doc["after_release"] == [os.SCHED_OTHER, sorted(os.sched_getaffinity(0))]
+
+
+def test_an_in_process_loop_gets_one_cpu_the_one_asked_for_or_the_highest():
+    assert realtime.choose_cpu(None, {0, 1, 3}) == 3
+    assert realtime.choose_cpu(1, (0, 1, 3)) == 1
+    with pytest.raises(RealtimeError, match=r"--cpu 2: not one of the CPUs this process "
+                                            r"may use \(0, 1, 3\)"):
+        realtime.choose_cpu(2, (0, 1, 3))
+
+
+def test_threads_started_while_pinned_keep_the_cpu_and_the_caller_gets_its_own_back():
+    before = os.sched_getaffinity(0)
+    cpu = realtime.choose_cpu(None, before)
+    seen: dict = {}
+    release = threading.Event()
+
+    def note() -> None:
+        seen["inside"] = os.sched_getaffinity(0)
+        release.wait(10)
+        seen["later"] = os.sched_getaffinity(0)
+
+    with realtime.pinned(cpu) as got:
+        assert got == cpu and os.sched_getaffinity(0) == {cpu}
+        thread = threading.Thread(target=note)
+        thread.start()
+    assert os.sched_getaffinity(0) == before
+    release.set()
+    thread.join(10)
+    assert seen == {"inside": {cpu}, "later": {cpu}}
 
 
 def test_a_read_is_late_by_its_excess_over_the_quickest_whatever_the_stamp_clock():
