@@ -214,11 +214,12 @@ def busy_poll_refusal(priority: int | None, cpu: int | None, isolated: tuple[int
 
 
 def choose_cpu(cpu: int | None, allowed: Iterable[int]) -> int:
-    """The one CPU for both nodes run as threads of one interpreter: ``cpu`` (``--cpu``)
-    or, when None, the highest of ``allowed`` (CPU 0 usually serves more of the
-    machine's interrupts).
+    """The CPU to run on: ``cpu`` (``--cpu``), which must be one of ``allowed``, or, when
+    None, the highest of ``allowed`` (CPU 0 usually serves more of the machine's
+    interrupts).
 
-    The interpreter's lock lets one of the two threads run at a time, so a second CPU
+    An in-process run (both nodes threads of one interpreter) takes all its threads to
+    this one CPU. The interpreter's lock lets one of them run at a time, so a second CPU
     buys no parallelism; it only makes every hand-over (a frame put on the virtual bus,
     the other thread woken) the wake-up of an idle CPU, which a virtual machine serves
     late. Measured here (2 cores, in-process, 2 kHz, 15 s runs in turns): 0.15-0.40 %
