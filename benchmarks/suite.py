@@ -28,7 +28,8 @@ the ratio (peer / ours) holds on a noisy machine where the absolute figures do n
 - ``plant_step``: the emulator's plant over one 1 ms period (all RK4 sub-steps) and its
   frame encoding, against cantools' encode.
 - ``simulate``: a 20 s closed-loop simulation, wall time and real-time factor.
-- ``loop_virtual``: the realtime loop on the in-process virtual bus at 1 kHz and 2 kHz:
+- ``loop_virtual``: the realtime loop on the in-process virtual bus at 1 kHz and 2 kHz,
+  on one CPU as ``gateway demo`` runs it (and at 2 kHz on all CPUs, ``_all_cpus``):
   latency as the valve sees it (its Encoder frame sent -> the command naming that
   sample received, measured by the emulator) and deadline misses (answers later than a
   period, or none), beside the gateway's own rx -> tx view.
@@ -36,7 +37,8 @@ the ratio (peer / ours) holds on a noisy machine where the absolute figures do n
   a network namespace the benchmark makes (``unshare``), so no multicast leaves it;
   once as ``gateway run`` does by default, once with ``--busy-poll``.
 - ``floor``: the loops' peer, the machine itself: a process doing nothing but wake at
-  absolute 1 ms deadlines, and how often it wakes more than 0.8 period late.
+  absolute 1 ms (``floor_1khz``) or 0.5 ms (``floor_2khz``) deadlines, and how often it
+  wakes more than 0.8 period late.
 - ``periodic``: the emulator's absolute-deadline sender against python-can's
   ``send_periodic`` (thread based): jitter of the frames' arrival.
 - ``analyze``: log analysis throughput (frames/s) on a recorded run.
@@ -50,10 +52,10 @@ before their frames are due, polling from then), once with ``--realtime --python
 (every sample on the Python cycle: what the compiled kernel buys), once with
 ``--realtime`` and each process on a CPU of its own (``--cpu``: the gateway on 1, the
 emulator on 0), each beside the machine's floor under the same load (the 1 ms sleeper,
-at normal priority and under SCHED_FIFO); ``--cases`` picks some of them. ``--runs N`` runs the plan N times over and
-gives each case's median and worst over the runs (misses, latency p99, the emulator's
-late periods, the host's steal) beside each run's table: on a shared host one run
-says little.
+at normal priority and under SCHED_FIFO); ``--cases`` picks some of them. ``--runs N``
+runs the plan N times over and gives each case's median and worst over the runs
+(misses, latency p99, the emulator's late periods, the host's steal) beside each run's
+table: on a shared host one run says little.
 """
 
 from __future__ import annotations

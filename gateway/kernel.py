@@ -350,6 +350,16 @@ def _f(a, n):  # pragma: no cover - compiled
 
 
 @njit(cache=True)
+def _i(a, n):  # pragma: no cover - compiled
+    return carray(_I64_AT(a[3 * n]), (a[3 * n + 1],))
+
+
+@njit(cache=True)
+def _u8(a, n):  # pragma: no cover - compiled
+    return carray(_U8_AT(a[3 * n]), (a[3 * n + 1],))
+
+
+@njit(cache=True)
 def _f2(a, n):  # pragma: no cover - compiled
     return carray(_F64_AT(a[3 * n]), (a[3 * n + 1], a[3 * n + 2]))
 
@@ -362,9 +372,8 @@ def _i2(a, n):  # pragma: no cover - compiled
 @njit(cache=True)
 def _step_arrays(a):  # pragma: no cover - compiled
     """:func:`sample_step`'s 15 arrays from the table ``a``."""
-    return (_f(a, 0), carray(_I64_AT(a[3]), (a[4],)), _f(a, 2), _f(a, 3), _f(a, 4), _f(a, 5),
-            _f(a, 6), _f(a, 7), _f(a, 8), _f(a, 9), _i2(a, 10), _f2(a, 11), _f(a, 12),
-            carray(_U8_AT(a[39]), (a[40],)), _f(a, 14))
+    return (_f(a, 0), _i(a, 1), _f(a, 2), _f(a, 3), _f(a, 4), _f(a, 5), _f(a, 6), _f(a, 7),
+            _f(a, 8), _f(a, 9), _i2(a, 10), _f2(a, 11), _f(a, 12), _u8(a, 13), _f(a, 14))
 
 
 @njit(cache=True)
