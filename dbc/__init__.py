@@ -65,16 +65,23 @@ def cycle_time_s(message) -> float | None:
     return float(message.cycle_time) / 1e3 if message.cycle_time else None
 
 
-def read_dbc(path: str | Path, error: type[Exception]):
-    """A DBC file loaded by cantools in strict mode (overlapping signals refused), with
-    its E2E data IDs checked (:mod:`hydraulic_hil_dbc.e2e`); ``error`` naming the file
-    when it cannot be read, parsed or checked."""
+def read_dbc(path: str | Path, error: type[Exception], strict: bool = True):
+    """A DBC file loaded by cantools, with its E2E data IDs checked
+    (:mod:`hydraulic_hil_dbc.e2e`); ``error`` naming the file when it cannot be read,
+    parsed or checked.
+
+    ``strict`` (the project's own DBCs): cantools' strict mode, so an overlapping signal
+    or one past its message's length anywhere refuses the file. Without (a user's
+    machine, whose DBC describes a whole vehicle): loaded as cantools loads real files
+    (``strict=False``); the messages a device profile maps are then checked one by one
+    (:func:`strict_problem`), the rest only named in a warning.
+    """
     import cantools
 
     from . import e2e
 
     try:
-        db = cantools.database.load_file(str(path), strict=True)
+        db = cantools.database.load_file(str(path), strict=strict)
     except OSError as exc:
         raise error(f"cannot read DBC {path}: {exc.strerror}") from exc
     except Exception as exc:  # cantools raises several parser errors
@@ -84,3 +91,15 @@ def read_dbc(path: str | Path, error: type[Exception]):
     except e2e.E2EConfigError as exc:
         raise error(f"{path}: {exc}") from exc
     return db
+
+
+def strict_problem(message) -> str | None:
+    """What cantools' strict mode refuses in one message (overlapping signals, a signal
+    past the message's length), or None."""
+    try:
+        message.refresh(strict=True)
+    except Exception as exc:  # cantools raises its Error with the reason
+        return str(exc)
+    finally:
+        message.refresh(strict=False)
+    return None

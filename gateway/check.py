@@ -256,7 +256,8 @@ def check_frames(frames: list[can.Message], db: cantools.database.can.Database,
 
     On a J1939 DBC the frames are matched by PGN and source address, and the result's
     :attr:`~CheckResult.j1939` has the address claims and the unknown PGNs (see the
-    module's docstring); 29-bit frames are otherwise unknown IDs, as before.
+    module's docstring); elsewhere a frame is its DBC message's when its ID and frame
+    format (11-bit or 29-bit) are the message's.
 
     The bitrate is the interface's (``link``) or else ``bitrate_bps`` (what the user
     says the bus runs at; a virtual bus has none). With one, the bus load heard is given,
@@ -275,7 +276,7 @@ def check_frames(frames: list[can.Message], db: cantools.database.can.Database,
     unknown_pgns: dict[int, dict[int, int]] = {}
     claims: list[tuple[int, j1939.Name]] = []
     bits = 0
-    known = {m.frame_id: m.name for m in db.messages}
+    known = {(m.frame_id, bool(m.is_extended_frame)): m.name for m in db.messages}
     for msg in frames:
         if msg.is_error_frame:
             continue
@@ -291,10 +292,12 @@ def check_frames(frames: list[can.Message], db: cantools.database.can.Database,
                 by_source = unknown_pgns.setdefault(pgn, {})
                 by_source[source] = by_source.get(source, 0) + 1
             continue
-        if msg.is_extended_id or msg.is_remote_frame or msg.arbitration_id not in known:
+        name = None if msg.is_remote_frame else \
+            known.get((msg.arbitration_id, bool(msg.is_extended_id)))
+        if name is None:  # (each ID in the frame format its message is declared with)
             unknown[msg.arbitration_id] = unknown.get(msg.arbitration_id, 0) + 1
             continue
-        heard.setdefault(known[msg.arbitration_id], []).append(msg)
+        heard.setdefault(name, []).append(msg)
     integrity, cycles_ms = integrity or {}, cycles_ms or {}
     limits = (cycle_tolerance, jitter_limit, timeout_cycles)
     checks = [_check_message(m, heard.get(m.name, []), m.name in needed, limits,

@@ -216,14 +216,25 @@ class FrameLayout:
         return PackedSignals(self.length, data_id, spec, gains)
 
     def encode(self, values: dict[str, float]) -> bytearray:
-        """The payload carrying ``values`` (physical); signals not named are zero."""
+        """The payload carrying ``values`` (physical); signals not named are zero. A
+        value beyond what a signal's bits hold is saturated to them, never wrapped (the
+        DBC's range is the caller's: :meth:`GatewayCodec.command_as_sent`); an integer
+        on a signal of scale 1 and offset 0 is packed exactly, at any width."""
         little = big = 0
         for name, v in values.items():
             shift, mask, n, kind, is_big, scale, offset = self.fields[name]
             if kind == 2:
                 raw = int.from_bytes(struct.pack("<f" if n == 32 else "<d", v), "little")
             else:
-                raw = round((v - offset) / scale) & mask
+                lo, hi = (-(mask + 1) >> 1, mask >> 1) if kind == 1 else (0, mask)
+                if isinstance(v, int) and scale == 1.0 and offset == 0.0:
+                    raw = v
+                elif math.isfinite(v):
+                    raw = (v - offset) / scale
+                    raw = round(min(max(raw, lo), hi)) if math.isfinite(raw) else 0
+                else:
+                    raw = hi if v > 0 else lo if v < 0 else 0  # +-inf saturate, NaN is 0
+                raw = min(max(raw, lo), hi) & mask
             if is_big:
                 big |= raw << shift
             else:
@@ -281,13 +292,19 @@ def write_frame(length: int, data_id: int, counter: int, spec: np.ndarray,
                 out: np.ndarray) -> None:  # pragma: no cover - compiled
     """Pack physical ``values`` into ``out`` (uint8, ``length`` bytes; signals not named
     are zero) as :meth:`FrameLayout.encode` does (rounded half to even, as Python's
-    ``round``), then with ``data_id`` >= 0 set the alive counter and the E2E CRC as
+    ``round``; saturated to what each signal's bits hold), then with ``data_id`` >= 0 set the alive counter and the E2E CRC as
     :func:`hydraulic_hil_dbc.e2e.protect` does."""
     little = np.uint64(0)
     big = np.uint64(0)
     for j in range(spec.shape[0]):
-        mask = _ALL_ONES >> (np.uint64(64) - np.uint64(spec[j, 1]))
-        raw = np.uint64(np.int64(np.rint((values[j] - gains[j, 1]) / gains[j, 0]))) & mask
+        n = spec[j, 1]
+        mask = _ALL_ONES >> (np.uint64(64) - np.uint64(n))
+        # saturated to what the bits hold (signed or not), never wrapped; NaN is 0
+        lo = -float(np.int64(1) << (n - 1)) if spec[j, 2] else 0.0
+        hi = float(np.int64(1) << (n - 1)) - 1.0 if spec[j, 2] else float(mask)
+        x = np.rint((values[j] - gains[j, 1]) / gains[j, 0])
+        x = 0.0 if math.isnan(x) else min(max(x, lo), hi)
+        raw = np.uint64(np.int64(x)) & mask
         if spec[j, 3]:
             big |= raw << np.uint64(spec[j, 0])
         else:
@@ -336,14 +353,17 @@ class PackedSignals:
         return self._frame.tobytes()
 
 
-def load_dbc(path: str | Path | None = None,
-             device_messages: bool = True) -> cantools.database.can.Database:
-    """Load the DBC in strict mode and check it has every message and signal we use.
+def load_dbc(path: str | Path | None = None, device_messages: bool = True,
+             strict: bool = True) -> cantools.database.can.Database:
+    """Load the DBC and check it has every message and signal we use.
 
     With ``device_messages`` (the project's own profile) the DBC must have every message
     of the project's; without (a device profile maps the devices' messages and checks
     them itself) each of them is optional, and checked when present: the gateway's own
     diagnostics (GatewayStatus, ParameterEstimate) go out when the DBC has them.
+    ``strict``: cantools' strict mode over the whole file (the project's DBCs); a device
+    profile loads its machine's DBC without and checks the messages it maps
+    (:func:`gateway.profile.profile_from_dict`).
 
     Raises
     ------
@@ -351,7 +371,7 @@ def load_dbc(path: str | Path | None = None,
         Naming the file and the missing message or signal.
     """
     path = Path(path or os.environ.get("HIL_DBC") or DEFAULT_DBC)
-    db = read_dbc(path, ConfigError)
+    db = read_dbc(path, ConfigError, strict)
     present = {m.name for m in db.messages}
     for name, signals in _NEEDED.items():
         if name not in present:
@@ -481,7 +501,7 @@ class GatewayCodec:
         by :func:`read_frame` and :func:`write_frame` where they apply; False keeps
         them on the Python path (:class:`FrameLayout`), which gives the same bytes and
         values (``tests/test_codec.py`` holds them equal on a recorded run)."""
-        from .profile import default_profile
+        from .profile import default_profile, raw_range
 
         self.db = db
         self.compiled = compiled
@@ -514,6 +534,9 @@ class GatewayCodec:
         self.sync = opt(p.sync) if p.sync else None
         self._sync_count = 0
         self._layouts = {msg.frame_id: FrameLayout(msg) for msg in db.messages}
+        #: The DBC's 29-bit IDs (the others are 11-bit ones).
+        self.extended_ids = frozenset(msg.frame_id for msg in db.messages
+                                      if msg.is_extended_frame)
         try:  # each protected message's data ID (load_dbc checked them already)
             self.e2e = e2e.E2EConfig.from_dbc(db)
         except e2e.E2EConfigError as exc:
@@ -573,12 +596,19 @@ class GatewayCodec:
         self._own_decoders: dict | None = None  # decode_own's, built when first used
         self._cmd = cmd = out["valve_command"]
         sig = self.command.get_signal_by_name(cmd.signal)
-        # The command's range in volts: the DBC signal's, mapped through the profile.
-        ends = [cmd.to_si(v) for v in (sig.minimum, sig.maximum) if v is not None]
-        self._cmd_limit = min(abs(v) for v in ends) if ends else p.command_full_scale_v
-        if self._avc:  # a port flow (0..100 %) and a direction: the signed command's range
-            self._cmd_limit = min(max(abs(v) for v in ends), p.command_full_scale_v)
         self._cmd_scale = (float(sig.scale), float(sig.offset))
+        # The command goes out within the valve's full command (+-command_full_scale_v)
+        # and what the signal holds (its bits, the DBC's range, the profile's): raw
+        # values low to high (gateway.profile.raw_range); the span's ends for a float.
+        full = sorted(cmd.from_si(v) for v in (-p.command_full_scale_v,
+                                               p.command_full_scale_v))
+        self._cmd_float = sig.is_float
+        self._cmd_span = (max(cmd.span[0], full[0]), min(cmd.span[1], full[1]))
+        lo, hi = (0, 0) if sig.is_float else cmd.raw or raw_range(sig)
+        inner = (0, 0) if sig.is_float else raw_range(sig, *full)
+        self._cmd_raw = (max(lo, inner[0]), min(hi, inner[1]))
+        if self._avc:  # a port flow (0..100 %) and a direction: the magnitude's range
+            self._cmd_raw = (-self._cmd_raw[1], self._cmd_raw[1])
         self._cmd_mode = out["mode"].signal if "mode" in out else None
         self._mode_values = out["mode"].values if "mode" in out else (0, 1, 2)
         self._cmd_source = out["source_counter"].signal if "source_counter" in out else None
@@ -697,12 +727,19 @@ class GatewayCodec:
         return None if e is None or p is None else (e, p)
 
     def canonical_id(self, frame_id: int, is_extended: bool) -> int | None:
-        """The DBC's ID of a received frame: the ID itself on an 11-bit bus; on a J1939
-        one the ID of the DBC message of the same PGN and source address (any priority
-        or destination), None for none."""
-        if not is_extended:
-            return None if self.j1939 else frame_id
-        return self._j1939_keys.get(j1939.message_key(frame_id))
+        """The DBC's ID of a received frame, None for none: the ID itself where the DBC
+        declares its message with that frame format (11-bit or 29-bit: a 29-bit frame
+        under an 11-bit message's ID is not that message, nor the other way round); on
+        a J1939 bus the ID of the DBC message of the same PGN and source address (any
+        priority or destination)."""
+        if self.j1939 is not None:
+            return self._j1939_keys.get(j1939.message_key(frame_id)) if is_extended else None
+        return frame_id if (frame_id in self.extended_ids) == is_extended else None
+
+    def is_extended(self, frame_id: int) -> bool:
+        """Whether a frame the gateway sends under ``frame_id`` has a 29-bit ID: as the
+        DBC declares its message (J1939: always)."""
+        return frame_id in self.extended_ids or frame_id > 0x7FF
 
     def command_id(self, source_address: int | None = None) -> int:
         """The valve command's CAN ID; on J1939 from ``source_address`` (the gateway's
@@ -903,14 +940,21 @@ class GatewayCodec:
         return self.e2e.protect(msg.frame_id, self._layouts[msg.frame_id].encode(values), counter)
 
     def command_as_sent(self, command_v: float) -> float:
-        """The command (V) the valve command frame carries for ``command_v``: saturated
-        to the signal's range (the DBC's, through the profile: +-10 V on the project's
-        bus) and rounded to its resolution as cantools encodes it; what the valve gets,
+        """The command (V) the valve command frame carries for ``command_v``: rounded to
+        the signal's resolution as cantools encodes it and saturated to what the signal
+        holds (its bits and its range, the DBC's and the profile's: +-10 V on the
+        project's bus), never wrapped; not finite: 0 V (neutral). What the valve gets,
         hence what the estimator must learn from."""
-        lim = self._cmd_limit
-        u = min(max(command_v, -lim), lim) if math.isfinite(command_v) else 0.0
+        u = command_v if math.isfinite(command_v) else 0.0
         scale, offset = self._cmd_scale
-        return self._cmd.to_si(round((self._cmd.from_si(u) - offset) / scale) * scale + offset)
+        if self._cmd_float:  # an IEEE float signal: its range, the float's precision
+            x = min(max(self._cmd.from_si(u), self._cmd_span[0]), self._cmd_span[1])
+            return self._cmd.to_si(_FLOAT32.unpack(_FLOAT32.pack(x))[0]
+                                   if self.command.get_signal_by_name(self._cmd.signal).length
+                                   == 32 else x)
+        lo, hi = self._cmd_raw
+        raw = round(min(max((self._cmd.from_si(u) - offset) / scale, lo), hi))
+        return self._cmd.to_si(raw * scale + offset)
 
     def encode_command(self, counter: int, mode: int, command_v: float,
                        source_counter: int) -> bytes:

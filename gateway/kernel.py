@@ -67,9 +67,9 @@ I_ANGLE_SAME, I_HEALTHY_RUN, I_RING, I_TX_COUNTER, I_CMD_COUNT, N_I = range(6)
  K_TRAVEL, K_SUPPLY, K_LOW_FRAC, K_MIN_FRAC, K_OBS0, K_OBS1, K_OBS2, K_LOW, K_SPAN,
  K_DWELL, K_MOVE, K_PERIOD, K_DC_W, K_G_DC1, K_G_DC2, K_DC1_MAX, K_DC2_MAX, K_ORDER,
  K_COMP, K_SPOOL_K, K_A1, K_A2, K_AF1, K_AF2, K_B1, K_B2, K_SPOOL_UMAX, K_CMD_LIMIT,
- K_SAFE_QMIN, K_SAFE_QMAX, K_RAMP_IN, K_SENT_LIMIT, K_SENT_GAIN, K_SENT_BIAS,
- K_SENT_SCALE, K_SENT_OFFSET, K_MODE_VALUE, K_SLOT_MODE, K_SLOT_SOURCE, K_SLOT_COUNTER,
- K_OWN_MODULUS, K_LENGTH, K_DATA_ID, N_K) = range(52)
+ K_SAFE_QMIN, K_SAFE_QMAX, K_RAMP_IN, K_SENT_RAW_LO, K_SENT_RAW_HI, K_SENT_GAIN,
+ K_SENT_BIAS, K_SENT_SCALE, K_SENT_OFFSET, K_MODE_VALUE, K_SLOT_MODE, K_SLOT_SOURCE,
+ K_SLOT_COUNTER, K_OWN_MODULUS, K_LENGTH, K_DATA_ID, N_K) = range(53)
 
 #: :meth:`SampleKernel.step`: the sample left to the Python path (implausible, low
 #: supply); otherwise the soft limit that acted: none, command, angle, ramp.
@@ -91,10 +91,10 @@ O_REF, O_U, O_RESET, O_ANGLE, N_O = range(5)
 @njit(cache=True)
 def _as_sent(k: np.ndarray, u: float) -> float:  # pragma: no cover - compiled
     """:meth:`gateway.codec.GatewayCodec.command_as_sent`."""
-    lim = k[K_SENT_LIMIT]
-    u = min(max(u, -lim), lim) if math.isfinite(u) else 0.0
-    raw = (u - k[K_SENT_BIAS]) / k[K_SENT_GAIN]
-    x = np.rint((raw - k[K_SENT_OFFSET]) / k[K_SENT_SCALE]) * k[K_SENT_SCALE] + k[K_SENT_OFFSET]
+    u = u if math.isfinite(u) else 0.0
+    raw = ((u - k[K_SENT_BIAS]) / k[K_SENT_GAIN] - k[K_SENT_OFFSET]) / k[K_SENT_SCALE]
+    x = np.rint(min(max(raw, k[K_SENT_RAW_LO]), k[K_SENT_RAW_HI])) * k[K_SENT_SCALE] + \
+        k[K_SENT_OFFSET]
     return k[K_SENT_GAIN] * x + k[K_SENT_BIAS]
 
 
@@ -458,7 +458,8 @@ class SampleKernel:
                 (K_A2, a[1]), (K_AF1, af[0]), (K_AF2, af[1]), (K_B1, b[0]), (K_B2, b[1]),
                 (K_SPOOL_UMAX, spool.u_max), (K_CMD_LIMIT, lim.command_limit_v),
                 (K_SAFE_QMIN, lim.angle_min_rad), (K_SAFE_QMAX, lim.angle_max_rad),
-                (K_RAMP_IN, lim.ramp_in_s), (K_SENT_LIMIT, codec._cmd_limit),
+                (K_RAMP_IN, lim.ramp_in_s), (K_SENT_RAW_LO, codec._cmd_raw[0]),
+                (K_SENT_RAW_HI, codec._cmd_raw[1]),
                 (K_SENT_GAIN, codec._cmd.gain), (K_SENT_BIAS, codec._cmd.bias),
                 (K_SENT_SCALE, codec._cmd_scale[0]), (K_SENT_OFFSET, codec._cmd_scale[1]),
                 (K_MODE_VALUE, codec._mode_values[CommandMode.CONTROL]),

@@ -249,12 +249,14 @@ class MonitorState:
         if msg.is_error_frame:
             self.error_frames += 1
             return
-        track = self._tracks.get(msg.arbitration_id)
-        if track is None or msg.is_remote_frame or msg.is_extended_id:
+        fid = None if msg.is_remote_frame else \
+            self.codec.canonical_id(msg.arbitration_id, msg.is_extended_id)
+        track = self._tracks.get(fid)
+        if track is None:
             self.unknown_frames += 1
             return
         track.seen(t)
-        fid, data, codec = msg.arbitration_id, bytes(msg.data), self.codec
+        data, codec = bytes(msg.data), self.codec
         try:
             record = codec.decode_own(fid, data) if codec.is_own(fid) else codec.decode(fid, data)
         except FrameError:  # a CRC or length error, or a message the codec does not read

@@ -31,6 +31,24 @@ factor of the unit to SI (deg: pi/180 rad, bar: 1e5 Pa, %: 1 % of
 positive angle lifts the boom, pressure A is the cap (piston) side, a positive command
 extends the cylinder, as in :mod:`gateway.actuator`.
 
+The valve command of most real valves is not a signed voltage: 0..100 % with 50 %
+neutral, 4..20 mA with 12 mA neutral, 0..1000 per mille. Such a signal states its
+neutral, and optionally its range, in the signal's own (DBC) unit::
+
+    valve_command = { message = "Setpoint", signal = "Spool", unit = "%", neutral = 50 }
+    valve_command = { message = "Drive", signal = "Current", unit = "mA",
+                      neutral = 12, min = 4, max = 20 }
+
+The command is then linear about the neutral: ``x = neutral + sign * u / full_scale *
+half`` with ``half = min(max - neutral, neutral - min)``, so the full command
+(``+-command_full_scale_v``) reaches the nearer end of the range both ways (``min``
+and ``max`` default to the DBC's range, else to what the signal's bits hold). Every
+mapping is checked when loaded against what the signal can carry, its bits and its
+DBC range together (:func:`raw_range`): one that cannot carry the full command both
+ways, to one resolution step, is refused with the numbers; at run time every output is
+saturated to what its signal holds, never wrapped. The mode values and the source
+counter must be values their signals hold exactly.
+
 Integrity: ``e2e`` is the project's E2E profile (CRC-8 in byte 0, 4-bit alive counter in
 byte 1, 8-byte frames; see :mod:`gateway.codec`); ``counter`` an alive counter signal of
 at least 4 bits, checked modulo 16; ``none`` no check, for which the sample messages
@@ -56,20 +74,27 @@ command goes out as AVC (the signed command to port flow and extend or retract).
 
 Every profile is checked when loaded: each mapped message and signal exists in the DBC,
 each unit is one of the quantity's, agrees with the unit the DBC gives the signal, and
-every error names the file and key (:class:`~gateway.config.ConfigError`).
+every error names the file and key (:class:`~gateway.config.ConfigError`). A user's DBC
+is read as cantools reads real files (not strictly): the messages the profile maps must
+pass cantools' strict checks, a problem in any other message is a warning naming it, as
+is a DBC unit the project cannot read (``Unit_Bar``): the profile's unit is used.
+Messages may have 11-bit or 29-bit IDs, as the DBC declares them.
 """
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 import cantools
 
-from hydraulic_hil_dbc import DBC_DIR, cycle_time_s, e2e, j1939
+from hydraulic_hil_dbc import DBC_DIR, cycle_time_s, e2e, j1939, strict_problem
 
 from .config import ConfigError, read_toml
+
+log = logging.getLogger(__name__)
 
 #: The project's own profile (the emulator's DBC).
 DEFAULT_PROFILE = DBC_DIR / "hydraulic_hil.profile.toml"
@@ -81,6 +106,9 @@ PRESSURE = {"Pa": 1.0, "kPa": 1e3, "MPa": 1e6, "bar": 1e5, "mbar": 1e2,
             "psi": 6894.757293168361}
 VOLTAGE = {"V": 1.0, "mV": 1e-3, "%": None}  # %: of command_full_scale_v
 NUMBER = {"": 1.0}
+#: The units a valve command with a ``neutral`` may be in (the signal's own: the
+#: mapping is by its neutral and range, not by a unit's factor).
+SETPOINT_UNITS = ("V", "mV", "%", "mA", "permille", "\u2030", "")
 
 #: Quantity -> (its units, required, in the sensor sample).
 INPUTS: dict[str, tuple[dict, bool]] = {
@@ -117,6 +145,11 @@ class SignalMap:
     valid: str | None = None  # velocity: a flag signal, 1 when the value is valid
     following: tuple[int, ...] = (1,)  # valve_state: the values that mean "following"
     values: tuple[int, int, int] = (0, 1, 2)  # mode: the signal's null, control, stop
+    #: Outputs: the raw integers the signal may be sent with (its bits, the DBC's range
+    #: and the profile's ``min``/``max``; :func:`raw_range`), None for a float signal.
+    raw: tuple[int, int] | None = None
+    #: Outputs: the physical values (DBC units) it may be sent with, low to high.
+    span: tuple[float, float] = (-math.inf, math.inf)
 
     @property
     def gain(self) -> float:
@@ -181,6 +214,9 @@ class DeviceProfile:
                                                       repr=False)
     canopen: CanopenSpec | None = None
     j1939: J1939Spec | None = None
+    #: What the loader warned of (problems in messages the profile does not map, DBC
+    #: units it cannot read), one line each, also logged.
+    warnings: tuple[str, ...] = ()
 
     def integrity(self, message: str) -> str:
         spec = self.messages.get(message)
@@ -228,7 +264,12 @@ def profile_from_dict(data: dict, path: Path, dbc: str | Path | None = None,
     if db is None:
         from .codec import load_dbc  # the DBC loader is the codec's
 
-        db = load_dbc(dbc_path, device_messages=False)
+        db = load_dbc(dbc_path, device_messages=False, strict=False)
+    warned: list[str] = []
+
+    def warn(text: str) -> None:
+        warned.append(text)
+        log.warning("warning: %s", text)
     full_scale = device.get("command_full_scale_v", 10.0)
     if not (isinstance(full_scale, (int, float)) and math.isfinite(full_scale) and full_scale > 0):
         raise fail("[device] command_full_scale_v", f"must be a number > 0, got {full_scale!r}")
@@ -272,16 +313,116 @@ def profile_from_dict(data: dict, path: Path, dbc: str | Path | None = None,
         messages[name] = MessageSpec(name, integrity, counter,
                                      None if cycle is None else float(cycle))
 
-    inputs = _maps(_table(data, "inputs", fail), INPUTS, "inputs", names, full_scale, fail)
-    outputs = _maps(_table(data, "outputs", fail), OUTPUTS, "outputs", names, full_scale, fail)
+    inputs = _maps(_table(data, "inputs", fail), INPUTS, "inputs", names, full_scale, fail,
+                   warn)
+    outputs = _maps(_table(data, "outputs", fail), OUTPUTS, "outputs", names, full_scale, fail,
+                    warn)
     for m in (*inputs.values(), *outputs.values()):
         messages.setdefault(m.message, MessageSpec(m.message, "none"))
     co = _canopen(data.get("canopen"), path, fail)
     jn = _j1939(data.get("j1939"), db, names, fail)
+    used = {*messages, *([sync] if sync else []), *([jn.dm1] if jn and jn.dm1 else [])}
+    for msg in db.messages:  # cantools' strict checks: refused where used, else named
+        why = strict_problem(msg)
+        if why is not None and msg.name in used:
+            raise fail(f"[messages.{msg.name}]" if msg.name in data.get("messages", {})
+                       else "[device] dbc", f"{dbc_path}: message {msg.name}: {why}")
+        if why is not None:
+            warn(f"{dbc_path}: message {msg.name} (not used by the profile): {why}")
+    if jn is None:
+        _check_outputs(outputs, names, full_scale, fail)
     profile = DeviceProfile(str(device.get("name", path.stem)), dbc_path, inputs, outputs,
-                            messages, sync, float(full_scale), src, db, co, jn)
+                            messages, sync, float(full_scale), src, db, co, jn,
+                            tuple(warned))
     _check_layout(profile, names, fail)
     return profile
+
+
+def raw_range(sig, minimum: float | None = None,
+              maximum: float | None = None) -> tuple[int, int]:
+    """The raw integers an integer signal can carry: what its bits hold, within the
+    DBC's range and ``[minimum, maximum]`` (physical, the DBC's units; None: no bound).
+
+    Parameters
+    ----------
+    sig : cantools Signal
+        Its length, sign, scale, offset, minimum and maximum are read.
+    minimum, maximum : float, optional
+        Further bounds on the physical value ``x = scale * raw + offset``.
+
+    Returns
+    -------
+    (int, int)
+        The lowest and highest raw value; empty (low > high) when none fits. A bound
+        within 1e-9 (relative) of a step counts as on it.
+    """
+    n = sig.length
+    lo, hi = (-(1 << (n - 1)), (1 << (n - 1)) - 1) if sig.is_signed else (0, (1 << n) - 1)
+    scale, offset = float(sig.scale), float(sig.offset)
+    for bound, upper in ((sig.minimum, False), (minimum, False), (sig.maximum, True),
+                         (maximum, True)):
+        if bound is None:
+            continue
+        r = (float(bound) - offset) / scale
+        if upper == (scale > 0):  # a bound on the raw value from above
+            hi = min(hi, _step(r, math.floor))
+        else:
+            lo = max(lo, _step(r, math.ceil))
+    return lo, hi
+
+
+def _step(r: float, towards) -> int:
+    k = round(r)
+    return k if abs(r - k) <= 1e-9 * max(1.0, abs(r)) else int(towards(r))
+
+
+def _span(sig, raw: tuple[int, int] | None, minimum=None, maximum=None) -> tuple[float, float]:
+    """The physical values (DBC units) of ``raw``'s ends, low to high; a float signal's
+    bounds (the DBC's and the profile's) where it has no raw range."""
+    if raw is None:
+        lows = [v for v in (sig.minimum, minimum) if v is not None]
+        highs = [v for v in (sig.maximum, maximum) if v is not None]
+        return (max(lows) if lows else -math.inf, min(highs) if highs else math.inf)
+    ends = [r * float(sig.scale) + float(sig.offset) for r in raw]
+    return min(ends), max(ends)
+
+
+def _check_outputs(outputs: dict[str, SignalMap], names: dict, full_scale: float,
+                   fail) -> None:
+    """Refuse what an output's signal cannot carry: the full command both ways (to one
+    resolution step), a mode value or a source counter (0..15) not held exactly."""
+    cmd = outputs["valve_command"]
+    sig = names[cmd.message].get_signal_by_name(cmd.signal)
+    lo, hi = sorted(cmd.to_si(x) for x in cmd.span)
+    step = abs(cmd.gain * float(sig.scale)) * (1.0 + 1e-9) if not sig.is_float else 0.0
+    if not (lo <= -full_scale + step and hi >= full_scale - step):
+        raw = "" if cmd.raw is None else \
+            f", raw {cmd.raw[0]}..{cmd.raw[1]} of {sig.length} bits"
+        dbc = "" if sig.minimum is None and sig.maximum is None else \
+            f", DBC range {_g(sig.minimum)}..{_g(sig.maximum)}"
+        hint = "give the signal's neutral (and min, max) in [outputs] valve_command" \
+            if lo >= -step or hi <= step else "narrow command_full_scale_v or widen the signal"
+        raise fail("[outputs] valve_command",
+                   f"{cmd.message}.{cmd.signal} carries {_g(cmd.span[0])}..{_g(cmd.span[1])}"
+                   f" {cmd.unit}{dbc}{raw}: {lo:+.6g}..{hi:+.6g} V, not the full command "
+                   f"-{_g(full_scale)}..+{_g(full_scale)} V (command_full_scale_v): {hint}")
+    checks = [("mode", v, f"value {v}") for v in outputs["mode"].values] \
+        if "mode" in outputs else []
+    if "source_counter" in outputs:
+        checks += [("source_counter", v, "a 4-bit sample counter (0..15)") for v in (0, 15)]
+    for q, v, what in checks:
+        sm = outputs[q]
+        sig = names[sm.message].get_signal_by_name(sm.signal)
+        r = (v - float(sig.offset)) / float(sig.scale)
+        if sig.is_float or round(r) != _step(r, math.floor) or \
+                not sm.raw[0] <= round(r) <= sm.raw[1]:
+            raise fail(f"[outputs] {q}", f"{sm.message}.{sm.signal} cannot carry {what}: it "
+                                         f"holds {_g(sm.span[0])}..{_g(sm.span[1])} in steps of "
+                                         f"{_g(float(sig.scale))}")
+
+
+def _g(v) -> str:
+    return "none" if v is None else f"{v:.6g}"
 
 
 def _canopen(spec: Any, path: Path, fail) -> CanopenSpec | None:
@@ -400,7 +541,7 @@ def _check_layout(p: DeviceProfile, names: dict, fail) -> None:
 
 
 def _maps(table: dict, allowed: dict, section: str, names: dict, full_scale: float,
-          fail) -> dict[str, SignalMap]:
+          fail, warn) -> dict[str, SignalMap]:
     out = {}
     for q, (_, required) in allowed.items():
         if required and q not in table:
@@ -412,7 +553,7 @@ def _maps(table: dict, allowed: dict, section: str, names: dict, full_scale: flo
         if not isinstance(spec, dict):
             raise fail(where, "must be a table {message = ..., signal = ...}")
         extra = {"velocity": {"valid"}, "valve_state": {"following"},
-                 "mode": {"values"}}.get(q, set())
+                 "mode": {"values"}, "valve_command": {"neutral", "min", "max"}}.get(q, set())
         _only(spec, {"message", "signal", "unit", "scale", "offset", "sign", *extra}, where, fail)
         for key in ("message", "signal"):
             if not isinstance(spec.get(key), str):
@@ -422,17 +563,25 @@ def _maps(table: dict, allowed: dict, section: str, names: dict, full_scale: flo
             raise fail(f"{where} message", f"the DBC has no message {spec['message']!r}")
         sig = _signal(msg, spec["signal"], f"{where} signal", fail)
         units = allowed[q][0]
-        unit = spec.get("unit", "" if units is NUMBER else None)
+        setpoint = q == "valve_command" and "neutral" in spec
+        if setpoint:
+            units = dict.fromkeys(SETPOINT_UNITS, 1.0)
+        unit = spec.get("unit", "" if units is NUMBER or setpoint else None)
         if unit not in units:
             raise fail(f"{where} unit", f"{unit!r} is not a unit of {q} (one of "
                                         f"{', '.join(repr(u) for u in units)})")
         dbc_unit = (sig.unit or "").strip()
         if dbc_unit and units is not NUMBER and dbc_unit != unit:
-            for other in _UNIT_SETS:
-                if dbc_unit in other:
-                    raise fail(f"{where} unit", f"the DBC gives {spec['message']}.{sig.name} "
-                                                f"in {dbc_unit!r}, the profile says {unit!r}")
+            known = [other for other in (*_UNIT_SETS, units) if dbc_unit in other]
+            if known:
+                raise fail(f"{where} unit", f"the DBC gives {spec['message']}.{sig.name} "
+                                            f"in {dbc_unit!r}, the profile says {unit!r}")
+            warn(f"{where}: the DBC gives {spec['message']}.{sig.name} in {dbc_unit!r}, a unit "
+                 f"the project cannot read: taken as the profile's {unit!r}")
         factor = units[unit] if units[unit] is not None else full_scale / 100.0
+        if setpoint and ("scale" in spec or "offset" in spec):
+            raise fail(where, "neutral maps the command by itself: give scale and offset "
+                              "or neutral, not both")
         nums = {}
         for key, default in (("scale", 1.0), ("offset", 0.0), ("sign", 1)):
             v = spec.get(key, default)
@@ -457,8 +606,42 @@ def _maps(table: dict, allowed: dict, section: str, names: dict, full_scale: flo
                 all(isinstance(v, int) and not isinstance(v, bool) for v in values)):
             raise fail(f"{where} values", f"must be 3 integers (null, control, stop), got "
                                           f"{values!r}")
+        bounds = {}
+        for key in ("min", "max", "neutral"):
+            v = spec.get(key)
+            if v is not None and (isinstance(v, bool) or not isinstance(v, (int, float))
+                                  or not math.isfinite(v)):
+                raise fail(f"{where} {key}", f"must be a finite number, got {v!r}")
+            bounds[key] = None if v is None else float(v)
+        if (bounds["min"] is not None or bounds["max"] is not None) and not setpoint:
+            raise fail(where, "min and max are the range of a command with a neutral: give "
+                              "neutral too")
+        raw = None if sig.is_float or section != "outputs" else \
+            raw_range(sig, bounds["min"], bounds["max"])
+        if raw is not None:
+            held = _span(sig, raw_range(sig))
+            for key, beyond in (("min", lambda v: v < held[0]), ("max", lambda v: v > held[1])):
+                if bounds[key] is not None and beyond(bounds[key]) and \
+                        abs(bounds[key] - held[key == "max"]) > abs(float(sig.scale)) * 1e-6:
+                    raise fail(f"{where} {key}", f"{_g(bounds[key])} is beyond what "
+                                                 f"{msg.name}.{sig.name} holds "
+                                                 f"({_g(held[0])}..{_g(held[1])})")
+        if raw is not None and raw[0] > raw[1]:
+            raise fail(where, f"{msg.name}.{sig.name} holds no value in "
+                              f"{_g(bounds['min'])}..{_g(bounds['max'])} (its bits and the "
+                              f"DBC's range {_g(sig.minimum)}..{_g(sig.maximum)})")
+        span = _span(sig, raw, bounds["min"], bounds["max"])
+        if setpoint:
+            neutral = bounds["neutral"]
+            half = min(span[1] - neutral, neutral - span[0])
+            if not half > 0:
+                raise fail(f"{where} neutral", f"{_g(neutral)} must lie inside the range "
+                                               f"{_g(span[0])}..{_g(span[1])} {unit}")
+            # si = sign * (scale * x + offset) volts: x = neutral is 0 V, half is full scale
+            nums["scale"], nums["offset"], factor = full_scale / half, \
+                -neutral * full_scale / half, 1.0
         out[q] = SignalMap(q, msg.name, sig.name, unit, factor, nums["scale"], nums["offset"],
-                           nums["sign"], valid, tuple(following), tuple(values))
+                           nums["sign"], valid, tuple(following), tuple(values), raw, span)
     return out
 
 

@@ -53,9 +53,29 @@ def test_the_watch_gets_exactly_what_the_loop_does_not():
     assert any(matches(0x101, CAN_RTR_FLAG, i, m) for i, m in loop)
 
 
+def test_29_bit_ids_are_filtered_in_their_frame_format():
+    """A profile on 29-bit IDs: the loop gets its extended frames and not an 11-bit
+    frame of the same number; the watch gets every other frame, never one of those."""
+    ids, extended = [0x101, 0x18FF0102, 0x0CFE3080, 0x123], {0x18FF0102, 0x0CFE3080, 0x123}
+    loop = unpack(pack_filters(loop_filters(ids, extended)))
+    watch = unpack(foreign_filter_bytes(ids, extended))
+    frames = [(i, f) for i in (0x101, 0x123, 0x18FF0102, 0x0CFE3080, 0x18FF0103, 0x7FF)
+              for f in (0, CAN_EFF_FLAG)] + [(0x18FF0102, CAN_EFF_FLAG | CAN_RTR_FLAG)]
+    passed = set()
+    for fid, flags in frames:
+        to_loop = any(matches(fid, flags, i, m) for i, m in loop)
+        to_watch = all(matches(fid, flags, i, m) for i, m in watch)
+        assert to_loop != to_watch, (hex(fid), flags)
+        if to_loop and not flags & CAN_RTR_FLAG:
+            passed.add((fid, bool(flags & CAN_EFF_FLAG)))
+    assert passed == {(0x101, False), (0x123, True), (0x18FF0102, True), (0x0CFE3080, True)}
+
+
 def test_filters_refuse_what_the_kernel_would():
-    with pytest.raises(FilterError, match="not an 11-bit CAN ID: 0x800"):
+    with pytest.raises(FilterError, match="not a CAN ID of its frame format: 0x800"):
         loop_filters([0x800])
+    with pytest.raises(FilterError, match="0x20000000"):
+        loop_filters([0x20000000], extended={0x20000000})
     with pytest.raises(FilterError, match="at most 512"):
         foreign_filter_bytes(range(MAX_FILTERS + 1))
     assert foreign_filter_bytes([]) == b""
