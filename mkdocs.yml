@@ -100,7 +100,7 @@ nav:
           - gateway.timing: reference/api/gateway.timing.md
           - gateway.supervision: reference/api/gateway.supervision.md
           - gateway.verdict: reference/api/gateway.verdict.md
-          - gateway.profile: reference/api/gateway.profile.md
+          - hydraulic_hil_dbc.profile: reference/api/hydraulic_hil_dbc.profile.md
           - gateway.simulate: reference/api/gateway.simulate.md
           - gateway.sweep: reference/api/gateway.sweep.md
           - gateway.analysis: reference/api/gateway.analysis.md

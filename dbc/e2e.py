@@ -62,6 +62,34 @@ def is_protected(message: Any) -> bool:
     return crc_signal(message.name) in names and counter_signal(message.name) in names
 
 
+#: Where profile 2 puts each E2E signal: (start bit, length) in Intel byte order,
+#: unsigned, integer: the CRC is byte 0, the alive counter the low nibble of byte 1.
+CRC_LAYOUT, COUNTER_LAYOUT = (0, 8), (8, 4)
+
+
+def layout_problem(message: Any) -> str | None:
+    """Why a protected message's CRC or counter signal is not where the E2E rule reads
+    and writes it (8 bytes, the CRC 8 bits at bit 0, the counter 4 bits at bit 8, both
+    unsigned Intel integers), or None."""
+    if message.length != 8:
+        return f"message {message.name}: an E2E-protected message is 8 bytes, not {message.length}"
+    signals = {s.name: s for s in message.signals}
+    for name, (start, length), what in ((crc_signal(message.name), CRC_LAYOUT, "CRC"),
+                                        (counter_signal(message.name), COUNTER_LAYOUT,
+                                         "alive counter")):
+        sig = signals[name]
+        if (sig.start, sig.length, sig.byte_order, sig.is_signed, sig.is_float) != \
+                (start, length, "little_endian", False, False):
+            return (f"message {message.name}: signal {name}: the E2E {what} is {length} "
+                    f"bits from bit {start} ({start}|{length}@1+), got {sig.start}|"
+                    f"{sig.length}@{1 if sig.byte_order == 'little_endian' else 0}"
+                    f"{'-' if sig.is_signed else '+'}{' float' if sig.is_float else ''}")
+        if (float(sig.scale), float(sig.offset)) != (1.0, 0.0):
+            return (f"message {message.name}: signal {name}: the E2E {what} has factor 1 "
+                    f"and offset 0, got ({sig.scale},{sig.offset})")
+    return None
+
+
 def folded_data_id(frame_id: int) -> int:
     """The default data ID of an 11-bit ``frame_id``: its low byte XOR its 3 high bits
     moved to bits 5-7."""
@@ -121,7 +149,8 @@ class E2EConfig:
     Raises
     ------
     E2EConfigError
-        When two protected messages share a data ID, or an ``E2EDataID`` is not 0..255.
+        When two protected messages share a data ID, an ``E2EDataID`` is not 0..255, or
+        a CRC or counter signal is not where the rule has it (:func:`layout_problem`).
     """
 
     def __init__(self, messages: Iterable[Any]) -> None:
@@ -130,6 +159,9 @@ class E2EConfig:
         for m in messages:
             if not is_protected(m):
                 continue
+            why = layout_problem(m)
+            if why is not None:
+                raise E2EConfigError(why)
             base = message_data_id(m)
             if base in names:
                 raise E2EConfigError(

@@ -990,7 +990,8 @@ def analyze_run(run: Run, cfg: GatewayConfig,
     if use.sum() < 10 * len(PARAMETER_NAMES):
         why = f" ({len([s for s in spans if s.excluded])} disturbed spans left out)" \
             if spans else ""
-        raise ValueError(f"{run.source}: only {int(use.sum())} usable samples{why}: too "
+        raise ValueError(f"{run.source}: only {int(use.sum())} usable samples of its "
+                         f"{len(run)} ({run.counts.get('frames', 0)} frames){why}: too "
                          f"short to fit (the filters need {WARMUP_FILTER_CONSTANTS:g} time "
                          f"constants after each start)")
     rows = np.flatnonzero(use)

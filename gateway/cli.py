@@ -18,18 +18,22 @@ import threading
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable, Sequence
 
-import can
-import can.cli
-from hydraulic_hil_dbc import realtime
-from hydraulic_hil_dbc.wire import bitrate_problem
+try:  # seconds on a slow machine (python-can, numpy, numba): Ctrl-C meanwhile is clean
+    import can
+    import can.cli
+    from hydraulic_hil_dbc import realtime
+    from hydraulic_hil_dbc.wire import bitrate_problem
 
-from . import monitor, sweep
-from .config import GatewayError, config_for_machine, load_config
-from .controller import CONTROLLERS
-from .node import GatewayOptions
-from .session import (BusError, RunSettings, cycles_ms as session_cycles_ms, open_bus,
-                      run_demo, run_gateway)
-from .simulate import DEFAULT_PLANT, load_plant_factory, make_plant, simulate
+    from . import monitor, sweep
+    from .config import GatewayError, config_for_machine, load_config
+    from .controller import CONTROLLERS
+    from .node import GatewayOptions
+    from .session import (BusError, RunSettings, cycles_ms as session_cycles_ms, open_bus,
+                          run_demo, run_gateway)
+    from .simulate import DEFAULT_PLANT, load_plant_factory, make_plant, simulate
+except KeyboardInterrupt:
+    sys.stderr.write("error: interrupted\n")
+    raise SystemExit(130) from None
 
 if TYPE_CHECKING:
     from .check import CheckResult, LinkInfo
@@ -131,10 +135,28 @@ def _check_outputs(args: argparse.Namespace) -> None:
             raise GatewayError(f"{option} {path}: is a folder, not a file")
         if not p.parent.is_dir():
             raise GatewayError(f"{option} {path}: no folder {p.parent} (create it first)")
+        if why := _unwritable(p):
+            raise GatewayError(f"{option} {path}: cannot write it: {why}")
         if attr == "plot":
             _check_plot_path(path)
         elif attr == "log" and (why := _log_format_problem(path)):
             raise GatewayError(f"--log {path}: cannot log to it: {why}")
+
+
+def _unwritable(path: Path) -> str | None:
+    """Why a file cannot be written at ``path`` (its folder read-only, the file itself),
+    or None: a temporary file made and removed in its folder (a permission check alone
+    passes root on a read-only file system)."""
+    import tempfile
+
+    try:
+        if path.exists() and not os.access(path, os.W_OK):
+            return "the file is read-only"
+        with tempfile.TemporaryFile(dir=path.parent):
+            pass
+    except OSError as exc:
+        return f"{exc.strerror or exc} in {path.parent}"
+    return None
 
 
 def _check_dbc_file(path: str | None) -> None:
@@ -142,7 +164,11 @@ def _check_dbc_file(path: str | None) -> None:
     path = path or os.environ.get("HIL_DBC")
     if not path:
         return
+    from hydraulic_hil_dbc import MAX_DBC_BYTES
+
     try:
+        if Path(path).stat().st_size > MAX_DBC_BYTES:
+            return  # the DBC loader refuses it by its size, unread
         data = Path(path).read_bytes()
     except OSError:
         return  # the DBC loader names the file and the reason
@@ -257,7 +283,8 @@ def _settings(args: argparse.Namespace) -> RunSettings:
                              dry_run=not getattr(args, "arm", True),
                              first_sample_s=args.give_up or 0.0,
                              kernel_filters=getattr(args, "kernel_filters", True),
-                             compiled_cycle=getattr(args, "compiled_cycle", True))
+                             compiled_cycle=getattr(args, "compiled_cycle", True),
+                             plant_lockstep=getattr(args, "plant_lockstep", False))
     # An explicit --give-up also holds before the first sample; without it (the
     # config's give_up_s) the gateway waits for a plant that starts after it.
     return RunSettings(options, args.config, args.give_up, args.log, args.report, args.plot,
@@ -448,9 +475,9 @@ def _cmd_demo(args: argparse.Namespace) -> int:
         raise GatewayError(f"--log-format {args.log_format}: {why}")
     args.dbc = None
     codec = _codec(args)
-    # The emulator impersonates the profile's machine (its DBC: the project's, the CiA
-    # 408 valve's or the J1939 machine's).
-    plant_dbc = str(codec.profile.dbc) if args.profile else None
+    # The emulator impersonates the profile's machine (its frames as the profile maps
+    # them; the CiA 408 valve and the J1939 machine as the emulator's own devices).
+    plant_profile = str(args.profile) if args.profile else None
     _check_run_duration(args, codec)
     _bitrate(args)  # the gateway's report judges the load against it
     out = Path(args.out)
@@ -462,7 +489,7 @@ def _cmd_demo(args: argparse.Namespace) -> int:
     args.plot = str(out / "demo.png")
     stop = _stop_on_signals()
     report, _ = run_demo(codec, _settings(args), stop, args.mode, args.sensing, args.channel,
-                         plant_dbc, progress=_show_progress)
+                         plant_profile, progress=_show_progress)
     _print_result(report)
     print(f"wrote {args.log}, {args.report}, {args.plot}")
     return 1 if report["error"] else 0
@@ -555,12 +582,20 @@ def _cmd_analyze(args: argparse.Namespace) -> int:
                          "frames": r.frames, "truncated": r.truncated,
                          "runs": [a.summary() for a in r.analyses]}
                         for r in results]}
-        Path(args.json).write_text(json.dumps(doc, indent=2))
+        _write("--json", args.json, json.dumps(doc, indent=2))
     if args.report:
         base = Path(args.report).resolve().parent
         rel = {k: os.path.relpath(Path(v).resolve(), base) for k, v in plots.items()}
-        Path(args.report).write_text(markdown_report(results, rel))
+        _write("--report", args.report, markdown_report(results, rel))
     return 1 if failed else 0
+
+
+def _write(option: str, path: str, text: str) -> None:
+    """Write an output file; a failure names the option and the file."""
+    try:
+        Path(path).write_text(text)
+    except OSError as exc:
+        raise GatewayError(f"{option} {path}: cannot write it: {exc.strerror or exc}") from exc
 
 
 def _add_profile_argument(p: argparse.ArgumentParser) -> None:
@@ -651,6 +686,10 @@ def build_parser() -> argparse.ArgumentParser:
                    help="run every sample through the Python control cycle, not the "
                         "compiled kernel that takes a steady loop's samples (the same "
                         "commands, byte for byte, in twice the time)")
+    r.add_argument("--plant-lockstep", action="store_true",
+                   help="the plant is an emulator in lockstep (plant-emulator run --mode "
+                        "lockstep --profile ...) whose frames, a machine's, cannot say so: "
+                        "judge the loop on the plant's clock, as with the project's frames")
     r.set_defaults(func=_cmd_run)
 
     c = sub.add_parser("check", help="pre-flight check of a bus before arming",
@@ -728,6 +767,17 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """The command line: exit 0 (1: a command's verdict), 2 with one ``error: ...`` line
+    for an input the user can fix, 130 with ``error: interrupted`` for Ctrl-C at any
+    moment (while the parser is built, the run, the output written)."""
+    try:
+        return _main(argv)
+    except KeyboardInterrupt:
+        print("error: interrupted", file=sys.stderr)
+        return 130
+
+
+def _main(argv: Sequence[str] | None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     handlers = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}

@@ -22,7 +22,7 @@ import cantools
 import numpy as np
 from numba import njit, typeof
 
-from hydraulic_hil_dbc import DBC_DIR, cycle_time_s, read_dbc
+from hydraulic_hil_dbc import DBC_DIR, cycle_time_s, no_cycle_time, read_dbc, signal_problem
 from hydraulic_hil_dbc import e2e, j1939
 from hydraulic_hil_dbc.values import CommandMode, PARAMETER_NAMES, ValveState
 
@@ -158,6 +158,13 @@ class FrameLayout:
     """
 
     def __init__(self, message: cantools.database.can.Message) -> None:
+        """Raises :class:`ConfigError` naming the message and signal where a signal is
+        none a codec can carry (a factor of 0, a float of other than 32 or 64 bits:
+        :func:`hydraulic_hil_dbc.signal_problem`; :func:`read_dbc` refuses such a
+        file first)."""
+        why = signal_problem(message)
+        if why is not None:
+            raise ConfigError(f"message {message.name}: {why}")
         self.length = message.length
         nbits = 8 * message.length
         self.fields: dict[str, tuple] = {}
@@ -371,7 +378,13 @@ def load_dbc(path: str | Path | None = None, device_messages: bool = True,
         Naming the file and the missing message or signal.
     """
     path = Path(path or os.environ.get("HIL_DBC") or DEFAULT_DBC)
-    db = read_dbc(path, ConfigError, strict)
+    return check_messages(read_dbc(path, ConfigError, strict), path, device_messages)
+
+
+def check_messages(db: cantools.database.can.Database, path: str | Path,
+                   device_messages: bool = False) -> cantools.database.can.Database:
+    """:func:`load_dbc`'s check of the project's messages in ``db`` (read from
+    ``path``): all of them with ``device_messages``, else each where present."""
     present = {m.name for m in db.messages}
     for name, signals in _NEEDED.items():
         if name not in present:
@@ -386,7 +399,7 @@ def load_dbc(path: str | Path | None = None, device_messages: bool = True,
         if msg.length != 8:
             raise ConfigError(f"{path}: message {name} must be 8 bytes long")
         if not cycle_time_s(msg):
-            raise ConfigError(f"{path}: message {name} has no GenMsgCycleTime")
+            raise ConfigError(f"{path}: message {name} {no_cycle_time(msg)}")
     return db
 
 

@@ -62,6 +62,28 @@ PERIOD_EXPONENTS = {"k1": -0.25, "kq1": 0.7, "kf1": 1.0, "gamma_dc1": 3.0, "gamm
 DARC_PERIOD_EXPONENTS = {"k1": 0.0, "kq1": 0.9, "kf1": 1.0, "gamma_dc1": 3.0,
                          "gamma_dc2": 1.76}
 PERIOD_KNEE = 2.0
+#: The loop's gains follow not the period alone but the delay between a sample and the
+#: force it makes (:func:`loop_delay_s`): the hold's ``T/2`` plus this share of the
+#: modelled spool's lag as the command shapes it (:func:`valve_lag_s`). With an instant
+#: valve the delay is ``T/2`` and the rule is the period's above (``r = PERIOD_KNEE T0 /
+#: T``); a spool's lag takes the gains down earlier. Its share is below 1 since the lag
+#: slows only the force loop, where the hold delays every loop (observer, velocity,
+#: position, the integrators): fitted on the realistic plant (80 Hz spool, realistic
+#: sensing, five seeds), where the tuned gains hold at 1 ms with the spool compensated
+#: and 2 ms wants ``r`` 0.65, 5 ms 0.28-0.3 and 10 ms 0.17-0.2. What limit-cycled at
+#: 2 ms with the 1 ms gains (2.7e-3 rad, 31 % at +-10 V) was the force loop: its gain
+#: ``beta ((1/beta)_min kQ1 + (1/beta)_hat I_min kF1 / I_hat)``, about 490 /s, with the
+#: dc2 integrator crosses over at 60-70 Hz, where the hold (1 ms) and the spool
+#: compensated to 200 Hz (1.6 ms) together take more phase than the loop has.
+VALVE_LAG_WEIGHT = 0.3
+#: ``[valve] compensation_hz = "auto"``: the modelled spool made to answer at this
+#: fraction of the loop rate (400 Hz at 1 ms, 200 Hz at 2 ms), where that is faster than
+#: the spool itself, else no compensation (80 Hz from 5 ms on). Sampled, its poles sit
+#: at ``exp(-2 pi 0.4) = 0.08``: nearly dead-beat. The faster the compensated spool the
+#: less a wrong bandwidth matters (1 ms, valve told +30 % / -30 %: 1.7e-4 / 4.1e-5 rad
+#: at 200 Hz, 6.8e-5 / 3.6e-5 at 400 Hz, told exactly 6.0e-5 / 5.2e-5); the price is
+#: chatter (std of the command's step 0.51 -> 1.06 V).
+COMPENSATION_RATE_FRACTION = 0.4
 #: Past the knee the fast compensation's integrators take this share of each period's
 #: step on the sample's own errors, before its command (:meth:`gateway.controller.Diarc.
 #: step`): 1/2, the trapezoidal rule, where forward Euler (0, up to the knee) makes a
@@ -221,7 +243,18 @@ class GatewayConfig:
 
 
 def config_from_dict(data: dict[str, Any], source: str = "<config>") -> GatewayConfig:
-    """Build and validate a :class:`GatewayConfig` from a parsed TOML document."""
+    """Build and validate a :class:`GatewayConfig` from a parsed TOML document.
+
+    ``[valve] compensation_hz = "auto"`` is derived from the loop's period and the valve
+    (:func:`auto_compensation_hz`)."""
+    valve, loop = data.get("valve"), data.get("loop")
+    if isinstance(valve, dict) and valve.get("compensation_hz") == "auto":
+        try:
+            hz = auto_compensation_hz(float(loop["period_s"]), float(valve["order"]),
+                                      float(valve["bandwidth_hz"]))
+        except (KeyError, TypeError, ValueError):
+            hz = 0.0  # the section checks below name what is missing or wrong
+        data = {**data, "valve": {**valve, "compensation_hz": hz}}
     classes = {f.name: globals()[f"{f.name.capitalize()}Config"] for f in fields(GatewayConfig)}
     cfg = GatewayConfig(**toml_tables.sections(GatewayConfig, data, source, ConfigError,
                                                classes))
@@ -300,14 +333,43 @@ class Tuning:
     dc_step_weight: float  # DC_STEP_WEIGHT past the knee, else 0 (forward Euler)
 
 
+def auto_compensation_hz(period_s: float, order: float, bandwidth_hz: float) -> float:
+    """``[valve] compensation_hz = "auto"`` (Hz): :data:`COMPENSATION_RATE_FRACTION` of
+    the loop rate where that is faster than the spool, else 0 (none)."""
+    hz = COMPENSATION_RATE_FRACTION / period_s
+    return hz if order and hz > bandwidth_hz else 0.0
+
+
+def valve_lag_s(valve: ValveConfig) -> float:
+    """The modelled spool's lag (s) as the command shapes it: the low-frequency delay
+    of the response the spool answers with, ``2 zeta / wn`` (order 2), ``1 / wc``
+    (order 1), the compensation's critically damped one where it compensates (``2 /
+    wc``, ``1 / wc``); 0 for an instant valve."""
+    n = int(valve.order)
+    if n == 0:
+        return 0.0
+    hz = valve.compensation_hz or valve.bandwidth_hz
+    zeta = 1.0 if valve.compensation_hz or n == 1 else valve.damping
+    return (2.0 * zeta if n == 2 else 1.0) / (2.0 * math.pi * hz)
+
+
+def loop_delay_s(cfg: GatewayConfig, period_s: float | None = None) -> float:
+    """The delay (s) the gains are scaled by: ``T/2`` of the hold plus
+    :data:`VALVE_LAG_WEIGHT` times :func:`valve_lag_s` of ``[valve]``."""
+    t = cfg.loop.period_s if period_s is None else period_s
+    return 0.5 * t + VALVE_LAG_WEIGHT * valve_lag_s(cfg.valve)
+
+
 def tuning(cfg: GatewayConfig, period_s: float | None = None,
            exponents: Mapping[str, float] = PERIOD_EXPONENTS) -> Tuning:
     """The ``[diarc]`` gains, the observer's bandwidth and the friction smoothing for a
     loop at ``period_s`` (s; default ``[loop] period_s``), from those tuned at ``[loop]
     tuned_period_s``, the gains by the rule ``exponents`` (:data:`PERIOD_EXPONENTS`;
-    DARC's is :data:`DARC_PERIOD_EXPONENTS`)."""
+    DARC's is :data:`DARC_PERIOD_EXPONENTS`) at ``r = PERIOD_KNEE T0 / (2 delay)``, the
+    delay :func:`loop_delay_s` (``T/2`` with an instant valve: ``r = PERIOD_KNEE T0 /
+    T``)."""
     t = cfg.loop.period_s if period_s is None else period_s
-    r = min(1.0, PERIOD_KNEE * cfg.loop.tuned_period_s / t)
+    r = min(1.0, PERIOD_KNEE * cfg.loop.tuned_period_s / (2.0 * loop_delay_s(cfg, t)))
     g, e = cfg.diarc, exponents
     return Tuning(t, g.k1 * r ** e["k1"], g.kf1 * r ** e["kf1"], g.kq1 * r ** e["kq1"],
                   g.gamma_dc1 * r ** e["gamma_dc1"], g.gamma_dc2 * r ** e["gamma_dc2"], min(cfg.observer.bandwidth_hz, OBSERVER_RATE_FRACTION / t),

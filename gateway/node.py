@@ -155,6 +155,9 @@ class GatewayOptions:
     # same bytes as the Python cycle, in a fraction of its time. Off: every sample runs
     # ControlCycle (``gateway run --python-cycle``).
     compiled_cycle: bool = True
+    # The plant is known to run in lockstep (``gateway demo --mode lockstep`` started
+    # it), whether or not its frames say so: a machine's profile maps no emulator flag.
+    plant_lockstep: bool = False
 
 
 class GatewayNode:
@@ -181,6 +184,11 @@ class GatewayNode:
         why = wake_early_refusal(options.wake_early_s, cfg.loop.period_s)
         if why is not None:
             raise ConfigError(why)
+        full = codec.profile.command_full_scale_v
+        if cfg.actuator.command_limit_v > full * (1.0 + 1e-9):
+            raise ConfigError(f"[actuator] command_limit_v {cfg.actuator.command_limit_v:g} V "
+                              f"is more than the valve's full command, {full:g} V "
+                              f"(command_full_scale_v of {codec.profile.source})")
         self.traffic_log = traffic_log
         self.clock = clock
         self.period_s = codec.cycle_s(codec.encoder.frame_id)
@@ -228,6 +236,11 @@ class GatewayNode:
         self._estimate_phase = self.status_every // 2
         self.error: str | None = None  # set when the loop stops on an error
         self.stop_request: int | None = None  # a StopRequest's reason, once one came
+        #: Why the loop ended before its duration other than on its own error or a
+        #: StopRequest: "interrupted" (the stop event: SIGINT, SIGTERM), "plant_gone"
+        #: (no fresh sensor frame for give_up_s), "no_sample" (fresh sensor frames but
+        #: no complete sample for give_up_s); None: it did not.
+        self.stopped_early: str | None = None
         #: Pairs the sensor frames into samples and numbers them (as the log reader does).
         self.samples: SampleAssembler[EncoderFrame, PressureFrame] = SampleAssembler(
             self.period_s, cfg.supervision.pressure_hold_samples, self.counts, self._note)
@@ -263,6 +276,8 @@ class GatewayNode:
         self._last_null_t = -1.0  # null commands while stale go out once per period
         self._starved_at: float | None = None  # wall time of the last sample read late
         self._stall_max_s = 0.0  # lockstep: the longest time this process did not run
+        if options.plant_lockstep:
+            self._on_plant_clock(True)
         gc.collect()
         gc.freeze()  # what exists now is never scanned again: shorter collector pauses
 
@@ -275,7 +290,7 @@ class GatewayNode:
         msg = self._sent.get(frame_id)
         if msg is None or self.traffic_log is not None:
             msg = can.Message(arbitration_id=frame_id, data=data,
-                              is_extended_id=frame_id > 0x7FF, is_rx=False,
+                              is_extended_id=self.codec.is_extended(frame_id), is_rx=False,
                               channel=self._channel)
             if self.traffic_log is None:
                 self._sent[frame_id] = msg
@@ -353,10 +368,11 @@ class GatewayNode:
         if self._can_socket() is None or self.bus.filters or self.codec.j1939 is not None:
             return  # (a J1939 node hears every claim and request, from any address)
         read = self.codec.received_ids | self._link_ids
-        known = {m.frame_id for m in self.codec.db.messages if not m.is_extended_frame}
-        self.bus.set_filters(loop_filters(read))
+        known = {m.frame_id for m in self.codec.db.messages}
+        extended = self.codec.extended_ids
+        self.bus.set_filters(loop_filters(read, extended))
         try:
-            self._foreign = ForeignFrames(self.bus.channel, known | read)
+            self._foreign = ForeignFrames(self.bus.channel, known | read, extended)
         except OSError as exc:  # the loop is filtered all the same; the count is not kept
             log.warning("cannot count the frames the filters keep out: %s", exc)
 
@@ -737,6 +753,8 @@ class GatewayNode:
                 self._waiting_since = now
             first = self.opt.first_sample_s
             if first > 0 and now - self._waiting_since > first:
+                if self.error is None:
+                    self.stopped_early = "plant_gone"
                 self._fail(f"no sensor sample in {first:g} s: is the plant running?")
                 return
             give_up = self.cfg.supervision.give_up_s
@@ -755,6 +773,9 @@ class GatewayNode:
             self._supervise(False)  # (the cycle's state in its Python objects from here)
             give_up = self.cfg.supervision.give_up_s
             if give_up > 0 and now - self.samples.last_t_s > give_up:
+                if self.error is None:  # no sensor frame at all, or no sample of them
+                    self.stopped_early = "plant_gone" if enc in stale and prs in stale \
+                        else "no_sample"
                 self._fail(f"no sensor sample for {now - self.samples.last_t_s:.1f} s: stopped")
             # Null commands while no sample comes; not to a lockstep plant whose valve
             # takes any command as the answer to its latest sample: one of them would
@@ -936,6 +957,10 @@ class GatewayNode:
             self._close_watch()
             if automatic:
                 gc.enable()
+        if stop.is_set() and self.error is None and self.stop_request is None and \
+                self._k < n_samples - 1:  # SIGINT or SIGTERM before the duration passed
+            self.stopped_early = "interrupted"
+            self._note("interrupted")
         self.supervisor.stop()
         self._send_command(CommandMode.STOP, 0.0, self.samples.last_counter or 0)
         self._send_status()
@@ -977,15 +1002,23 @@ class GatewayNode:
         monitor = self.monitor.summary()
         sensors = [monitor[self.codec.encoder.name], monitor[self.codec.pressures.name]]
         c = self.counts
+        # The cycles in control (mode run): the trace's angle, NaN out of control.
+        in_control = ~np.isnan(np.asarray(self._trace["q"], dtype=float))
+        first_in = int(np.argmax(in_control)) if in_control.any() else None
         return {
             "controller": self.opt.controller,
             "profile": self.codec.profile.name,
             "dry_run": self.opt.dry_run,
             "plant_clock": "lockstep" if self.lockstep else "realtime",
-            "duration_s": self.opt.duration_s,
+            # The run's sample time (the first sample's to the last one's period end),
+            # not the one asked for (an interrupted or stopped run is shorter).
+            "duration_s": (self._k + 1) * self.period_s,
+            "duration_requested_s": self.opt.duration_s,
             "wall_time_s": wall_s,
             "error": self.error,
             "stop_request": self.stop_request,
+            "interrupted": self.stopped_early == "interrupted",
+            "stopped_early": self.stopped_early,
             "tracking": {
                 **res.tracking(),
                 "note": "measured angle (DBC resolution) against the reference, in run mode",
@@ -1007,6 +1040,15 @@ class GatewayNode:
                 "deadline_misses": self.stats.deadline_misses,
                 "safe_state_entries": self.supervisor.safe_entries,
                 "final_mode": mode_name(self.supervisor.mode),
+                # In control (mode run): how many cycles, from when, and at the last one.
+                "cycles_in_control": int(in_control.sum()),
+                "first_in_control_s": None if first_in is None else
+                self._trace["t"][first_in],
+                "in_control_at_end": bool(in_control[-1]) if len(in_control) else False,
+                # The last sample, on first_events_s' time scale (lockstep: sample time).
+                "last_sample_s": None if self._k < 0 else self._k * self.period_s
+                if self.lockstep or self.samples.first_t_s is None
+                else self.samples.last_t_s - self.samples.first_t_s,
                 "stale_events": sum(f["stale_events"] for f in sensors),
                 "sample_timeouts": c["sample_timeouts"],
                 # Lockstep: wake-ups this late that were not the plant's silence.

@@ -63,8 +63,10 @@ def plot_runs(runs: Sequence[RunResult], path: str | Path) -> None:
     for run in runs:
         ax_ref.plot(run.trace.t_s, run.trace.angle_rad, lw=0.8, ls="--",
                     label=f"{run.controller.upper()}")
+        e = np.abs(run.error_rad)
+        peak = f"max {np.nanmax(e):.2e} rad" if np.isfinite(e).any() else "never in control"
         ax_err.plot(run.trace.t_s, run.error_rad, lw=0.8,
-                    label=f"{run.controller.upper()} (max {np.nanmax(abs(run.error_rad)):.2e} rad)")
+                    label=f"{run.controller.upper()} ({peak})")
     if runs[0].sensing == "can":  # on the bus: where the supervisor held the valve
         _mark_not_in_control((ax_ref, ax_err), runs[0])
     ax_ref.set(title="Point-to-point trajectory", xlabel="t (s)", ylabel="q (rad)")

@@ -36,6 +36,8 @@ far (files joined together).
 
 from __future__ import annotations
 
+import io
+import math
 import os
 from array import array
 from collections import Counter
@@ -57,6 +59,13 @@ from .timing import FRAME_OLD, FRAME_REPEAT, MAX_DELTA_COUNTER, FrameMonitor
 
 #: Sensor frames pausing this long (s), or time stamps jumping back as far, start a new run.
 RUN_GAP_S = 1.0
+#: Sensor frames stamped this much (s) before the sensor frame before them (and less
+#: than RUN_GAP_S): time running backwards, refused (a logger's own reordering of
+#: frames from several sockets is tens of microseconds).
+BACKWARD_TOLERANCE_S = 1e-3
+#: How far (a factor either way) the period a log shows may be from the DBC's cycle
+#: time before the DBC is taken for another run's, and the samples that show it.
+PERIOD_RATIO, MIN_PERIOD_EVIDENCE = 3.0, 50
 #: Key of frames that can match no DBC message (remote and error frames).
 _OTHER = 0xFFFFFFFF
 _EXTENDED = 0x80000000
@@ -69,6 +78,10 @@ class LogError(GatewayError):
 class NoCommandError(LogError):
     """A run of sensor frames without a single valve command: the plant alone on the bus
     (before the gateway started, after it stopped, or with nobody in control)."""
+
+
+class _NoSampleError(LogError):
+    """A run of frames with valve commands but not one complete sensor sample."""
 
 
 @dataclass(frozen=True)
@@ -104,6 +117,8 @@ def _truncation(path: str, reader: Any, size: int, n: int) -> str | None:
     where = f"it ends after frame {n}"
     suffix = Path(path).suffix.lower()
     if suffix == ".blf":
+        if 0 < size < _BLF_HEADER_SIZE:
+            return f"cut short: {size} bytes, less than a BLF header ({_BLF_HEADER_SIZE}); {where}"
         declared = getattr(reader, "file_size", None)
         if not isinstance(declared, int):
             return None
@@ -122,6 +137,41 @@ def _truncation(path: str, reader: Any, size: int, n: int) -> str | None:
     if suffix == ".asc" and b"End TriggerBlock" not in tail:
         return f"no End TriggerBlock (its writer did not close it); {where}"
     return None
+
+
+class _LineCounter:
+    """A text log reader's file, counting the lines the reader takes: where a line it
+    cannot parse is, for the error."""
+
+    def __init__(self, file: Any) -> None:
+        self._file, self.n, self.last = file, 0, ""
+
+    @classmethod
+    def wrap(cls, reader: Any) -> "_LineCounter | None":
+        f = getattr(reader, "file", None)
+        if not isinstance(f, io.TextIOBase):
+            return None
+        reader.file = counter = cls(f)
+        return counter
+
+    def __iter__(self) -> "_LineCounter":
+        return self
+
+    def __next__(self) -> str:
+        line = next(self._file)
+        self.n += 1
+        self.last = line
+        return line
+
+    def readline(self, *args: Any) -> str:
+        line = self._file.readline(*args)
+        if line:
+            self.n += 1
+            self.last = line
+        return line
+
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self._file, name)
 
 
 def _position(reader) -> int | None:
@@ -161,6 +211,7 @@ def read_frames(path: str | Path, progress: Callable[[float], None] | None = Non
     ts, keys, dlcs, data = array("d"), array("I"), array("B"), bytearray()
     pad = bytes(8)
     n = 0
+    lines = _LineCounter.wrap(reader)
     try:
         with reader:
             for msg in reader:
@@ -182,8 +233,12 @@ def read_frames(path: str | Path, progress: Callable[[float], None] | None = Non
     except Exception as exc:  # each reader raises its own kinds on a bad record
         cut = _truncation(path, reader, size, n)
         if cut is None:
-            raise LogError(f"{path}: cannot read frame {n + 1} "
-                           f"(after {n} good frames): {type(exc).__name__}: {exc}") from exc
+            where = "" if lines is None or not lines.n else \
+                f" at line {lines.n} ({lines.last.strip()[:60]!r})"
+            raise LogError(f"{path}: cannot read frame {n + 1}{where} "
+                           f"(after {n} good frames): {type(exc).__name__}: {exc}"
+                           + ("; a text log's lines must be frames, comments or events: "
+                              "mend or remove that line" if where else "")) from exc
         # A file cut short ends in half a record: what came before it is kept.
     else:
         cut = _truncation(path, reader, size, n)
@@ -281,10 +336,99 @@ def canonical_ids(frames: Frames, codec: GatewayCodec) -> np.ndarray:
         fid = key & ~_EXTENDED
         if key == _OTHER:
             fid = None
-        elif extended or translate:
+        elif extended or translate or fid in codec.extended_ids:
             fid = codec.canonical_id(fid, extended)
         out[i] = -1 if fid is None else fid
     return out[inverse.reshape(-1)]
+
+
+def _format_hint(frames: Frames, codec: GatewayCodec) -> str:
+    """Where a log's frames carry a DBC message's ID in the other frame format (11-bit
+    frames under a message the DBC declares with a 29-bit ID, or the other way round):
+    a clause for an error, else ''."""
+    if codec.j1939 is not None or not len(frames):
+        return ""
+    by_id = {m.frame_id: m for m in codec.db.messages}
+    keys, n = np.unique(frames.key[frames.key != _OTHER], return_counts=True)
+    said = []
+    for key, count in zip(keys.tolist(), n.tolist()):
+        extended, fid = bool(key & _EXTENDED), key & ~_EXTENDED
+        m = by_id.get(fid)
+        if m is not None and bool(m.is_extended_frame) != extended:
+            said.append(f"{count} {'29' if extended else '11'}-bit frames at 0x{fid:03X}, "
+                        f"where the DBC declares {m.name} with a "
+                        f"{'29' if m.is_extended_frame else '11'}-bit ID")
+    if not said:
+        return ""
+    return (f"; the log holds {'; '.join(said[:3])} (counted as unknown frames: is it the "
+            f"DBC the run used?)")
+
+
+def check_time_order(frames: Frames, ids: np.ndarray, sensor_ids: tuple[int, ...],
+                     spans: list[tuple[int, int]]) -> None:
+    """Refuse a log whose sensor frames' time runs backwards within a run (``spans``,
+    :func:`_split_runs`: a jump back of :data:`RUN_GAP_S` or more starts a new one): a
+    frame stamped more than :data:`BACKWARD_TOLERANCE_S` (a logger's own reordering)
+    before a sensor frame that came before it. Its frames are out of time order or its
+    clock was set back: nothing timed in it means anything.
+
+    Raises
+    ------
+    LogError
+        Naming the first such frame, and how many there are.
+    """
+    first, n_back = None, 0
+    for lo, hi in spans:
+        pos = lo + np.flatnonzero(np.isin(ids[lo:hi], sensor_ids))
+        if len(pos) < 2:
+            continue
+        t = frames.timestamp_s[pos]
+        lag = np.maximum.accumulate(t) - t
+        back = np.flatnonzero(lag > BACKWARD_TOLERANCE_S)
+        if len(back) and first is None:
+            i = int(back[0])
+            first = (int(pos[i]) + 1, float(lag[i]))
+        n_back += len(back)
+    if first is not None:
+        raise LogError(f"{frames.path}: time runs backwards: frame {first[0]} is stamped "
+                       f"{first[1] * 1e3:.3g} ms before a sensor frame that came before it "
+                       f"({n_back} sensor frames so): the log's frames are not in time order "
+                       f"(merge logs by time stamp) or its clock was set back")
+
+
+def _period_problem(run: "Run", codec: GatewayCodec) -> str | None:
+    """Why the DBC's cycle time cannot be the period the log was recorded at, or None:
+    a real-time run whose sensor samples are stamped far from one period apart, or an
+    angle that moves as far as its velocity says in far more or less than a period
+    (lockstep runs too: their time stamps are the machine's pace, not the plant's)."""
+    period = run.period_s
+    name = codec.encoder.name
+    one = run.steps[1:] == 1
+    evidence = []
+    if not run.lockstep and one.sum() >= MIN_PERIOD_EVIDENCE:
+        gap = float(np.median(np.diff(run.sample_t_s)[one]))
+        if not (1 / PERIOD_RATIO <= gap / period <= PERIOD_RATIO):
+            evidence.append(f"its {name} samples are stamped {gap * 1e3:.3g} ms apart")
+    w = run.velocity_rad_s
+    dq = np.diff(run.angle_rad)
+    wbar = 0.5 * (w[1:] + w[:-1])
+    ok = one & np.isfinite(wbar) & np.isfinite(dq)
+    quantum = run.resolution.get("angle_rad", 0.0)
+    if ok.sum() >= MIN_PERIOD_EVIDENCE and np.abs(dq[ok]).sum() > 100 * quantum:
+        den = float(np.sum(wbar[ok] ** 2))
+        dot = float(np.sum(dq[ok] * wbar[ok]))
+        # Only where the angle's steps follow the velocity (the boom moves; at rest they
+        # are noise, uncorrelated with it, and say nothing of the period).
+        if den > 0 and dot / math.sqrt(den * float(np.sum(dq[ok] ** 2))) >= 0.8:
+            seen = dot / den
+            if not (1 / PERIOD_RATIO <= seen / period <= PERIOD_RATIO):
+                evidence.append(f"its angle moves as far as its velocity says in "
+                                f"{seen * 1e3:.3g} ms a sample")
+    if not evidence:
+        return None
+    return (f"the DBC's cycle time of {name} ({period * 1e3:g} ms) "
+            f"contradicts the log: {' and '.join(evidence)}; analyse it with the DBC the "
+            f"run used (--dbc), or set the message's cycle_ms in a profile (--profile)")
 
 
 def _split_runs(frames: Frames, ids: np.ndarray,
@@ -319,11 +463,14 @@ def build_runs(frames: Frames, codec: GatewayCodec, cfg: GatewayConfig,
     """
     enc_id, prs_id = codec.encoder.frame_id, codec.pressures.frame_id
     ids = canonical_ids(frames, codec)
+    if not len(frames):
+        raise LogError(f"{frames.path}: no frames in the log")
     spans = _split_runs(frames, ids, (enc_id, prs_id))
     if not spans:
         known = ", ".join(f"{m.name} 0x{m.frame_id:03X}" for m in codec.db.messages)
         raise LogError(f"{frames.path}: none of the DBC's sensor frames in {len(frames)} "
-                       f"frames (the DBC has {known})")
+                       f"frames (the DBC has {known}){_format_hint(frames, codec)}")
+    check_time_order(frames, ids, (enc_id, prs_id), spans)
     multi = len(spans) > 1
     runs: list[Run] = []
     plant_alone: list[NoCommandError] = []
@@ -333,6 +480,8 @@ def build_runs(frames: Frames, codec: GatewayCodec, cfg: GatewayConfig,
                                    f"{Path(frames.path).name}" + (f"#{i + 1}" if multi else "")))
         except NoCommandError as exc:  # the plant alone: nothing to estimate from
             plant_alone.append(exc)
+        except _NoSampleError:  # commands, but not one complete sample
+            continue
     if not runs and plant_alone:
         raise plant_alone[0]
     for run in runs:  # what was left out is said in every run's counts
@@ -340,7 +489,12 @@ def build_runs(frames: Frames, codec: GatewayCodec, cfg: GatewayConfig,
     runs = [r for r in runs if len(r) > 0]
     if not runs:
         raise LogError(f"{frames.path}: no complete sensor sample (Encoder with Pressures "
-                       f"of the same counter and a good CRC)")
+                       f"of the same counter and a good CRC){_format_hint(frames, codec)}")
+    for run in runs:
+        why = _period_problem(run, codec)
+        if why is not None:
+            where = f" (run {run.source})" if len(runs) > 1 else ""
+            raise LogError(f"{frames.path}{where}: {why}")
     return runs
 
 
@@ -422,6 +576,8 @@ def _build_run(frames: Frames, ids: np.ndarray, codec: GatewayCodec, cfg: Gatewa
         elif isinstance(f, TruthFrame):
             truth[f.index] = f.value
     samples += asm.resolve()
+    if not samples and cmd_pos:
+        raise _NoSampleError(source)
     if not cmd_pos:
         raise NoCommandError(f"{frames.path}: no {codec.command.name} frame (0x"
                              f"{codec.command.frame_id:03X}) in {source}: the estimator "

@@ -157,10 +157,10 @@ def run_gateway(bus: can.BusABC, codec: "GatewayCodec", settings: RunSettings,
     traffic = open_traffic_log(settings.log)
     try:
         node = GatewayNode(bus, codec, cfg, options, traffic, valve_link=link)
+        if start_peer is not None:  # start the plant only now that the gateway is ready
+            start_peer()  # (and before a CANopen valve's start, which needs it up)
         if link is not None and not options.dry_run:  # a dry run leaves the valve alone
             link.start()  # once the node is built (seconds on a slow machine)
-        if start_peer is not None:  # start the plant only now that the gateway is ready
-            start_peer()
         # Real-time scheduling last, for the loop alone: the start-up ran at normal
         # priority, and the threads started before (the traffic log's writer) stay there.
         rt = realtime.apply(replace(settings.realtime, busy_poll=options.busy_poll))
@@ -210,7 +210,7 @@ def run_gateway(bus: can.BusABC, codec: "GatewayCodec", settings: RunSettings,
 
 def run_demo(codec: "GatewayCodec", settings: RunSettings, stop: threading.Event,
              mode: str = "realtime", sensing: str = "dbc", channel: str = "vcan0",
-             plant_dbc: str | None = None, say: Callable[[str], None] = print,
+             plant_profile: str | None = None, say: Callable[[str], None] = print,
              warn: Callable[[str], None] = _warn,
              progress: Callable[[GatewayNode], Callable[[], None] | None] | None = None
              ) -> tuple[dict, GatewayNode]:
@@ -220,9 +220,11 @@ def run_demo(codec: "GatewayCodec", settings: RunSettings, stop: threading.Event
     plant_emulator run``), else on python-can's in-process virtual bus: the emulator a
     thread of this process, every thread of the run on one CPU (``--cpu``, else
     :func:`hydraulic_hil_dbc.realtime.choose_cpu`'s), ``--realtime`` dropped with a
-    warning (the plant would starve). ``plant_dbc`` is the DBC the emulator impersonates
-    (None: the project's); ``mode`` its clock, ``sensing`` its sensors. ``say`` gets the
-    line that tells which it is.
+    warning (the plant would starve). ``plant_profile`` is the device profile whose
+    machine the emulator impersonates (``plant-emulator run --profile``; None: the
+    project's); ``mode`` its clock (lockstep: the gateway told so, whatever the
+    profile's frames say), ``sensing`` its sensors. ``say`` gets the line that tells
+    which it is.
     """
     duration = settings.options.duration_s + 1.0
     rt = settings.realtime
@@ -230,7 +232,9 @@ def run_demo(codec: "GatewayCodec", settings: RunSettings, stop: threading.Event
                      *(["--realtime", str(rt.priority)] if rt.priority else []),
                      *(["--bitrate", str(settings.bitrate_bps)] if settings.bitrate_bps
                        else []),
-                     *(["--dbc", plant_dbc] if plant_dbc else [])]
+                     *(["--profile", plant_profile] if plant_profile else [])]
+    if mode == "lockstep":
+        settings = replace(settings, options=replace(settings.options, plant_lockstep=True))
     if can_bus.interface_down("socketcan", channel) is None:
         say(f"{channel} is up: plant emulator as a separate process on SocketCAN")
         settings = replace(settings, interface="socketcan", channel=channel)
@@ -271,7 +275,7 @@ def run_demo(codec: "GatewayCodec", settings: RunSettings, stop: threading.Event
 
     def start_peer() -> None:
         peer["thread"], peer["stop"], _ = start(plant_bus, mode=mode, duration_s=duration,
-                                                sensing=sensing, dbc=plant_dbc)
+                                                sensing=sensing, profile=plant_profile)
 
     try:
         # Every thread started inside on that CPU too: the plant's, the traffic log's

@@ -96,7 +96,12 @@ class SampleChecks:
       open by at least ``stuck_command_v``, or a pressure unchanged while the boom
       travelled ``stuck_travel_rad`` (gravity's load, hence the pressure, changes with
       the angle); stuck until the value changes. A pressure at the supply or tank
-      pressure (a relief or anti-cavitation valve open) is not taken as stuck.
+      pressure (a relief or anti-cavitation valve open) is not taken as stuck. Only
+      an angle that was read is travel: one out of range measures none (the travel
+      counts again from the next angle in range), and a jump restarts it from where the
+      angle jumped to. (An angle reading 3 rad for 0.2 s otherwise took the boom at rest
+      for 2.8 rad of travel with its pressures unchanged, twice: both pressures
+      "stuck", the loop safe for the rest of the run.)
     """
 
     def __init__(self, sup: SupervisionConfig, supply_nominal_pa: float, tank_pa: float,
@@ -124,7 +129,8 @@ class SampleChecks:
         if not all(math.isfinite(v) for v in values):
             return "range"
         why = None
-        if not s.angle_min_rad <= angle_rad <= s.angle_max_rad or \
+        angle_read = s.angle_min_rad <= angle_rad <= s.angle_max_rad
+        if not angle_read or \
                 not (0.0 <= p1_pa <= s.pressure_max_pa and 0.0 <= p2_pa <= s.pressure_max_pa):
             why = "range"
         last, self._last_angle = self._last_angle, angle_rad
@@ -138,10 +144,18 @@ class SampleChecks:
         elif abs(command_v) >= s.stuck_command_v:
             self._angle_same += 1
             self._stuck[0] = self._stuck[0] or self._angle_same >= s.stuck_samples
+        # Travel is that of an angle read: none across one out of range (NaN: from the
+        # next one in range), none in a jump (from where it jumped to). The compiled
+        # kernel takes only samples in range and not jumping, after one of these has
+        # set a number again (the first sample in range after one out of range is
+        # flagged, so the Python path's): there the rule is the one it states.
+        start = angle_rad if angle_read else math.nan
         for i, v in ((1, p1_pa), (2, p2_pa)):
             held = not self.tank_pa * 1.01 < v < supply_pa * 0.99
             if v != self._last_raw[i] or held:
-                self._moved_from[i], self._stuck[i] = angle_rad, False
+                self._moved_from[i], self._stuck[i] = start, False
+            elif not angle_read or why == "jump" or math.isnan(self._moved_from[i]):
+                self._moved_from[i] = start
             elif abs(angle_rad - self._moved_from[i]) >= s.stuck_travel_rad:
                 self._stuck[i] = True
         self._last_raw = [angle_rad, p1_pa, p2_pa]

@@ -3,18 +3,31 @@
 Pure: :func:`verdict` reads the report of :meth:`gateway.node.GatewayNode.report` (the
 ``report.json`` of ``gateway run`` and ``gateway demo``) and nothing else.
 
-The order of events decides the cause. On a real-time loop a starved CPU shows first as
-timing: commands sent after their deadline, sensor samples whose halves arrive apart
-(late), frames that stop coming for a while (stale), samples lost. What follows is a
-consequence, not a cause: a valve that missed its commands reports that it did not
+It is computed from what happened, in this order:
+
+1. *never in control*: the loop never left init (every sample implausible, none at
+   all), whatever else the report says;
+2. *stopped early*: interrupted (SIGINT, SIGTERM), a StopRequest, the plant gone (no
+   fresh sensor frame for ``give_up_s``), or the give-up on frames that came but made
+   no complete sample; the line leads with it and then says what came before;
+3. *faults*, named by the report's counters (``implausible_samples.range``,
+   ``crc_errors``, ...), or the timing that preceded them (below);
+4. *timing* without a fault;
+5. *healthy*: only where the loop was in control for the whole run (a report without
+   the in-control counts, an older one, is judged on the rest).
+
+Within 3, the order of events decides the cause. On a real-time loop a starved CPU shows
+first as timing: commands sent after their deadline, sensor samples whose halves arrive
+apart (late), frames that stop coming for a while (stale), samples lost. What follows is
+a consequence, not a cause: a valve that missed its commands reports that it did not
 follow, the supervisor enters its safe state. So a fault that timing trouble preceded is
-named as CPU starvation (or a bus that does not keep its cycle), with the hint to run the
-plant in lockstep on a busy machine; a fault with clean timing before it is named as
+named as CPU starvation (or a bus that does not keep its cycle), with the hint to run
+the plant in lockstep on a busy machine; a fault with clean timing before it is named as
 itself. A bus that cannot carry the loop (its messages need more than the bitrate, or a
 modelled wire's queue overflowed) explains both, and is named first. Timing trouble
-without a fault is CPU starvation where this process read its
-samples late (it waited for a CPU), and degraded timing otherwise (a bus or a peer that
-does not keep its cycle).
+without a fault is CPU starvation where this process read its samples late (it waited
+for a CPU), and degraded timing otherwise (a bus or a peer that does not keep its
+cycle).
 """
 
 from __future__ import annotations
@@ -40,6 +53,15 @@ TIMING_EVENTS = {"deadline_miss": "deadline misses", "late_sample": "late sample
 #: The faults, in the same words.
 FAULT_EVENTS = {"valve_fault": "the valve fault", "safe_state": "the safe state",
                 "error": "the stop"}
+#: The counters of ``report["loop"]`` that name a sensor, supply, valve or frame fault,
+#: in the order a verdict names them (``a.b``: ``loop["a"]["b"]``). Timing's own counts
+#: (stale frames, late and lost samples) are :func:`_timing`'s.
+FAULT_COUNTERS = ("implausible_samples.range", "implausible_samples.jump",
+                  "implausible_samples.stuck", "supply_low_events", "valve_faults",
+                  "valve_lost_events", "valve_dtc_events", "address_lost_events",
+                  "crc_errors", "counter_jumps", "counter_repeats", "out_of_order",
+                  "incomplete_samples", "sample_timeouts", "wrong_dlc",
+                  "malformed_frames")
 
 BUS_HINT = ("a slower loop (a DBC with longer cycle times: docs/deploying.md, device "
             "profiles), fewer or shorter frames, or a faster bus")
@@ -53,6 +75,11 @@ class Cause(Enum):
     """What a run's verdict names."""
 
     HEALTHY = "healthy"
+    NEVER_IN_CONTROL = "never in control"  # the loop never left init
+    INTERRUPTED = "interrupted"  # SIGINT or SIGTERM before the duration passed
+    STOPPED = "stopped on request"  # a StopRequest frame
+    PLANT_GONE = "plant gone"  # no fresh sensor frame for give_up_s: stopped
+    NO_SAMPLE = "no complete sample"  # fresh frames, but no sample for give_up_s: stopped
     BUS_OVERLOAD = "bus overload"  # the messages do not fit the bitrate
     CPU_STARVATION = "cpu starvation"
     FAULT = "fault"  # the run's own error or safe states, with clean timing before them
@@ -125,6 +152,31 @@ def _bus(report: Mapping[str, Any]) -> list[str]:
     return out
 
 
+def _count(loop: Mapping[str, Any], key: str) -> int:
+    v: Any = loop
+    for part in key.split("."):
+        v = v.get(part) if isinstance(v, Mapping) else None
+    return int(v or 0)
+
+
+def _faults(loop: Mapping[str, Any]) -> list[str]:
+    """The fault counters that are not zero, by name: ``"crc_errors 12"``."""
+    return [f"{key} {n}" for key in FAULT_COUNTERS if (n := _count(loop, key))]
+
+
+def _out_of_control(loop: Mapping[str, Any]) -> str | None:
+    """Why the loop was not in control for the whole run, as a phrase (None: it was,
+    or the report does not say)."""
+    cycles, inside = loop.get("cycles"), loop.get("cycles_in_control")
+    if cycles is None or inside is None or int(inside) >= int(cycles):
+        return None
+    out = int(cycles) - int(inside)
+    first = loop.get("first_in_control_s")
+    late = f", not before {first:.2f} s" if first else ""
+    end = "" if loop.get("in_control_at_end", True) else ", nor at the end"
+    return f"{out} of {int(cycles)} cycles out of control{late}{end}"
+
+
 def _first(first: Mapping[str, float], kinds: Mapping[str, str]) -> tuple[str, float] | None:
     seen = [(t, name) for name, t in first.items() if name in kinds and t is not None]
     if not seen:
@@ -136,7 +188,68 @@ def _first(first: Mapping[str, float], kinds: Mapping[str, str]) -> tuple[str, f
 def verdict(report: Mapping[str, Any]) -> Verdict:
     """The verdict on one run's report (see the module docstring)."""
     loop = report.get("loop") or {}
+    early = report.get("stopped_early") or ("interrupted" if report.get("interrupted")
+                                            else None)
+    first = loop.get("first_events_s") or {}
     error = report.get("error")
+    if loop.get("cycles_in_control") is not None and int(loop["cycles_in_control"]) == 0:
+        cycles = int(loop.get("cycles") or 0)
+        why = ", ".join(_faults(loop)) or "no counter says why"
+        what = ["no sensor sample" if not cycles else
+                f"none of {cycles} samples taken in control: {why}"]
+        if early == "interrupted":
+            what.append(f"interrupted at {_ran(report):.2f} s")
+        elif error:
+            what.append(f"stopped: {error}")
+        elif report.get("stop_request") is not None:
+            what.append(f"stopped on request (reason {report['stop_request']})")
+        return Verdict(Cause.NEVER_IN_CONTROL, f"never in control: {'; '.join(what)}")
+    if early == "interrupted" or (report.get("stop_request") is not None and not error):
+        rest = _judge(report, None)
+        if early == "interrupted":
+            cause, lead = Cause.INTERRUPTED, (
+                f"interrupted at {_ran(report):.2f} s of {_requested(report)} (SIGINT or "
+                f"SIGTERM)")
+        else:
+            cause, lead = Cause.STOPPED, (f"stopped on request (StopRequest reason "
+                                          f"{report['stop_request']}) at "
+                                          f"{_ran(report):.2f} s")
+        return Verdict(cause, f"{lead}; before it: {rest.line}", rest.hint)
+    if early in ("plant_gone", "no_sample"):
+        last = loop.get("last_sample_s")
+        last = float(report.get("duration_s") or 0.0) if last is None else float(last)
+        before = sorted((t, name) for name, t in first.items()
+                        if name in TIMING_EVENTS or name in FAULT_EVENTS
+                        if t is not None and t < last)
+        earlier = "; before it: " + ", ".join(
+            f"{TIMING_EVENTS.get(n) or FAULT_EVENTS[n]} from {t:.2f} s"
+            for t, n in before) if before else " (the run was clean before it)"
+        if early == "plant_gone":
+            return Verdict(Cause.PLANT_GONE,
+                           f"plant gone: no fresh sensor frame after {last:.2f} s, then "
+                           f"stopped: {error}{earlier}",
+                           "is the plant emulator (or the machine's sensors) still running?")
+        named = ", ".join(_faults(loop)) or "no counter says why"
+        return Verdict(Cause.NO_SAMPLE,
+                       f"no complete sample after {last:.2f} s though sensor frames came "
+                       f"({named}), then stopped: {error}{earlier}")
+    return _judge(report, error)
+
+
+def _ran(report: Mapping[str, Any]) -> float:
+    """The run's sample time (s): how far it came (``first_events_s`` is the wall's in
+    a realtime run, and a starved plant's samples fall behind the wall)."""
+    return float(report.get("duration_s") or 0.0)
+
+
+def _requested(report: Mapping[str, Any]) -> str:
+    want = report.get("duration_requested_s")
+    return "the run" if want is None else f"{float(want):g} s"
+
+
+def _judge(report: Mapping[str, Any], error: str | None) -> Verdict:
+    """Steps 3 to 5 of the module docstring: faults, timing, healthy."""
+    loop = report.get("loop") or {}
     safe = int(loop.get("safe_state_entries") or 0)
     lockstep = report.get("plant_clock") == "lockstep"
     trouble = [] if lockstep else _timing(loop)
@@ -147,8 +260,12 @@ def verdict(report: Mapping[str, Any]) -> Verdict:
     first = loop.get("first_events_s") or {}
     timing_at = _first(first, TIMING_EVENTS)
     fault_at = _first(first, FAULT_EVENTS)
+    outside = _out_of_control(loop)
     what = f"stopped: {error}" if error else \
-        f"{safe} safe-state entr{'y' if safe == 1 else 'ies'}" if safe else None
+        f"{safe} safe-state entr{'y' if safe == 1 else 'ies'}" if safe else outside
+    named = _faults(loop)
+    if what is not None and named:  # the cause, by the counters' names
+        what = f"{what}: {', '.join(named)}"
     overload = _bus(report)
     if overload and (what is not None or trouble):  # the bus explains what followed
         then = "; ".join(x for x in (", ".join(trouble), what) if x)
@@ -174,5 +291,6 @@ def verdict(report: Mapping[str, Any]) -> Verdict:
     tr = report.get("tracking") or {}
     e = tr.get("max_abs_error_rad")
     err = f"max |e| {e:.2e} rad, " if e is not None else ""
+    rode = f"; in control through {', '.join(named)}" if named else ""
     return Verdict(Cause.HEALTHY, f"healthy: {err}{int(loop.get('deadline_misses') or 0)} "
-                                  f"deadline misses, no safe state")
+                                  f"deadline misses, no safe state{rode}")

@@ -20,9 +20,13 @@ from typing import TYPE_CHECKING, Any, Sequence
 
 # Light imports only up here: python-can, numpy and the plant (numba) take seconds to
 # import and compile on a slow machine, and main() catches SIGINT/SIGTERM before them.
-from hydraulic_hil_dbc import realtime
+try:  # Ctrl-C while these import: one line, not a traceback
+    from hydraulic_hil_dbc import realtime
 
-from .params import PRESET_DIR, PlantEmulatorError, load_params
+    from .params import PRESET_DIR, PlantEmulatorError, load_params
+except KeyboardInterrupt:
+    sys.stderr.write("error: interrupted\n")
+    raise SystemExit(130) from None
 
 if TYPE_CHECKING:
     import can
@@ -219,7 +223,7 @@ def _cmd_run(args: argparse.Namespace) -> int:
 
     from hydraulic_hil_dbc import j1939
 
-    from .codec import PlantCodec, load_dbc
+    from .codec import plant_codec
     from .faults import Scenario, load_scenario, parse_fault
     from .node import BusDown, Emulator, EmulatorOptions
     from .sensors import make_plant
@@ -238,14 +242,16 @@ def _cmd_run(args: argparse.Namespace) -> int:
         raise InputError(f"--seed must be >= 0, got {args.seed}")
     realtime.check(realtime.request_from(args))
     wire_bps = wire_bitrate(args)
-    codec = PlantCodec(load_dbc(args.dbc))
-    paced = (codec.encoder.name, codec.valve_status.name,
+    codec = plant_codec(args.dbc, getattr(args, "profile", None))
+    paced = (codec.encoder.name, *((codec.valve_status.name,) if codec.valve_status else ()),
              *(("PlantTruth",) if codec.truth is not None else ()),
              *((codec.dm1.name,) if codec.dm1 is not None else ()))
     for name in paced:  # what it sends, paced
         if not codec.cycle_s(name):
-            raise InputError(f"{args.dbc or 'the DBC'}: message {name} has no cycle time "
-                             "(GenMsgCycleTime)")
+            from hydraulic_hil_dbc import no_cycle_time
+
+            raise InputError(f"{args.profile or args.dbc or 'the DBC'}: message {name} "
+                             f"{no_cycle_time(codec.db.get_message_by_name(name))}")
     plant = make_plant(args.sensing, args.seed, args.params)
     scenario = load_scenario(args.faults) if args.faults else Scenario(seed=args.seed)
     scenario = Scenario(scenario.faults + tuple(parse_fault(f) for f in args.fault),
@@ -265,12 +271,13 @@ def _cmd_run(args: argparse.Namespace) -> int:
             *({"can_id": pgn << 8, "can_mask": 0x3FF0000, "extended": True}
               for pgn in (j1939.PGN_ADDRESS_CLAIMED, j1939.PGN_REQUEST))]
     elif getattr(args, "can_filters", None) is None and wire_bps is None:  # --filter wins
-        ids = {codec.command.frame_id, codec.gateway_status_id}
+        ids = {codec.command.frame_id, codec.gateway_status_id} - {None}
         if codec.cia408:  # and the valve's NMT commands and SDO requests
             from .cia408 import DEFAULT_NODE_ID
 
             ids |= {0x000, 0x600 + DEFAULT_NODE_ID}
-        args.can_filters = [{"can_id": fid, "can_mask": 0x7FF, "extended": False}
+        args.can_filters = [{"can_id": fid, "extended": codec.is_extended(fid),
+                             "can_mask": 0x1FFFFFFF if codec.is_extended(fid) else 0x7FF}
                             for fid in sorted(ids)]
     bus = open_bus(args)
     if wire_bps is not None:
@@ -362,6 +369,11 @@ def build_parser() -> argparse.ArgumentParser:
                         "(default 10)")
     r.add_argument("--lockstep-timeout", type=float, default=1.0,
                    help="wall seconds to wait for a command in lockstep (default 1)")
+    r.add_argument("--profile", default=None, metavar="TOML",
+                   help="device profile (as the gateway's --profile): impersonate that "
+                        "machine's encoder, pressure transmitters and valve on its own DBC, "
+                        "scaled, signed and protected as the profile maps them (with its "
+                        "SYNC), the valve command read through its mapping")
     r.add_argument("--dbc", default=None,
                    help="DBC file (default: the project's; dbc/cia408_valve.dbc makes the "
                         "valve a CiA 408 CANopen node, 16; dbc/j1939_machine.dbc, or any "
@@ -412,11 +424,15 @@ def _one_line(text: str) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    signals = _Signals()  # the first thing: a signal while importing and compiling is kept
     try:
-        return _main(argv, signals)
-    finally:
-        signals.restore()
+        signals = _Signals()  # the first thing: a signal while importing and compiling is kept
+        try:
+            return _main(argv, signals)
+        finally:
+            signals.restore()
+    except KeyboardInterrupt:  # Ctrl-C before the handlers or after they are restored
+        print("error: interrupted", file=sys.stderr)
+        return 130
 
 
 def _main(argv: Sequence[str] | None, signals: _Signals) -> int:

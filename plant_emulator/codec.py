@@ -21,13 +21,14 @@ import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Callable
 
 import cantools
 
 from hydraulic_hil_dbc import DBC_DIR, cycle_time_s, read_dbc
 from hydraulic_hil_dbc import e2e
 from hydraulic_hil_dbc import j1939
-from hydraulic_hil_dbc.values import PARAMETER_NAMES, CommandMode
+from hydraulic_hil_dbc.values import PARAMETER_NAMES, CommandMode, ValveState
 
 from .params import ConfigError, PlantEmulatorError
 
@@ -168,6 +169,8 @@ class PlantCodec:
     def __init__(self, db: cantools.database.can.Database) -> None:
         m = db.get_message_by_name
         self.db = db
+        # Per frame ID, per signal: a value held to what the signal carries (_hold).
+        self._holds: dict[int, dict[str, Callable[[float], float]]] = {}
         #: A J1939 machine (``ProtocolType`` "J1939"): 29-bit frames, address claims.
         self.j1939 = protocol_type(db) == PROTOCOL_J1939
         #: J1939: the DBC's nodes' addresses (name -> SA); empty otherwise.
@@ -230,6 +233,26 @@ class PlantCodec:
         """Whether the emulator's frames have 29-bit IDs (a J1939 DBC)."""
         return self.j1939
 
+    def is_extended(self, frame_id: int) -> bool:
+        """Whether the frame of ``frame_id`` has a 29-bit ID."""
+        return self.j1939
+
+    @property
+    def names_sample(self) -> bool:
+        """Whether a valve command names the sample it answers (the project's
+        SourceCounter); a CiA 408 RPDO or a J1939 AVC answers the latest."""
+        return not (self.cia408 or self.j1939)
+
+    def fault_targets(self) -> dict[str, int]:
+        """The frames faults may target, by their role's name in the project's DBC."""
+        roles = {"Encoder": self.encoder, "Pressures": self.pressures,
+                 "ValveStatus": self.valve_status, "PlantTruth": self.truth}
+        return {role: msg.frame_id for role, msg in roles.items() if msg is not None}
+
+    def sync_frame(self, k: int) -> tuple[int, bytes] | None:
+        """The SYNC before sample ``k``: none on the project's buses."""
+        return None
+
     @property
     def sample_cycle_s(self) -> float:
         """The period of the sensor sample (the Encoder's, or the J1939 BoomAngle's)."""
@@ -262,10 +285,19 @@ class PlantCodec:
         bit = self._counter_bit.get(frame_id)
         return 0 if bit is None else (int.from_bytes(bytes(data), "little") >> bit) & 0x0F
 
+    def _held(self, msg, values: dict[str, float]) -> dict[str, float]:
+        """``values`` held to what their signals carry (a narrow signal of a user's DBC:
+        never wrapped, never refused by cantools mid-run)."""
+        holds = self._holds.get(msg.frame_id)
+        if holds is None:
+            holds = self._holds[msg.frame_id] = {s.name: _hold(s) for s in msg.signals}
+        return {name: holds[name](v) for name, v in values.items()}
+
     def _build(self, msg, counter: int, values: dict) -> bytes:
         values[e2e.crc_signal(msg.name)] = 0
         values[e2e.counter_signal(msg.name)] = counter & 0x0F
-        return self.protect(msg.frame_id, msg.encode(values, scaling=True, strict=False), counter)
+        return self.protect(msg.frame_id, msg.encode(self._held(msg, values), scaling=True,
+                                                     strict=False), counter)
 
     def encode_encoder(self, counter: int, angle_rad: float, velocity_rad_s: float | None) -> bytes:
         """The Encoder frame (a J1939 DBC: BoomAngle, :meth:`encode_boom_angle`)."""
@@ -303,7 +335,7 @@ class PlantCodec:
     # -- J1939 --------------------------------------------------------------------------
     def _j1939_build(self, msg, values: dict[str, float]) -> bytes:
         """``msg`` encoded with its unused bits set to 1."""
-        data = msg.encode(values, scaling=True, strict=False)
+        data = msg.encode(self._held(msg, values), scaling=True, strict=False)
         v = int.from_bytes(data, "little") | self._unused[msg.frame_id]
         return v.to_bytes(len(data), "little")
 
@@ -446,3 +478,277 @@ class PlantCodec:
         else:
             raise CommandError(f"AVC valve state {int(avc.state)} is no command")
         return ValveCommandFrame(-1, mode, u, -1, fail_safe=int(avc.fail_safe))
+
+
+class ProfileCodec:
+    """The emulator's frames as a device profile maps them (:mod:`hydraulic_hil_dbc.profile`):
+    a machine's own encoder, pressure transmitters and valve, on its own DBC.
+
+    The mirror of the gateway reading the same profile: each sensor quantity in SI units
+    goes out as ``x = (si - bias) / gain`` on its signal (the profile's unit, scale,
+    offset and sign; the neutral and range of a valve command), held to what the signal
+    can carry, with the message's integrity (the project's E2E CRC and counter, an alive
+    counter of the signal's own width, or none); a profile with a SYNC gets one before
+    each sample (the CiA 301 counter where the SYNC has a byte for it); the valve command
+    is read back through the same mapping. The interface is :class:`PlantCodec`'s for a
+    plain bus (no CANopen stack, no J1939 claims).
+
+    Parameters
+    ----------
+    profile : DeviceProfile
+        The machine's profile (``plant-emulator run --profile FILE``).
+    """
+
+    j1939 = False
+    cia408 = False
+    dm1 = clock_message = None
+
+    def __init__(self, profile) -> None:
+        self.profile = p = profile
+        self.db = db = p.db
+        m = db.get_message_by_name
+        names = {msg.name for msg in db.messages}
+        self.addresses: dict[str, int] = {}
+        self.command = m(p.outputs["valve_command"].message)
+        self.encoder = m(p.inputs["angle"].message)
+        self.pressures = m(p.inputs["pressure_a"].message)
+        self.valve_status = m(p.inputs["spool_position"].message) \
+            if "spool_position" in p.inputs else None
+        self.sync = m(p.sync) if p.sync else None
+        self._sync_number = 0  # the last SYNC's number (its CiA 301 counter)
+        self._sample_ids = (self.encoder.frame_id, self.pressures.frame_id)
+        self.truth = m("PlantTruth") if "PlantTruth" in names else None
+        self.gateway_status_id = m("GatewayStatus").frame_id if "GatewayStatus" in names \
+            else None
+        #: Whether a command names the sample it answers (a mapped source counter); one
+        #: that does not answers the latest sample (as a CANopen or J1939 valve).
+        self.names_sample = "source_counter" in p.outputs
+        try:
+            self.e2e = e2e.E2EConfig.from_dbc(db)
+        except e2e.E2EConfigError as exc:
+            raise ConfigError(str(exc)) from exc
+        self._extended = frozenset(msg.frame_id for msg in db.messages if msg.is_extended_frame)
+        self._count: dict[int, int] = {}  # per frame ID: frames sent (an alive counter)
+        self._counter_sig: dict[int, tuple[str, int] | None] = {}  # name, width
+        for msg in (self.encoder, self.pressures, self.valve_status, self.command):
+            if msg is None:
+                continue
+            spec = p.messages.get(msg.name)
+            integrity = "none" if spec is None else spec.integrity
+            if integrity == "counter":
+                sig = msg.get_signal_by_name(spec.counter_signal)
+                self._counter_sig[msg.frame_id] = (sig.name, sig.length)
+            elif integrity == "e2e":
+                self._counter_sig[msg.frame_id] = (e2e.counter_signal(msg.name), 4)
+            else:
+                self._counter_sig[msg.frame_id] = None
+        self._cmd = p.outputs["valve_command"]
+        self._mode = p.outputs.get("mode")
+        self._source = p.outputs.get("source_counter")
+        #: Per sent message, per signal: how a physical value is held to what it carries.
+        self._holds = {msg.frame_id: {sig.name: _hold(sig) for sig in msg.signals}
+                       for msg in (self.encoder, self.pressures, self.valve_status)
+                       if msg is not None}
+        state = p.inputs.get("valve_state")
+        self._following = state.following[0] if state else ValveState.FOLLOWING
+        self._fault_state = next(v for v in range(256) if state is None or (
+            v not in state.following and v != ValveState.NULL))
+
+    # -- what the node asks of a codec ------------------------------------------------
+    def is_extended(self, frame_id: int) -> bool:
+        return frame_id in self._extended
+
+    @property
+    def extended(self) -> bool:
+        return bool(self._extended)
+
+    def fault_targets(self) -> dict[str, int]:
+        """The frames faults may target, by their role's name in the project's DBC."""
+        roles = {"Encoder": self.encoder, "Pressures": self.pressures,
+                 "ValveStatus": self.valve_status, "PlantTruth": self.truth}
+        return {role: msg.frame_id for role, msg in roles.items() if msg is not None}
+
+    def _cycle(self, msg) -> float:
+        spec = self.profile.messages.get(msg.name)
+        if spec is not None and spec.cycle_ms is not None:
+            return spec.cycle_ms / 1000.0
+        return cycle_time_s(msg)
+
+    @property
+    def sample_cycle_s(self) -> float:
+        return self._cycle(self.encoder)
+
+    def cycle_s(self, name: str) -> float:
+        return self._cycle(self.db.get_message_by_name(name))
+
+    @property
+    def status_cycle_s(self) -> float:
+        return self._cycle(self.valve_status) if self.valve_status is not None else \
+            self.sample_cycle_s
+
+    def protect(self, frame_id: int, data: bytes, counter: int) -> bytes:
+        """``data`` with its alive counter set to ``counter`` (modulo the signal's width)
+        and, under E2E, its CRC; a frame without a counter as it was."""
+        spec = self._counter_sig.get(frame_id)
+        if spec is None:
+            return bytes(data)
+        if spec[1] == 4 and spec[0] == e2e.counter_signal(self._name(frame_id)):
+            return self.e2e.protect(frame_id, bytearray(data), counter)
+        msg = self.db.get_message_by_frame_id(frame_id)
+        values = msg.decode(bytes(data), decode_choices=False, scaling=False)
+        values[spec[0]] = counter % (1 << spec[1])
+        return msg.encode(values, scaling=False, strict=False)
+
+    def counter_of(self, frame_id: int, data: bytes) -> int:
+        """The frame's sample counter modulo 16 as the gateway numbers it: a sample
+        frame's SYNC's where the profile has one (what a source counter echoes), else
+        its alive counter (0 for a frame without one)."""
+        if self.sync is not None and frame_id in self._sample_ids:
+            return self._sync_number & 0x0F
+        spec = self._counter_sig.get(frame_id)
+        if spec is None:
+            return 0
+        msg = self.db.get_message_by_frame_id(frame_id)
+        return int(msg.decode(bytes(data), decode_choices=False, scaling=False)[spec[0]]) & 0x0F
+
+    def _name(self, frame_id: int) -> str:
+        return self.db.get_message_by_frame_id(frame_id).name
+
+    # -- frames the devices send ------------------------------------------------------
+    def _build(self, msg, values: dict[str, float]) -> bytes:
+        """``msg`` with ``values`` (physical, DBC units) held to what each signal can
+        carry, unmapped signals 0, and its integrity."""
+        fid = msg.frame_id
+        holds = self._holds[fid]
+        out = {sig.name: holds[sig.name](0.0) for sig in msg.signals}
+        for name, x in values.items():
+            out[name] = holds[name](x)
+        n = self._count[fid] = self._count.get(fid, -1) + 1
+        data = msg.encode(out, scaling=True, strict=False)
+        spec = self._counter_sig.get(fid)
+        return self.protect(fid, data, n) if spec is not None else data
+
+    def _put(self, values: dict, quantity: str, si: float | None) -> None:
+        sm = self.profile.inputs.get(quantity)
+        if sm is not None and si is not None:
+            values[sm.signal] = sm.from_si(si)
+
+    def sync_frame(self, k: int) -> tuple[int, bytes] | None:
+        """The SYNC before sample ``k`` (None: the profile has none): its CiA 301
+        counter (1..240) where the message has a byte for it, else empty."""
+        if self.sync is None:
+            return None
+        self._sync_number = k % 240 + 1 if self.sync.length >= 1 else k + 1
+        return self.sync.frame_id, bytes([self._sync_number]) if self.sync.length >= 1 else b""
+
+    def encode_encoder(self, counter: int, angle_rad: float, velocity_rad_s: float | None) -> bytes:
+        values: dict[str, float] = {}
+        self._put(values, "angle", angle_rad)
+        vel = self.profile.inputs.get("velocity")
+        if vel is not None:
+            self._put(values, "velocity", 0.0 if velocity_rad_s is None else velocity_rad_s)
+            if vel.valid:
+                values[vel.valid] = 0 if velocity_rad_s is None else 1
+        return self._build(self.encoder, values)
+
+    def encode_pressures(self, counter: int, p1_pa: float, p2_pa: float, ps_pa: float) -> bytes:
+        values: dict[str, float] = {}
+        for q, v in (("pressure_a", p1_pa), ("pressure_b", p2_pa), ("pressure_supply", ps_pa)):
+            self._put(values, q, v)
+        return self._build(self.pressures, values)
+
+    def encode_valve_status(self, counter: int, state: int, lockstep: bool, spool_v: float,
+                            missed: int, invalid: int) -> bytes:
+        values: dict[str, float] = {}
+        self._put(values, "spool_position", spool_v)
+        st = self.profile.inputs.get("valve_state")
+        if st is not None:
+            values[st.signal] = {ValveState.FOLLOWING: self._following,
+                                 ValveState.NULL: ValveState.NULL}.get(state, self._fault_state)
+        clock = self.profile.inputs.get("valve_lockstep")
+        if clock is not None and clock.message == self.valve_status.name:
+            values[clock.signal] = int(lockstep)
+        return self._build(self.valve_status, values)
+
+    def encode_truth(self, counter: int, index: int, value: float) -> bytes:
+        values = {"TruthIndex": index, f"True_{PARAMETER_NAMES[index]}": float(value),
+                  e2e.crc_signal(self.truth.name): 0,
+                  e2e.counter_signal(self.truth.name): counter & 0x0F}
+        data = self.truth.encode(values, scaling=True, strict=False)
+        return self.e2e.protect(self.truth.frame_id, bytearray(data), counter)
+
+    # -- the valve command ------------------------------------------------------------
+    def decode_command(self, data: bytes) -> ValveCommandFrame:
+        """The valve command through the profile's mapping: ``(counter, mode, volts,
+        source counter)``, -1 for a counter the profile does not map; a mode value that
+        is none of the profile's three is a stop.
+
+        Raises
+        ------
+        CommandLengthError, CommandCrcError, CommandError
+        """
+        msg = self.command
+        if len(data) != msg.length:
+            raise CommandLengthError(f"valve command has {len(data)} bytes, expected "
+                                     f"{msg.length}")
+        spec = self._counter_sig.get(msg.frame_id)
+        e2e_protected = spec is not None and spec[0] == e2e.counter_signal(msg.name)
+        if e2e_protected and not self.e2e.ok(msg.frame_id, data):
+            raise CommandCrcError("valve command fails its E2E CRC")
+        s = msg.decode(bytes(data), decode_choices=False)
+        u = self._cmd.to_si(s[self._cmd.signal])
+        full = self.profile.command_full_scale_v
+        if not math.isfinite(u) or abs(u) > full * (1 + 1e-6) + 1e-9:
+            raise CommandError(f"valve command {u} V out of range")
+        mode = CommandMode.CONTROL
+        if self._mode is not None:
+            values = self._mode.values  # (null, control, stop)
+            raw = round(s[self._mode.signal])
+            mode = CommandMode(values.index(raw)) if raw in values else CommandMode.STOP
+        counter = int(s[spec[0]]) & 0x0F if spec is not None else -1
+        source = int(s[self._source.signal]) & 0x0F if self._source is not None else -1
+        return ValveCommandFrame(counter, mode, u, source)
+
+
+def _hold(sig):
+    """The function that holds a physical value to what ``sig`` can carry: its DBC
+    range and its bits, on its resolution (so that cantools encodes it, never wrapped
+    or refused); not a number: the value nearest 0."""
+    from hydraulic_hil_dbc.profile import raw_range
+
+    if sig.is_float:
+        lo = -math.inf if sig.minimum is None else sig.minimum
+        hi = math.inf if sig.maximum is None else sig.maximum
+        return lambda x: min(max(x, lo), hi) if not math.isnan(x) else min(max(0.0, lo), hi)
+    r_lo, r_hi = raw_range(sig)
+    scale, offset = float(sig.scale), float(sig.offset)
+    if r_lo > r_hi:  # nothing fits the DBC's range: the bits alone
+        n = sig.length
+        r_lo, r_hi = (-(1 << (n - 1)), (1 << (n - 1)) - 1) if sig.is_signed else (0, (1 << n) - 1)
+    zero = min(max(round(-offset / scale), r_lo), r_hi)
+
+    def held(x: float) -> float:
+        r = round(min(max((x - offset) / scale, r_lo), r_hi)) if math.isfinite(x) else zero
+        return r * scale + offset
+
+    return held
+
+
+def plant_codec(dbc: str | None = None, profile: str | None = None):
+    """The emulator's codec: a device profile's (:class:`~plant_emulator.codec.ProfileCodec`;
+    a CiA 408 or J1939 profile's DBC takes the emulator's own devices), else the DBC's
+    (the project's by default).
+
+    Raises
+    ------
+    ConfigError
+        The profile or the DBC cannot be read or does not check.
+    """
+    if profile:
+        from hydraulic_hil_dbc.profile import load_profile
+
+        p = load_profile(profile, dbc, ConfigError)
+        if p.canopen is None and p.j1939 is None:
+            return ProfileCodec(p)
+        dbc = str(p.dbc)
+    return PlantCodec(load_dbc(dbc))

@@ -190,6 +190,12 @@ def _from_table(table: dict[str, Any], where: str) -> Fault:
         raise ConfigError(f"{where}: missing key 'kind'")
     if kw["kind"] in _NEEDS_VALUE and "value" not in kw:
         raise ConfigError(f"{where}: fault {kw['kind']} needs a value")
+    if kw["kind"] == "unknown_frame" and "frame_id" not in kw:
+        raise ConfigError(f"{where}: fault unknown_frame needs frame_id = the 11-bit CAN ID "
+                          f"of the extra frame (one no message of the DBC has, e.g. 0x7F0)")
+    if "frame_id" in kw and kw["kind"] != "unknown_frame":
+        raise ConfigError(f"{where}.frame_id: only for an unknown_frame fault, not "
+                          f"{kw['kind']!r}")
     return _check(Fault(**kw), where)
 
 
@@ -370,6 +376,11 @@ class FaultInjector:
     def __post_init__(self) -> None:
         self._rng = np.random.default_rng(self.scenario.seed)
         self._names = {fid: name for name, fid in self.frame_ids.items()}
+        for i, f in enumerate(self.scenario.faults):
+            if f.kind == "unknown_frame" and f.frame_id in self._names:
+                raise ConfigError(f"fault[{i}] {f.label}: frame_id 0x{f.frame_id:03X} is "
+                                  f"{self._names[f.frame_id]}'s, not an unknown frame (choose "
+                                  f"an ID no message of the DBC has)")
         self._state = [_Active(f) for f in self.scenario.faults]
         self._on: list[_Active] = []
         self._delayed: list[tuple[int, int, bytes]] = []  # (due sample, frame id, data)

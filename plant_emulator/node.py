@@ -203,7 +203,6 @@ class Emulator:
             self.j1939 = J1939Devices({role: (node, codec.addresses[node])
                                        for role, node in sender.items()})
             self.dm1_every = max(1, round(codec.cycle_s(codec.dm1.name) / self.period_s))
-        self._extended = codec.extended
         self._command_timeout = False  # J1939: commands stopped while following
         self._fail_safe = j1939.FailSafeMode.BLOCK  # J1939: the latest AVC's
         self._dtcs: tuple[tuple[int, int], ...] = ()  # J1939: the active (SPN, FMI)
@@ -226,15 +225,10 @@ class Emulator:
         self._answered = [True] * 16
         self._any_answer = False
         self._ps_nominal = plant.params.supply.supply_pressure_pa
-        if codec.j1939:  # the fault targets by their role in the project's DBC
-            ids = {"Encoder": codec.encoder.frame_id, "Pressures": codec.pressures.frame_id,
-                   "ValveStatus": codec.valve_status.frame_id}
-        else:
-            ids = {m.name: m.frame_id for m in (codec.encoder, codec.pressures,
-                                                 codec.valve_status, codec.truth)}
         check_address_claims(faults or Scenario(), codec.addresses)
-        self.faults = FaultInjector(faults or Scenario(), ids, self.codec.protect,
-                                    counter_of=codec.counter_of if codec.j1939 else None)
+        # (the fault targets by their role in the project's DBC)
+        self.faults = FaultInjector(faults or Scenario(), codec.fault_targets(),
+                                    self.codec.protect, counter_of=codec.counter_of)
         schedule = ParameterSchedule.from_scenario(self.faults.scenario)
         if schedule:  # payload and load_torque change the plant: its business
             plant.follow(schedule)
@@ -257,7 +251,8 @@ class Emulator:
     def _send(self, frame_id: int, data: bytes) -> None:
         try:
             self.bus.send(can.Message(arbitration_id=frame_id, data=data,
-                                      is_extended_id=self._extended), timeout=self.period_s)
+                                      is_extended_id=self.codec.is_extended(frame_id)),
+                          timeout=self.period_s)
         except can.CanError as exc:  # e.g. ENOBUFS: full tx queue
             self.stats.send_errors += 1
             if getattr(exc, "error_code", None) in BUS_DOWN_ERRNOS:
@@ -275,7 +270,8 @@ class Emulator:
         if self.j1939 is not None:
             if not self._on_j1939(msg):
                 return
-        elif msg.arbitration_id != self.codec.command.frame_id or msg.is_extended_id:
+        elif msg.arbitration_id != self.codec.command.frame_id or \
+                msg.is_extended_id != self.codec.is_extended(msg.arbitration_id):
             return  # not for the valve: other traffic is normal on a shared bus
         log.log(FRAME_LOG_LEVEL, "rx %s", msg)
         try:
@@ -283,8 +279,9 @@ class Emulator:
         except CommandError as exc:
             self.stats.bad_frames[exc.kind] += 1
             return
-        if self.valve is not None or self.j1939 is not None:
-            # A PDO or an AVC names no sample: it answers the latest.
+        if not self.codec.names_sample:
+            # A PDO, an AVC or a profile's command without a source counter names no
+            # sample: it answers the latest.
             if self.valve is not None and not self.valve.accept(cmd.mode):
                 return
             cmd = replace(cmd, counter=0, source_counter=self._sent_counter & 0x0F)
@@ -419,14 +416,19 @@ class Emulator:
         # Status first, so that a gateway knows the plant's clock before the first sample.
         if self.j1939 is not None:
             frames += self._j1939_status_frames()
-        elif self._k % self.status_every == 0 and self.valve is None:
+        elif self._k % self.status_every == 0 and self.valve is None and \
+                self.codec.valve_status is not None:
             frames.append((self.codec.valve_status.frame_id, self.codec.encode_valve_status(
                 self._status_counter, self._state, self.opt.mode == "lockstep",
                 self._spool_v(), self.stats.missed_periods, sum(self.stats.bad_frames.values()))))
             self._status_counter += 1
-        elif self._k % self.status_every == 0 and self.valve.operational:  # TPDO1
+        elif self._k % self.status_every == 0 and self.valve is not None and \
+                self.valve.operational:  # TPDO1
             frames.append((self.codec.valve_status.frame_id, self.codec.encode_valve_tpdo(
                 self.valve.status_rmhd, self.opt.mode == "lockstep", self._spool_v())))
+        sync = self.codec.sync_frame(self._k)  # a profile's SYNC: first, it starts the sample
+        if sync is not None:
+            frames.insert(0, sync)
         r = self.plant.read()
         k = self._k & 0x0F
         fault = self.faults.sensor
@@ -546,6 +548,8 @@ class Emulator:
                         int.from_bytes(bytes(msg.data[:3]), "little") == j1939.PGN_ADDRESS_CLAIMED):
                     return
             return
+        if self.codec.gateway_status_id is None and self.valve is None:
+            return  # a machine's gateway speaks only to answer: the loop sends until it does
         ids = {self.codec.command.frame_id, self.codec.gateway_status_id}
         while not stop.is_set():
             msg = self._recv(0.1)
@@ -611,6 +615,8 @@ class Emulator:
                 self._await_command(stop)
                 if stop.is_set():
                     break
+                if not self.stats.commands and self.codec.gateway_status_id is None:
+                    continue  # no gateway heard yet on a machine's bus: this sample again
                 self.advance()
         else:
             # Absolute deadlines: period k's frames are due at start + k T, whatever
@@ -633,15 +639,17 @@ class Emulator:
 def start_in_thread(bus: can.BusABC, mode: str = "realtime", duration_s: float | None = None,
                     sensing: str = "dbc", seed: int = 0, params: str | None = None,
                     dbc: str | None = None, faults: Scenario | None = None,
-                    lockstep_timeout_s: float = 1.0) -> tuple[threading.Thread, threading.Event, Emulator]:
-    """Run an emulator on ``bus`` in a daemon thread (for an in-process virtual bus).
+                    lockstep_timeout_s: float = 1.0,
+                    profile: str | None = None) -> tuple[threading.Thread, threading.Event, Emulator]:
+    """Run an emulator on ``bus`` in a daemon thread (for an in-process virtual bus);
+    ``profile`` (a device profile's file) as ``plant-emulator run --profile``.
 
     Returns the thread, the event that stops it, and the emulator (its ``stats``).
     """
-    from .codec import load_dbc
+    from .codec import plant_codec
     from .sensors import make_plant
 
-    emulator = Emulator(bus, PlantCodec(load_dbc(dbc)),
+    emulator = Emulator(bus, plant_codec(dbc, profile),
                         make_plant(sensing, seed, params, scenario=faults),
                         EmulatorOptions(mode=mode, duration_s=duration_s,
                                         lockstep_timeout_s=lockstep_timeout_s), faults=faults)

@@ -17,7 +17,7 @@ from gateway.codec import GatewayCodec, load_dbc
 from gateway.config import load_config
 from gateway.node import GatewayNode, GatewayOptions
 from hydraulic_hil_dbc.values import mode_name
-from plant_emulator.codec import PlantCodec
+from plant_emulator.codec import PlantCodec, ProfileCodec
 from plant_emulator.codec import load_dbc as load_plant_dbc
 from plant_emulator.faults import Fault, Scenario
 from plant_emulator.node import Emulator, EmulatorOptions
@@ -56,7 +56,8 @@ class SimRig:
                  stalls: tuple[tuple[float, float], ...] = (), compiled: bool = True) -> None:
         """``profile`` (a DeviceProfile) is the gateway's; ``bridge`` translates between
         it and the emulator's frames: ``to_gateway(msg)`` and ``to_plant(msg)``, each a
-        list of frames for one frame. ``stalls``: spans of sample time ``(t0, t1)`` in
+        list of frames for one frame (no bridge: the emulator speaks the profile's
+        frames, :class:`~plant_emulator.codec.ProfileCodec`). ``stalls``: spans of sample time ``(t0, t1)`` in
         which the gateway gets no CPU (a starved machine): it reads nothing, and at the
         end of the span reads what waited, late. ``compiled``: the gateway's codec
         reads and writes the loop's frames in compiled code (False: the Python path)."""
@@ -65,7 +66,10 @@ class SimRig:
         self.clock = SimClock()
         self.plant_bus = can.Bus(interface="virtual", channel=channel)
         self.gateway_bus = can.Bus(interface="virtual", channel=channel)
-        self.emulator = Emulator(self.plant_bus, PlantCodec(load_plant_dbc(dbc)),
+        # A profile without a bridge: the emulator speaks the profile's frames itself.
+        plant_codec = ProfileCodec(profile) if profile is not None and bridge is None \
+            else PlantCodec(load_plant_dbc(dbc))
+        self.emulator = Emulator(self.plant_bus, plant_codec,
                                  make_plant(sensing, seed, params),
                                  EmulatorOptions(mode="realtime"), clock=self.clock,
                                  faults=Scenario(tuple(faults), seed), stamp_clock=self.clock)

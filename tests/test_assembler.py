@@ -74,3 +74,43 @@ def test_duplicates_losses_and_a_wrapped_counter():
     (s,) = sample(9, 2 * T + 40 * T)  # 40 periods of silence: the counter wrapped
     assert (s.k, s.steps) == (43, 40)
     assert counts["duplicate_samples"] == 2 and events == ["samples_lost", "samples_lost"]
+
+
+def test_a_counter_shift_between_the_messages_is_learned_from_frames_sent_together():
+    """The Encoder's counter 4 ahead of the Pressures' from sample 1 on (skip_counter on
+    it alone): the pairing learns the difference from frames that come back to back,
+    on the third such pair, numbers by the Encoder's counter, and ages held pressures
+    by the new difference."""
+    a, counts, events = make()
+
+    def period(k, ce, cp=None):  # the Encoder frame, then its Pressures frame 20 us on
+        out = a.encoder(F(ce, f"e{k}"), k * T)
+        return out if cp is None else out + a.pressures(F(cp, f"p{k}"), k * T + 2e-5)
+
+    assert [s.k for s in period(0, 0, 0)] == [0]
+    assert period(1, 5, 1) == [] and period(2, 6, 2) == []
+    (s,) = period(3, 7, 3)  # the third pair 12 apart: the pairing's from now on
+    assert (s.encoder.name, s.pressures.name, s.k, s.steps, s.held) == ("e3", "p3", 7, 7, False)
+    assert a.offset == 12 and events == ["pairing_realigned", "samples_lost"]
+    assert counts["pairing_realigned"] == 1 and counts["samples_lost"] == 6
+    assert counts["incomplete_samples"] == 4  # periods 1 and 2, each frame of them
+    assert [s.k for s in period(4, 8, 4)] == [8]
+    assert period(5, 9) == []  # its pressures lost: the last ones, one sample old
+    (held, s) = period(6, 10, 6)
+    assert (held.encoder.name, held.pressures.name, held.held, held.k) == ("e5", "p4", True, 9)
+    assert (s.encoder.name, s.pressures.name, s.k, s.held) == ("e6", "p6", 10, False)
+
+
+def test_lost_frames_are_not_taken_for_a_shift():
+    """An Encoder frame lost: its Pressures frame and the next period's Encoder frame are
+    a period apart, not a pair sent together, however often it happens."""
+    a, counts, _ = make()
+    ks = []
+    for k in range(40):
+        if k % 2 == 0:  # every other Encoder frame lost
+            a.pressures(F(k % 16), k * T + 2e-5)
+        else:
+            a.encoder(F(k % 16), k * T)
+            ks += [s.k for s in a.pressures(F(k % 16), k * T + 2e-5)]
+    assert ks == list(range(0, 39, 2)) and a.offset == 0  # k from sample 1
+    assert counts["pairing_realigned"] == 0 and counts["samples_lost"] == 19

@@ -197,8 +197,9 @@ def layouts(draw):
         lo, hi = ends if dbc_range == (0, 0) else dbc_range
         keys["neutral"] = round(draw(st.floats(lo - 1, hi + 1, allow_nan=False)), 3)
         if draw(st.booleans()):
-            keys["min"] = round(draw(st.floats(lo - 1, keys["neutral"], allow_nan=False)), 3)
-            keys["max"] = round(draw(st.floats(keys["neutral"], hi + 1, allow_nan=False)), 3)
+            n = keys["neutral"]  # (rounded: it may lie just outside lo - 1 .. hi + 1)
+            keys["min"] = round(draw(st.floats(min(lo - 1, n), n, allow_nan=False)), 3)
+            keys["max"] = round(draw(st.floats(n, max(hi + 1, n), allow_nan=False)), 3)
     else:
         keys["scale"] = draw(st.sampled_from([1.0, 2.0, 0.1, -1.0, 10.0]))
         keys["offset"] = draw(st.sampled_from([0.0, -50.0, 5.0, -5.0]))
@@ -227,7 +228,7 @@ def test_a_command_never_leaves_wrapped_or_sign_flipped(layout, commands):
     except ConfigError as exc:
         text = str(exc)
         assert text.startswith(f"{FAKE}: [outputs] valve_command") and "\n" not in text
-        if "carries" in text:
+        if "carries" in text or "steps of" in text:
             assert "ValveSetpoint.Setpoint" in text and "command_full_scale_v" in text
         event("refused")
         return

@@ -600,3 +600,32 @@ def test_j1939_machine_tracks_as_simulate_between_two_processes(tmp_path):
     assert e_can <= 1.5 * e_sim
     ids = {line.split()[2].split("#")[0] for line in capture.read_text().splitlines()}
     assert {"0CFE3080", "0CFE1030", "0CFF4040", "0CFF4141", "18EEFF80"} <= ids
+
+
+def test_a_machine_profile_on_29_bit_ids_between_two_processes(tmp_path):
+    """The emulator speaks a machine's own frames (``plant-emulator run --profile``: the
+    example machine on 29-bit IDs, a SYNC, its own units and counters) to ``gateway
+    run --profile`` on real SocketCAN, through the kernel's receive filters in the
+    29-bit frame format: the loop tracks as simulate does on the project's frames."""
+    import sys as _sys
+
+    _sys.path.insert(0, str(Path(__file__).parent))
+    from test_command_mapping import EXT, extended_files
+
+    duration = 3.0
+    profile = extended_files(tmp_path)
+    rep, capture = lockstep_pair(tmp_path, duration,
+                                 ("--profile", str(profile), "--plant-lockstep"),
+                                 ("--profile", str(profile)))
+    loop = rep["loop"]
+    assert rep["plant_clock"] == "lockstep" and loop["cycles"] == 3000, loop
+    assert loop["safe_state_entries"] == 0 and loop["unknown_frames"] == 0, loop
+    frames = list(can.LogReader(str(capture)))
+    ids = {m.arbitration_id for m in frames if m.is_extended_id}
+    assert {EXT | 0x080, EXT | 394, EXT | 650, EXT | 523} <= ids  # SYNC, sensors, setpoint
+    assert not [m for m in frames if not m.is_extended_id]
+    sim = simulate(load_config(), "diarc", make_plant("dbc", 0), duration, "dbc")
+    e_sim = float(np.nanmax(np.abs(sim.error_rad)))
+    print(f"max |e|: machine profile on 29-bit IDs over vcan0 "
+          f"{rep['tracking']['max_abs_error_rad']:.4e} rad, simulate {e_sim:.4e} rad")
+    assert rep["tracking"]["max_abs_error_rad"] <= 2.0 * e_sim

@@ -1,8 +1,11 @@
 """The run's verdict: healthy, a fault, or CPU starvation named from the order of events."""
 
+import threading
+
 import numpy as np
 import pytest
 
+from gateway.node import GatewayOptions
 from gateway.plots import not_in_control
 from gateway.verdict import Cause, verdict
 from plant_emulator.faults import Fault
@@ -169,3 +172,132 @@ def test_status_frames_carry_the_misses_and_compute_time_of_their_period_only():
                                  decode_choices=False)
     assert (status["SafeStateEntries"], status["DeadlineMisses"]) == (255, 255)
     assert status["ComputeTimeMax"] == pytest.approx(0.065535)
+
+
+# -- the verdict computed from what happened: in control, stopped early -----------------
+
+def test_a_loop_that_never_left_init_is_never_in_control_not_healthy():
+    """An angle out of range for the whole run: every sample implausible, the loop never
+    in control. It read "healthy: 0 deadline misses, no safe state"."""
+    rig = SimRig((Fault("out_of_range", "angle", 0.0, 1e9, value=3.0),))
+    try:
+        report = rig.run(1.0).report()
+    finally:
+        rig.close()
+    loop = report["loop"]
+    assert set(rig.modes(0.0, 1.0)) == {"init"}
+    assert loop["cycles"] == 1000 and loop["cycles_in_control"] == 0
+    assert loop["first_in_control_s"] is None and not loop["in_control_at_end"]
+    assert loop["safe_state_entries"] == 0  # (init is not a safe-state entry)
+    v = verdict(report)
+    assert v.cause is Cause.NEVER_IN_CONTROL and not v.healthy
+    assert v.line == ("never in control: none of 1000 samples taken in control: "
+                      "implausible_samples.range 1000")
+    # In control only from 0.3 s: not healthy either, and the counter named.
+    rig = SimRig((Fault("out_of_range", "angle", 0.0, 0.3, value=3.0),))
+    try:
+        report = rig.run(1.0).report()
+    finally:
+        rig.close()
+    v = verdict(report)
+    assert report["loop"]["first_in_control_s"] == pytest.approx(0.301)  # (0.3: a jump)
+    assert v.cause is Cause.FAULT and v.line == (
+        "fault: 301 of 1000 cycles out of control, not before 0.30 s: "
+        "implausible_samples.range 300, implausible_samples.jump 1 (the timing before it "
+        "was clean)")
+
+
+class LoopBus:
+    """The gateway's bus for :meth:`GatewayNode.run` itself in simulated time: ``recv``
+    hands over what the emulator sent at its period's start; with nothing waiting the
+    time runs on by the timeout, and at each period's start the emulator takes what the
+    gateway answered, advances and sends. ``interrupt_at_s``: the stop event set then
+    (SIGINT); ``plant_dies_at_s``: from then the emulator sends nothing (killed)."""
+
+    def __init__(self, rig, stop, interrupt_at_s=None, plant_dies_at_s=None):
+        self.rig, self.stop = rig, stop
+        self.interrupt_at_s, self.plant_dies_at_s = interrupt_at_s, plant_dies_at_s
+        self.waiting = []
+        self.next_t = 0.0
+        self.periods = 0
+
+    def send(self, msg, timeout=None):
+        self.rig.gateway_bus.send(msg, timeout)
+
+    def recv(self, timeout=None):
+        clock = self.rig.clock
+        if not self.waiting and timeout and clock.t + timeout >= self.next_t:
+            clock.t = self.next_t
+            self._period()
+        if self.waiting:
+            msg = self.waiting.pop(0)
+            clock.t = max(clock.t, msg.timestamp) + COMPUTE_S
+            return msg
+        clock.t += timeout or 0.0
+        return None
+
+    def _period(self):
+        rig, em, t = self.rig, self.rig.emulator, self.next_t
+        self.next_t += rig.period_s
+        if self.interrupt_at_s is not None and t >= self.interrupt_at_s:
+            self.stop.set()
+        if self.plant_dies_at_s is not None and t >= self.plant_dies_at_s:
+            return
+        if self.periods:
+            while (m := rig.plant_bus.recv(timeout=0)) is not None:
+                m.timestamp = t
+                em.on_message(m)
+            em.advance()
+        self.periods += 1
+        em.send_samples()
+        while (m := rig.gateway_bus.recv(timeout=0)) is not None:
+            m.timestamp = t + 50e-6
+            self.waiting.append(m)
+
+
+def _run_loop(duration_s=20.0, **kw):
+    """A rig's gateway through its own run loop (``LoopBus``): the rig and the report."""
+    rig = SimRig(options=GatewayOptions(duration_s=duration_s))
+    stop = threading.Event()
+    rig.node.bus = LoopBus(rig, stop, **kw)
+    try:
+        report = rig.node.run(stop)
+    finally:
+        rig.close()
+    return rig, report
+
+
+def test_an_interrupted_run_says_so_with_its_own_duration():
+    """SIGINT at 0.67 s of a 20 s run: the report said duration_s 20.0 and nothing of
+    the interrupt, and the verdict blamed the CPU."""
+    rig, report = _run_loop(interrupt_at_s=0.67)
+    assert report["interrupted"] is True and report["stopped_early"] == "interrupted"
+    assert report["error"] is None
+    assert report["duration_s"] == pytest.approx(0.67, abs=2e-3)
+    assert report["duration_requested_s"] == 20.0
+    assert report["loop"]["first_events_s"]["interrupted"] == pytest.approx(0.67, abs=2e-3)
+    v = verdict(report)
+    assert v.cause is Cause.INTERRUPTED
+    assert v.line.startswith("interrupted at 0.67 s of 20 s (SIGINT or SIGTERM); "
+                             "before it: healthy: max |e|"), v.line
+    # A run of its whole duration is not interrupted, driven the same way.
+    rig, report = _run_loop(duration_s=0.3)
+    assert report["interrupted"] is False and report["duration_s"] == pytest.approx(0.3)
+    assert verdict(report).healthy
+
+
+def test_a_plant_killed_in_realtime_mode_is_named_before_any_cpu_starvation():
+    """The plant killed at 1.0 s: stale frames, the safe state, the give-up 5 s later.
+    The verdict led with CPU starvation (stale frames before the safe state)."""
+    rig, report = _run_loop(plant_dies_at_s=1.0)
+    assert report["plant_clock"] == "realtime"
+    assert report["error"].startswith("no sensor sample for 5.0 s")
+    assert report["stopped_early"] == "plant_gone" and not report["interrupted"]
+    assert report["duration_s"] == pytest.approx(1.0, abs=2e-3)
+    first = report["loop"]["first_events_s"]
+    assert first["stale"] <= first["safe_state"] < first["error"]  # what misled it
+    v = verdict(report)
+    assert v.cause is Cause.PLANT_GONE
+    assert v.line.startswith("plant gone: no fresh sensor frame after 1.00 s, then "
+                             "stopped: no sensor sample for 5.0 s"), v.line
+    assert v.line.endswith("(the run was clean before it)") and "cpu" not in v.line
