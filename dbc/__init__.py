@@ -276,6 +276,10 @@ def read_dbc(path: str | Path, error: type[Exception], strict: bool = True):
     finally:
         logger.removeFilter(quiet)
     why = _duplicates(db)
+    if why is not None and not strict:  # a user's DBC: the profile's own are checked
+        logging.getLogger(__name__).warning("warning: %s: %s (cantools keeps the last)",
+                                            path, why)
+        why = None
     for m in db.messages:
         if why is not None:
             break

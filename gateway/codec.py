@@ -546,7 +546,9 @@ class GatewayCodec:
         self.stop_request = opt("StopRequest")
         self.sync = opt(p.sync) if p.sync else None
         self._sync_count = 0
-        self._layouts = {msg.frame_id: FrameLayout(msg) for msg in db.messages}
+        # (not a message with a signal no codec carries: a profile maps none such)
+        self._layouts = {msg.frame_id: FrameLayout(msg) for msg in db.messages
+                         if signal_problem(msg) is None}
         #: The DBC's 29-bit IDs (the others are 11-bit ones).
         self.extended_ids = frozenset(msg.frame_id for msg in db.messages
                                       if msg.is_extended_frame)

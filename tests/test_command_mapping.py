@@ -272,6 +272,11 @@ def test_a_broken_message_the_profile_does_not_use_is_a_warning(caplog, tmp_path
     with caplog.at_level("WARNING"):
         assert load_profile(tmp_path / "m.toml").name.startswith("example machine")
     assert "Lights" in caplog.text
+    # One with a signal no codec can carry (a factor of 0), not mapped: named, and the
+    # codec is built all the same.
+    p = load(machine_dbc(extra='BO_ 1001 Lamp: 2 VALVE\n SG_ Beam : 0|8@1+ (0,0) [0|0] "" X\n'))
+    assert "message Lamp (not used by the profile): signal Beam: factor 0" in p.warnings[0]
+    assert GatewayCodec(p.db, p).command_as_sent(5.0) == pytest.approx(5.0)
     # A broken message the profile maps is refused, naming it.
     bad = machine_dbc(replace=(' SG_ DeviceState : 16|8@1+', ' SG_ DeviceState : 8|8@1+'))
     text = refusal(bad)
