@@ -624,9 +624,13 @@ class ProfileCodec:
         for name, x in values.items():
             out[name] = holds[name](x)
         n = self._count[fid] = self._count.get(fid, -1) + 1
-        data = msg.encode(out, scaling=True, strict=False)
         spec = self._counter_sig.get(fid)
-        return self.protect(fid, data, n) if spec is not None else data
+        if spec is not None:  # the alive counter in the one encode (E2E: then its CRC)
+            out[spec[0]] = n % (1 << spec[1])
+        data = msg.encode(out, scaling=True, strict=False)
+        if spec is not None and spec[0] == e2e.counter_signal(msg.name):
+            return self.e2e.protect(fid, bytearray(data), n)
+        return data
 
     def _put(self, values: dict, quantity: str, si: float | None) -> None:
         sm = self.profile.inputs.get(quantity)
