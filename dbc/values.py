@@ -66,6 +66,7 @@ class FaultFlag(IntFlag):
     BUS_ERROR = 1 << 10  # send or receive errors on the bus
     VALVE_LOST = 1 << 11  # a CANopen valve's heartbeat late, or not OPERATIONAL
     CPU_STARVED = 1 << 12  # a sample read more than half a period after it arrived
+    PRESSURE_OFFSET = 1 << 13  # a chamber pressure reading stepped: its offset taken out
 
 
 #: The flags that report events since the last status frame.
@@ -88,6 +89,7 @@ FAULT_WORDS = {
     FaultFlag.BUS_ERROR: "bus error",
     FaultFlag.VALVE_LOST: "valve lost",
     FaultFlag.CPU_STARVED: "CPU starved",
+    FaultFlag.PRESSURE_OFFSET: "pressure offset taken out",
 }
 
 

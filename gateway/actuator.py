@@ -52,18 +52,28 @@ def _fp(dp: float, pcr2: float) -> float:  # pragma: no cover - compiled
 
 
 @njit(cache=True)
+def chamber_roots(c: np.ndarray, positive: bool, p1: float, p2: float,
+                  supply_pa: float) -> tuple:  # pragma: no cover - compiled
+    """``(r1, r2)`` (sqrt(Pa)): each metering edge's regularised root of its pressure
+    drop for that sign of the spool, so that ``Q1 = kq xv r1`` flows into chamber A and
+    ``Q2 = kq xv r2`` out of chamber B (paper eq. (5)). Positive: supply to A, B to tank.
+    """
+    if positive:
+        return _fp(supply_pa - p1, c[_PCR2]), _fp(p2 - c[_PT], c[_PCR2])
+    return _fp(p1 - c[_PT], c[_PCR2]), _fp(supply_pa - p2, c[_PCR2])
+
+
+@njit(cache=True)
 def flow_map(c: np.ndarray, positive: bool, p1: float, p2: float, v1: float, v2: float,
              supply_pa: float) -> float:  # pragma: no cover - compiled
     """``g`` (m^2 / (s V)) such that the load flow is ``QL = kq u g`` for that sign of ``u``.
 
-    ``QL = S1 Q1 / V1 + S2 Q2 / V2`` with paper eq. (5) and the regularised root;
-    ``c`` is :attr:`Actuator.constants`, pressures in Pa, volumes in m^3.
+    ``QL = S1 Q1 / V1 + S2 Q2 / V2`` with paper eq. (5) and the regularised root
+    (:func:`chamber_roots`); ``c`` is :attr:`Actuator.constants`, pressures in Pa,
+    volumes in m^3.
     """
-    if positive:
-        return c[_S1] * _fp(supply_pa - p1, c[_PCR2]) / v1 + \
-            c[_S2] * _fp(p2 - c[_PT], c[_PCR2]) / v2
-    return c[_S1] * _fp(p1 - c[_PT], c[_PCR2]) / v1 + \
-        c[_S2] * _fp(supply_pa - p2, c[_PCR2]) / v2
+    r1, r2 = chamber_roots(c, positive, p1, p2, supply_pa)
+    return c[_S1] * r1 / v1 + c[_S2] * r2 / v2
 
 
 @njit(cache=True)
@@ -220,6 +230,11 @@ class SpoolModel:
             return self._u
         xi = self._xi  # xi_k .. xi_(k+n-1); N(z) xi_k = b1 xi_(k+n-1) + ... + bn xi_k
         return float(sum(b * x for b, x in zip(self._b, reversed(xi))))
+
+    def start_v(self, held_v: float) -> float:
+        """The spool position (V) at the start of the period now ending, over which
+        ``held_v`` (V) was held: the position now, or (an instant valve) ``held_v``."""
+        return held_v if self.order == 0 else self.position_v
 
     def command(self, spool_wanted_v: float) -> float:
         """The command (V, saturated) that makes the modelled spool answer

@@ -198,16 +198,20 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     controllers = [c.strip() for c in args.controller.split(",") if c.strip()]
     if not controllers:
         raise GatewayError("--controller names no controller")
-    runs = []
+    runs, injected = [], []
     for name in controllers:
-        plant = make_plant(factory, args.sensing, args.seed, args.plant_params, args.scenario)
+        plant = make_plant(factory, args.sensing, args.seed, args.plant_params, args.faults)
         bar = _progress(f"{name:6s}")
         run = simulate(cfg, name, plant, args.duration, args.sensing, bar)
         if bar is not None:
             bar(1.0)
             sys.stderr.write("\n")
         runs.append(run)
-    summaries = [{**r.summary(), "config": config} for r in runs]
+        # What the plant says it injected (samples in force per fault), if it says.
+        counts = getattr(plant, "faults_injected", None) if args.faults else None
+        injected.append({"faults_injected": dict(counts)} if isinstance(counts, dict) else {})
+    summaries = [{**r.summary(), "config": config, **faults}
+                 for r, faults in zip(runs, injected)]
     print(f"config {config}, plant {args.plant_params or 'default'}")
     for s in summaries:
         tr, par = s["tracking"], s["parameters"]
@@ -229,6 +233,13 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
             print("       final estimate error: " + ", ".join(cells))
         if par.get("changes_detected"):
             print(f"       parameter changes seen by the estimator: {par['changes_detected']}")
+        if any((s.get("sensor_steps") or {}).values()):
+            print("       pressure readings stepping (offsets taken out, learning held): "
+                  + ", ".join(f"{k} {n}" for k, n in s["sensor_steps"].items() if n)
+                  + f", first at {s['first_sensor_step_s']:.3f} s")
+        if "faults_injected" in s:
+            print("       faults injected (samples in force): " + (", ".join(
+                f"{label} {n}" for label, n in s["faults_injected"].items()) or "none"))
     if args.json:
         doc = summaries[0] if len(summaries) == 1 else summaries
         Path(args.json).parent.mkdir(parents=True, exist_ok=True)
@@ -644,9 +655,13 @@ def build_parser() -> argparse.ArgumentParser:
                         "as --plant-params if there is one, e.g. realistic, else default)")
     p.add_argument("--plant-params", default=None,
                    help="plant TOML file or preset name, passed to the plant factory")
-    p.add_argument("--scenario", default=None,
-                   help="scenario TOML with scheduled plant changes (payload, load_torque), "
-                        "passed to the plant factory")
+    p.add_argument("--faults", "--scenario", dest="faults", default=None, metavar="FILE",
+                   help="fault scenario TOML, the file plant-emulator run --faults takes, "
+                        "passed to the plant factory; the project's plant applies at its "
+                        "sample time the sensor faults (stuck, offset, noise, out_of_range), "
+                        "stuck_spool, ignore_commands, supply_drop and the scheduled plant "
+                        "changes (payload, load_torque), and refuses the faults about frames, "
+                        "which need a bus (--scenario: the same option)")
     p.add_argument("--plant", default=DEFAULT_PLANT,
                    help=f"plant factory as module:callable (default: {DEFAULT_PLANT})")
     p.add_argument("--json", help="write the result as JSON to this file")

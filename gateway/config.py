@@ -206,6 +206,9 @@ class SupervisionConfig:
     stuck_samples: float = _key()  # the angle unchanged this many samples ...
     stuck_command_v: float = _key()  # ... while |u| is at least this: stuck encoder
     stuck_travel_rad: float = _key()  # a pressure unchanged while the boom moved this
+    pressure_step_min_pa: float = _key(">= 0")  # a reading stepping at least this much ...
+    pressure_step_sigmas: float = _key()  # ... this many sigmas against the flow model:
+    #                                        an offset, taken out (0 Pa: no such check)
     supply_low_fraction: float = _key()  # below this x nominal: degraded (flag, model uses it)
     supply_min_fraction: float = _key()  # below this x nominal: safe state
     valve_response_s: float = _key()  # the spool lies among the commands of this long ...

@@ -7,7 +7,9 @@ written here once:
 
 1. :meth:`ControlCycle.sense`: the plausibility checks (range, jump, stuck), the supply
    check and the valve map's supply pressure, then the state estimate (observer, and the
-   estimator's filters across samples lost on the bus): every sample, in every mode.
+   estimator's filters across samples lost on the bus) on the chamber pressures less any
+   offset a step against the flow model showed (:class:`~gateway.supervision.
+   PressureSteps`): every sample, in every mode.
 2. :meth:`ControlCycle.supervise`: health into the gateway mode (RUN, SAFE with
    hysteresis on the way back).
 3. :meth:`ControlCycle.step` (online): the reference (which advances only while in
@@ -24,8 +26,11 @@ What went out to the valve is booked by the caller (:meth:`ControlCycle.sent`, a
 
 from __future__ import annotations
 
+import math
 from dataclasses import replace
 from typing import Callable, NamedTuple
+
+import numpy as np
 
 from hydraulic_hil_dbc.values import CommandMode, GatewayMode
 
@@ -33,13 +38,35 @@ from .actuator import Actuator
 from .config import GatewayConfig, tuning
 from .controller import CONTROLLERS, StateEstimate
 from .measurement import Measurement, SampleFeed, StateObserver
-from .supervision import CommandLimits, SampleChecks, Supervisor
+from .supervision import CommandLimits, PressureSteps, SampleChecks, Supervisor, suspect_free
 from .timing import MAX_DELTA_COUNTER
 from .trajectory import PointToPoint, Reference, resume
 
 #: Healthy samples in a row before the loop leaves a safe state (``gateway run
 #: --recover-cycles``).
 RECOVER_CYCLES = 20
+#: A ramp onto the reference asks at most this share of the speed the valve's flow can
+#: give (:func:`flow_limited_speed_rad_s`); the rest is the law's, to correct with.
+RAMP_SPEED_SHARE = 0.5
+#: The boom further than this from the reference when the loop first takes control
+#: (rad): it joins the reference along a ramp, as after a safe state, instead of the
+#: law pulling it there at once (0.63 rad off: DARC never recovered).
+START_RAMP_MIN_OFFSET_RAD = 0.01
+#: The septic's largest slope, ``max s'(tau) = 35/16``: a ramp of ``r`` s over an offset
+#: ``x`` moves at most ``35/16 x / r``.
+_SEPTIC_PEAK = 35.0 / 16.0
+
+
+def flow_limited_speed_rad_s(cfg: GatewayConfig) -> float:
+    """The joint's speed (rad/s) at the full command (``[safety] command_limit_v``),
+    extending (the larger area, the slower way), with half the supply across the
+    metering edge, at the linkage's largest ``Jx`` over ``[safety]``'s range: what a
+    ramp onto the reference is sized by (the valve map's model, no load)."""
+    act = Actuator(cfg.actuator)
+    lo, hi = cfg.safety.angle_min_rad, cfg.safety.angle_max_rad
+    jx = max(act.kinematics(float(q)).jx for q in np.linspace(lo, hi, 33))
+    flow = act.kq * cfg.safety.command_limit_v * math.sqrt(0.5 * cfg.actuator.supply_pressure_pa)
+    return flow / (act.s1 * jx)
 
 
 # The records of a cycle are named tuples, as the measurement is: immutable as frozen
@@ -51,6 +78,7 @@ class Sensed(NamedTuple):
     supply_low: bool  # below [supervision] supply_low_fraction: the valve map uses it
     supply_too_low: bool  # below supply_min_fraction: out of control
     state: StateEstimate | None  # None: implausible (not fed to observer or estimator)
+    stepped: str | None = None  # the pressure reading found stepping now (its offset out)
 
 
 class CycleOutput(NamedTuple):
@@ -105,6 +133,7 @@ class ControlCycle:
         self.limits = CommandLimits(cfg.safety)
         self.checks = SampleChecks(cfg.supervision, cfg.actuator.supply_pressure_pa,
                                    cfg.actuator.tank_pressure_pa, self.period_s)
+        self.pressure = PressureSteps(cfg.supervision, self.period_s)
         self._as_sent = as_sent
         #: The last command that went out to the valve (V): the stuck-angle check's.
         self.last_command_v = 0.0
@@ -112,23 +141,54 @@ class ControlCycle:
         self._armed_t: float | None = None  # sample time of the first cycle in control
         self._t_ref = 0.0  # time along the reference trajectory (s)
         self._t_last = 0.0  # sample time of the last cycle (s)
-        self._resume_from: tuple[float, float, float] | None = None  # ramp after safe
+        # The ramp onto the reference: (sample time it began, reference time, offset,
+        # length), after a safe state or at the start.
+        self._resume_from: tuple[float, float, float, float] | None = None
+        self._ramp_speed = RAMP_SPEED_SHARE * flow_limited_speed_rad_s(cfg)
+        #: Periods since the last sample fed to the observer and the estimator (those
+        #: in between were implausible): the gap :class:`SampleFeed` bridges or restarts.
+        self._unfed = 0
 
     # -- every sample ----------------------------------------------------------------
     def sense(self, s: Measurement) -> Sensed:
         """Check the sample, set the valve map's supply, estimate the state.
 
         The supply the valve map uses is the measured one only while it is low; a
-        nominal supply is taken as it is configured (transmitters drift).
+        nominal supply is taken as it is configured (transmitters drift). The checks
+        judge the readings as they came; the state has the chamber pressures less the
+        offsets :class:`~gateway.supervision.PressureSteps` found, this sample's step
+        included. The estimator learns only while no sensor is suspect
+        (:func:`~gateway.supervision.suspect_free`). Samples not fed (implausible) are
+        a gap the next one bridges, or restarts the filters after, as one lost on the
+        bus.
         """
         nominal = self.cfg.actuator.supply_pressure_pa
         ps = s.pressure_supply_pa
-        why = self.checks.sample(s.angle_rad, s.pressure_a_pa, s.pressure_b_pa,
-                                 nominal if ps is None else ps, s.steps, self.last_command_v)
+        p1, p2 = s.pressure_a_pa, s.pressure_b_pa
+        why = self.checks.sample(s.angle_rad, p1, p2, nominal if ps is None else ps,
+                                 s.steps, self.last_command_v)
         low, too_low = (False, False) if ps is None else self.checks.supply(ps)
         self.actuator.supply_pressure_pa = ps if low else nominal
-        x = None if why is not None else self.feed.state(s, s.steps, self._accel)
-        return Sensed(why, low, too_low, x)
+        if why is not None:
+            self.pressure.gap()
+            self._unfed += s.steps
+            return Sensed(why, low, too_low, None)
+        steps, self._unfed = s.steps + self._unfed, 0
+        off_a, off_b = self.pressure.offsets_pa
+        m = s if not (off_a or off_b) else s._replace(pressure_a_pa=p1 - off_a,
+                                                      pressure_b_pa=p2 - off_b)
+        x = self.feed.state(m, steps, self._accel)
+        stepped, p1c, p2c = self.pressure.check(
+            self.actuator.constants, p1, p2, x.angle_rad,
+            self.controller.spool.start_v(self.controller._u_held),
+            float(self.controller.theta[5]),
+            self.actuator.supply_pressure_pa, steps)
+        if stepped is not None:
+            x = self.feed.corrected(p1c, p2c)
+        estimator = getattr(self.controller, "estimator", None)
+        if estimator is not None:
+            estimator.learning = suspect_free(self.pressure.pc, self.checks.angle_unchanged)
+        return Sensed(why, low, too_low, x, stepped)
 
     def supervise(self, healthy: bool) -> tuple[GatewayMode, bool, bool]:
         """``(mode, entered_safe, was_run)`` after this judgement of the loop's health."""
@@ -165,14 +225,24 @@ class ControlCycle:
 
     def _reference(self, t_s: float, mode: GatewayMode, was_run: bool,
                    angle_rad: float) -> Reference:
-        """The reference at sample time ``t_s``: it advances only while in control."""
-        if mode == GatewayMode.RUN and not was_run and self.supervisor.safe_entries:
-            # Back from a safe state with the boom at rest: ramp onto the reference.
+        """The reference at sample time ``t_s``: it advances only while in control.
+
+        Where the loop takes control, back from a safe state or at the start with the
+        boom more than :data:`START_RAMP_MIN_OFFSET_RAD` away, the reference starts
+        where the boom stands and joins the cycle along a septic ramp
+        (:func:`~gateway.trajectory.resume`) of ``[supervision] resume_ramp_s``, or
+        longer where the offset needs it: at most :data:`RAMP_SPEED_SHARE` of the
+        valve's flow-limited speed (a 0.63 rad offset: 2 s on the default boom).
+        """
+        if mode == GatewayMode.RUN and not was_run:
             paused = self.trajectory.at(self._t_ref)
-            self._resume_from = (t_s, self._t_ref, angle_rad - paused.angle_rad)
+            offset = angle_rad - paused.angle_rad
+            if self.supervisor.safe_entries or abs(offset) > START_RAMP_MIN_OFFSET_RAD:
+                ramp = max(self.cfg.supervision.resume_ramp_s,
+                           _SEPTIC_PEAK * abs(offset) / self._ramp_speed)
+                self._resume_from = (t_s, self._t_ref, offset, ramp)
         if mode == GatewayMode.RUN and self._resume_from is not None:
-            t_resumed, tau0, offset = self._resume_from
-            ramp = self.cfg.supervision.resume_ramp_s
+            t_resumed, tau0, offset, ramp = self._resume_from
             ref, self._t_ref = resume(self.trajectory.at, tau0, offset, ramp, t_s - t_resumed)
             if t_s - t_resumed >= ramp:
                 self._resume_from = None

@@ -124,7 +124,7 @@ def _detect_change(det, cd, e1, tau1) -> bool:  # pragma: no cover - compiled
 
 
 def regression_step_numpy(x0, x1, c, y1, y2, p1, q1, p2, q2, theta, g1, g2, tmin, tmax,
-                          phi1, phi2, tau, det, cd) -> bool:
+                          phi1, phi2, tau, det, cd, learn=True) -> bool:
     """One period of the filters, auxiliary matrices and adaptation law, in place.
 
     The plain numpy statement of the algorithm; :func:`regression_step` is the same
@@ -135,8 +135,9 @@ def regression_step_numpy(x0, x1, c, y1, y2, p1, q1, p2, q2, theta, g1, g2, tmin
     data no longer say where the parameters are (they would pull the estimates of the
     new ones away, to their bounds), only how sure the estimator is of each direction,
     so that the new data move the estimates they excite and the rest stay. Through the
-    blank after it the force block takes no data and holds ``theta1``. Returns whether
-    it re-anchored.
+    blank after it the force block takes no data and holds ``theta1``. With ``learn``
+    False (a sensor suspect) only the filters run: ``P``, ``Q``, ``theta_hat`` and the
+    change detector hold. Returns whether it re-anchored.
     """
     a, b0, b1, k, decay, gain = c
     y1_old = y1.copy()
@@ -152,6 +153,8 @@ def regression_step_numpy(x0, x1, c, y1, y2, p1, q1, p2, q2, theta, g1, g2, tmin
     phi2[1] = -y2[_F2]
     phi2[2] = -y2[_F3]
     tau[1] = y2[_QL] - (y1[_LAM] - y2[_LAM]) / k            # H[QL - Jx f1 q']
+    if not learn:
+        return False
     reset = _detect_change(det, cd, tau[0] - float(phi1 @ theta[:N_MECH]), tau[0])
     if reset:  # keep what the old data say of I, f, Bf, re-anchored: W1 = 0, theta1 held
         keep = np.arange(N_MECH) < _KEEP_ON_CHANGE
@@ -170,7 +173,7 @@ def regression_step_numpy(x0, x1, c, y1, y2, p1, q1, p2, q2, theta, g1, g2, tmin
 
 @njit(cache=True)
 def regression_step(x0, x1, c, y1, y2, p1, q1, p2, q2, theta, g1, g2, tmin, tmax,
-                    phi1, phi2, tau, det, cd) -> bool:  # pragma: no cover - compiled
+                    phi1, phi2, tau, det, cd, learn) -> bool:  # pragma: no cover - compiled
     """:func:`regression_step_numpy`, compiled (about 2 us instead of 30 us)."""
     a, b0, b1, k, decay, gain = c[0], c[1], c[2], c[3], c[4], c[5]
     for i in range(x1.shape[0]):
@@ -187,6 +190,8 @@ def regression_step(x0, x1, c, y1, y2, p1, q1, p2, q2, theta, g1, g2, tmin, tmax
     phi2[1] = -y2[_F2]
     phi2[2] = -y2[_F3]
     tau[1] = y2[_QL] - (y1[_LAM] - y2[_LAM]) / k
+    if not learn:
+        return False
     e1 = tau[0]
     for i in range(phi1.shape[0]):
         e1 -= phi1[i] * theta[i]
@@ -239,14 +244,15 @@ def _block_update(p, q, phi, tau, decay, gain, theta, offset, g):  # pragma: no 
 
 @njit(cache=True)
 def update_step(st, c, act, q, w, p1, p2, spool_start, spool_end, supply_pa,
-                first) -> bool:  # pragma: no cover
+                first, learn) -> bool:  # pragma: no cover
     """:meth:`Estimator.update` compiled: the signals, then :func:`regression_step`.
 
     ``st`` is the state vector (see ``_LAYOUT``), ``c`` the filter constants then
     ``Gamma1 T``, ``Gamma2 T``, ``theta_min``, ``theta_max`` and the change detector's
     constants; ``act`` the actuator's :attr:`~gateway.actuator.Actuator.constants`; the
     rest as :meth:`Estimator.update` takes them, with the valve map's supply pressure
-    (Pa). Returns whether the change detector reset ``P1``, ``Q1``.
+    (Pa) and ``learn`` (False: the filters only, see :func:`regression_step_numpy`).
+    Returns whether the change detector reset ``P1``, ``Q1``.
     """
     jx, _, v1, v2 = kinematics(act, q)
     s1, s2 = act[0], act[1]  # areas S1, S2 (m^2)
@@ -277,7 +283,7 @@ def update_step(st, c, act, q, w, p1, p2, spool_start, spool_end, supply_pa,
                         st[_TH[0]:_TH[1]], c[6:6 + N_MECH], c[6 + N_MECH:g], c[g:g + N_THETA],
                         c[g + N_THETA:g + 2 * N_THETA],
                         st[_PHI1[0]:_PHI1[1]], st[_PHI2[0]:_PHI2[1]], st[_TAUS[0]:_TAUS[1]],
-                        st[_DET[0]:_DET[1]], c[g + 2 * N_THETA:g + 2 * N_THETA + 6])
+                        st[_DET[0]:_DET[1]], c[g + 2 * N_THETA:g + 2 * N_THETA + 6], learn)
     x[:] = x1
     prev[0], prev[1], prev[2], prev[3] = p1, p2, v1, v2
     return reset
@@ -326,11 +332,14 @@ class Estimator:
         self._det[2] = 1.0  # armed
         self._cd = self._c[6 + 3 * N_THETA:6 + 3 * N_THETA + 6]
         self._first = True  # the next sample starts the filters
+        #: False while a sensor is suspect (a pressure offset taken out): the filters
+        #: run, the estimates and what they rest on hold.
+        self.learning = True
         if compiled:  # compile (or load from numba's cache) now, not in the first period
             scratch = self._st.copy()
             for first in (True, False):
                 update_step(scratch, self._c, actuator.constants, 0.0, 0.0, 1.0, 1.0, 0.0,
-                            0.0, 2.0, first)
+                            0.0, 2.0, first, True)
 
     @property
     def tau1(self) -> float:
@@ -371,7 +380,7 @@ class Estimator:
         u0 = spool_end_v if spool_start_v is None else spool_start_v
         if self.compiled:
             if update_step(self._st, self._c, act.constants, q, w, p1, p2, u0, spool_end_v,
-                           act.supply_pressure_pa, first):
+                           act.supply_pressure_pa, first, self.learning):
                 self._count_change()
             return self.theta
         kin = act.kinematics(q)
@@ -386,7 +395,8 @@ class Estimator:
             if regression_step_numpy(
                     x0, x1, self._coef, self._y1, self._y2, self.p1, self.q1, self.p2,
                     self.q2, self.theta, self.gamma1, self.gamma2, self.theta_min,
-                    self.theta_max, self.phi1, self.phi2, self._tau, self._det, self._cd):
+                    self.theta_max, self.phi1, self.phi2, self._tau, self._det, self._cd,
+                    self.learning):
                 self._count_change()
         self._x[:] = x1
         self._prev[:] = (p1, p2, kin.v1, kin.v2)

@@ -7,7 +7,8 @@ node hands its samples to a :class:`SampleKernel` instead: the same steps compil
 into one call, and the command frame written in it, so that what is left in Python
 per sample is receiving the frames and sending one::
 
-    checks (range, jump, stuck; supply) -> observer -> supervisor (healthy) ->
+    checks (range, jump, stuck; supply) -> observer -> pressure steps (offsets out;
+    a step is the Python path's) -> supervisor (healthy) ->
     reference -> DIARC (spool model, estimator, law, fast compensation) ->
     soft limits -> the DBC's resolution -> ValveCommand bytes (counter, CRC)
 
@@ -48,6 +49,7 @@ from .controller import Diarc, backstepping_law
 from .cycle import ControlCycle
 from .estimator import _TH, update_step
 from .measurement import StateEstimate
+from .supervision import pressure_book, pressure_step, suspect_free
 from .trajectory import point_to_point
 
 # The state the kernel holds (float64): the observer's [q, v, b]; the last sample's
@@ -100,7 +102,7 @@ def _as_sent(k: np.ndarray, u: float) -> float:  # pragma: no cover - compiled
 
 @njit(cache=True)
 def sample_step(f, i, k, ring, est_st, est_c, act, law_act, gains, psi, spec, packing,
-                values, frame, out, t_s, q, w, has_w, p1, p2, ps, has_ps,
+                values, frame, out, pc, t_s, q, w, has_w, p1, p2, ps, has_ps,
                 counter):  # pragma: no cover - compiled
     """One steady sample, as :meth:`ControlCycle.step` and the node's command do it.
 
@@ -109,7 +111,9 @@ def sample_step(f, i, k, ring, est_st, est_c, act, law_act, gains, psi, spec, pa
     constants (shared); ``act``: the actuator's constants (the estimator's), ``law_act``,
     ``gains``, ``psi``: the control law's; ``spec``, ``packing``, ``values``, ``frame``:
     the valve command's layout (:meth:`gateway.codec.FrameLayout.packed`), a scratch
-    row and the frame written; ``out``: the outputs above. The sample: time ``t_s``
+    row and the frame written; ``out``: the outputs above; ``pc``: the pressure step
+    check's (:class:`gateway.supervision.PressureSteps`, shared: a step found is the
+    Python path's, the offsets in force are taken out here). The sample: time ``t_s``
     (s), angle ``q`` (rad), velocity ``w`` (rad/s; ``has_w`` False: none), chamber
     pressures ``p1``, ``p2`` and supply ``ps`` (Pa; ``has_ps`` False: none), its
     ``counter``. Returns :data:`REFUSED` with nothing changed, or the soft limit that
@@ -149,21 +153,37 @@ def sample_step(f, i, k, ring, est_st, est_c, act, law_act, gains, psi, spec, pa
         r = ps / k[K_SUPPLY] if math.isfinite(ps) else 0.0
         if r < k[K_LOW_FRAC] or r < k[K_MIN_FRAC]:
             return REFUSED
-    # -- taken: the checks' state
-    f[F_LAST_ANGLE], f[F_RAW_Q], f[F_RAW_P1], f[F_RAW_P2] = q, q, p1, p2
-    f[F_MOVED_P1], f[F_MOVED_P2] = moved1, moved2
-    i[I_ANGLE_SAME] = angle_same
-    # -- observer (StateObserver.update)
+    # -- observer (StateObserver.update), into locals
     if has_w:
-        f[F_OBS_Q], f[F_OBS_V], f[F_OBS_B] = q, w, 0.0
+        oq, ov, ob = q, w, 0.0
     else:
         acc = f[F_ACCEL] + f[F_OBS_B]
         q_pred = f[F_OBS_Q] + T * f[F_OBS_V] + 0.5 * T * T * acc
         v_pred = f[F_OBS_V] + T * acc
         e = q - q_pred
-        f[F_OBS_Q], f[F_OBS_V], f[F_OBS_B] = (q_pred + k[K_OBS0] * e, v_pred + k[K_OBS1] * e,
-                                               f[F_OBS_B] + k[K_OBS2] * e)
-    v = f[F_OBS_V]
+        oq, ov, ob = (q_pred + k[K_OBS0] * e, v_pred + k[K_OBS1] * e,
+                      f[F_OBS_B] + k[K_OBS2] * e)
+    # -- the pressure step check (PressureSteps.check): a step is the Python path's;
+    # the spool at the start of the period ending (SpoolModel.start_v)
+    order = int(k[K_ORDER])
+    if order == 0:
+        spool_start = f[F_U_HELD]
+    elif order == 1:
+        spool_start = 0.0 + k[K_B1] * f[F_XI0]
+    else:
+        spool_start = 0.0 + k[K_B1] * f[F_XI1] + k[K_B2] * f[F_XI0]
+    stepped, p1c, p2c, d, _, v1, v2 = pressure_step(
+        pc, act, p1, p2, q, spool_start, est_st[_TH[0] + 5], k[K_SUPPLY], 1)
+    if stepped != 0:
+        return REFUSED
+    # -- taken: the checks' state, the observer's, the pressure check's
+    pressure_book(pc, 0, p1, p2, p1c, p2c, d, 0.0, v1, v2, k[K_SUPPLY])
+    f[F_LAST_ANGLE], f[F_RAW_Q], f[F_RAW_P1], f[F_RAW_P2] = q, q, p1, p2
+    f[F_MOVED_P1], f[F_MOVED_P2] = moved1, moved2
+    i[I_ANGLE_SAME] = angle_same
+    f[F_OBS_Q], f[F_OBS_V], f[F_OBS_B] = oq, ov, ob
+    v = ov
+    p1, p2 = p1c, p2c
     f[F_X_Q], f[F_X_V], f[F_X_P1], f[F_X_P2] = q, v, p1, p2
     # -- supervisor: healthy, in control
     i[I_HEALTHY_RUN] += 1
@@ -173,7 +193,6 @@ def sample_step(f, i, k, ring, est_st, est_c, act, law_act, gains, psi, spec, pa
     qd, wd, ad, jd = point_to_point(k[K_LOW], k[K_SPAN], k[K_DWELL], k[K_MOVE],
                                     k[K_PERIOD], f[F_T_REF])
     # -- DIARC: the spool model over the period ending, the estimator, the law
-    order = int(k[K_ORDER])
     u_held = f[F_U_HELD]
     if order == 0:
         f[F_SPOOL_U] = u_held
@@ -193,8 +212,9 @@ def sample_step(f, i, k, ring, est_st, est_c, act, law_act, gains, psi, spec, pa
             new -= k[K_A2] * xi0
             f[F_XI0], f[F_XI1] = xi1, new
             end = 0.0 + k[K_B1] * new + k[K_B2] * xi1
+    learn = suspect_free(pc, angle_same)  # (ControlCycle.sense)
     out[O_RESET] = 1.0 if update_step(est_st, est_c, act, q, v, p1, p2, start, end,
-                                      k[K_SUPPLY], False) else 0.0
+                                      k[K_SUPPLY], False, learn) else 0.0
     theta = est_st[_TH[0]:_TH[1]]
     res = backstepping_law(law_act, gains, qd, wd, ad, jd, q, v, p1, p2, theta, f[F_DC1],
                            f[F_DC2], k[K_SUPPLY], psi)
@@ -257,7 +277,7 @@ def sample_step(f, i, k, ring, est_st, est_c, act, law_act, gains, psi, spec, pa
 
 @njit(cache=True)
 def pair_step(f, i, k, ring, est_st, est_c, act, law_act, gains, psi, spec, packing,
-              values, frame, out, r, e_spec, e_gains, p_spec, p_gains, read, data_e, data_p,
+              values, frame, out, pc, r, e_spec, e_gains, p_spec, p_gains, read, data_e, data_p,
               t_e, t_p, k_last, last_ce, last_cp, last_c,
               last_t):  # pragma: no cover - compiled
     """A steady sample from its two frames' bytes, as the node's receive path, the frame
@@ -297,7 +317,7 @@ def pair_step(f, i, k, ring, est_st, est_c, act, law_act, gains, psi, spec, pack
     ps = r[R_GS] * read[js] + r[R_BS] if js >= 0 else 0.0
     out[O_ANGLE] = q
     return sample_step(f, i, k, ring, est_st, est_c, act, law_act, gains, psi, spec,
-                       packing, values, frame, out, (k_last + 1) * r[R_T], q, w, has_w,
+                       packing, values, frame, out, pc, (k_last + 1) * r[R_T], q, w, has_w,
                        p1, p2, ps, js >= 0, c)
 
 
@@ -321,12 +341,12 @@ def _pointer_to(dtype: types.Type):
 
 
 _F64_AT, _I64_AT, _U8_AT = (_pointer_to(t) for t in (types.float64, types.int64, types.uint8))
-# Each slot's dtype and number of dimensions: sample_step's 15 arrays, then pair_step's
+# Each slot's dtype and number of dimensions: sample_step's 16 arrays, then pair_step's
 # 6 more.
 _SLOTS = ((np.float64, 1), (np.int64, 1)) + ((np.float64, 1),) * 8 + \
     ((np.int64, 2), (np.float64, 2), (np.float64, 1), (np.uint8, 1), (np.float64, 1),
-     (np.float64, 1), (np.int64, 2), (np.float64, 2), (np.int64, 2), (np.float64, 2),
-     (np.float64, 1))
+     (np.float64, 1), (np.float64, 1), (np.int64, 2), (np.float64, 2), (np.int64, 2),
+     (np.float64, 2), (np.float64, 1))
 
 
 def address_table(arrays: tuple[np.ndarray, ...]) -> np.ndarray:
@@ -371,9 +391,10 @@ def _i2(a, n):  # pragma: no cover - compiled
 
 @njit(cache=True)
 def _step_arrays(a):  # pragma: no cover - compiled
-    """:func:`sample_step`'s 15 arrays from the table ``a``."""
+    """:func:`sample_step`'s 16 arrays from the table ``a``."""
     return (_f(a, 0), _i(a, 1), _f(a, 2), _f(a, 3), _f(a, 4), _f(a, 5), _f(a, 6), _f(a, 7),
-            _f(a, 8), _f(a, 9), _i2(a, 10), _f2(a, 11), _f(a, 12), _u8(a, 13), _f(a, 14))
+            _f(a, 8), _f(a, 9), _i2(a, 10), _f2(a, 11), _f(a, 12), _u8(a, 13), _f(a, 14),
+            _f(a, 15))
 
 
 @njit(cache=True)
@@ -388,8 +409,8 @@ def step_call(a, t_s, angle_rad, w, has_w, p1, p2, ps, has_ps,
 def pair_call(a, data_e, data_p, t_e, t_p, k_last, last_ce, last_cp, last_c,
               last_t):  # pragma: no cover - compiled
     """:func:`pair_step` on the arrays of the table ``a`` (:func:`address_table`)."""
-    return pair_step(*_step_arrays(a), _f(a, 15), _i2(a, 16), _f2(a, 17), _i2(a, 18),
-                     _f2(a, 19), _f(a, 20), data_e, data_p, t_e, t_p, k_last, last_ce,
+    return pair_step(*_step_arrays(a), _f(a, 16), _i2(a, 17), _f2(a, 18), _i2(a, 19),
+                     _f2(a, 20), _f(a, 21), data_e, data_p, t_e, t_p, k_last, last_ce,
                      last_cp, last_c, last_t)
 
 
@@ -479,7 +500,8 @@ class SampleKernel:
         est, law = ctrl.estimator, ctrl.law
         self._args = (self.f, self.i, k, chk._commands, est._st, est._c, est.act.constants,
                       law.constants, law._gains, law._psi, codec._cmd_packed.spec,
-                      codec._cmd_packed.gains, self._values, self._frame, self.out)
+                      codec._cmd_packed.gains, self._values, self._frame, self.out,
+                      cycle.pressure.pc)
         self._table = address_table(self._args)
         # Compiled (or loaded from numba's cache) now, not at the first steady sample.
         self._step = _compiled(step_call, self._args, 0.0, 0.0, 0.0, False, 1.0, 1.0, 1.0,

@@ -142,3 +142,9 @@ class SampleFeed:
                     self.learner.observe(_interpolate(self._x, x, j / steps))
         self._x = x
         return x
+
+    def corrected(self, pressure_a_pa: float, pressure_b_pa: float) -> StateEstimate:
+        """The last state with its chamber pressures (Pa) replaced: a reading's step
+        taken out (:class:`gateway.supervision.PressureSteps`)."""
+        self._x = self._x._replace(pressure_a_pa=pressure_a_pa, pressure_b_pa=pressure_b_pa)
+        return self._x

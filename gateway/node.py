@@ -69,6 +69,9 @@ _OUT_OF_CONTROL = (FAULT_BITS.SENSOR_IMPLAUSIBLE | FAULT_BITS.VALVE_NOT_FOLLOWIN
                    | FAULT_BITS.VALVE_LOST)
 _NO_SAMPLES = (FAULT_BITS.ENCODER_STALE | FAULT_BITS.PRESSURES_STALE
                | FAULT_BITS.NO_COMPLETE_SAMPLE)
+#: The conditions under which the compiled sample kernel still runs the steady loop
+#: (it takes the offsets out as the Python path does).
+_KERNEL_SERVES = FAULT_BITS.PRESSURE_OFFSET
 #: A valve fault within this long (wall s) of a sample read late is the CPU's, not the
 #: valve's: a starved gateway sent its commands late or not at all, and a valve that
 #: misses its commands goes to null.
@@ -393,7 +396,7 @@ class GatewayNode:
         if self.traffic_log is not None:
             self.traffic_log.on_message_received(msg)
         self._channel = msg.channel
-        if self._pairs and self.kernel.held and not self._conditions and \
+        if self._pairs and self.kernel.held and not self._conditions & ~_KERNEL_SERVES and \
                 not (msg.is_extended_id or msg.is_error_frame or msg.is_remote_frame):
             fid = msg.arbitration_id
             if fid == self._pair_ids[0] and self._stash is None and not self.samples.waiting:
@@ -631,7 +634,8 @@ class GatewayNode:
         enc, prs, step = s.encoder, s.pressures, s.steps
         done = (s.t_s, s.k, step, enc.angle_rad, enc.counter, t0)
         kernel = self.kernel
-        if kernel is not None and kernel.held and step == 1 and not self._conditions:
+        if kernel is not None and kernel.held and step == 1 and \
+                not self._conditions & ~_KERNEL_SERVES:
             limited = kernel.step(s.k * self.period_s, enc.angle_rad, enc.velocity_rad_s,
                                   prs.pressure_a_pa, prs.pressure_b_pa,
                                   prs.pressure_supply_pa, enc.counter)
@@ -653,6 +657,12 @@ class GatewayNode:
         if why is not None:
             self.counts[f"implausible_{why}"] += 1
         self._set(FAULT_BITS.SENSOR_IMPLAUSIBLE, why is not None)
+        if out.sensed.stepped is not None:
+            self._note("sensor_step")
+            log.warning("%s stepped at %.3f s against the flow model: offsets now A %.0f Pa, "
+                        "B %.0f Pa", out.sensed.stepped, sample.t_s,
+                        *self.cycle.pressure.offsets_pa)
+        self._set(FAULT_BITS.PRESSURE_OFFSET, any(self.cycle.pressure.offsets_pa))
         if out.sensed.supply_low and not self._conditions & FAULT_BITS.SUPPLY_LOW:
             self.counts["supply_low_events"] += 1
         self._set(FAULT_BITS.SUPPLY_LOW, out.sensed.supply_low)
@@ -665,7 +675,7 @@ class GatewayNode:
         self.cycle.applied(0.0 if self.opt.dry_run else u)
         self._finish(*done, out.mode, out.reference.angle_rad, u, None, out.command_mode)
         kernel = self.kernel
-        if kernel is not None and not self._conditions and kernel.steady():
+        if kernel is not None and not self._conditions & ~_KERNEL_SERVES and kernel.steady():
             kernel.take(self._tx_counter[self.codec.command.frame_id])
 
     def _finish(self, t_s: float, k: int, step: int, angle_rad: float, counter: int,
@@ -1069,6 +1079,11 @@ class GatewayNode:
                 "duplicate_samples": c["duplicate_samples"],
                 "implausible_samples": {k: c[f"implausible_{k}"]
                                         for k in ("range", "jump", "stuck")},
+                # Chamber pressure readings found stepping (their offsets taken out),
+                # and the offsets in force at the end (Pa).
+                "sensor_steps": self.cycle.pressure.steps,
+                "pressure_offsets_pa": dict(zip(self.cycle.pressure.steps,
+                                                self.cycle.pressure.offsets_pa)),
                 "supply_low_events": c["supply_low_events"],
                 "valve_faults": c["valve_faults"],
                 "valve_faults_starved": c["valve_faults_starved"],  # the CPU's, not the valve's

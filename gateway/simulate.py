@@ -65,24 +65,52 @@ def load_plant_factory(spec: str) -> Callable[..., SimulatedPlant]:
 
 
 def make_plant(factory: Callable[..., SimulatedPlant], sensing: str, seed: int,
-               params: str | None, scenario: str | None = None,
+               params: str | None, faults: str | None = None,
                overrides: dict[str, Any] | None = None) -> SimulatedPlant:
     """Call a plant factory; a factory with the wrong signature is a configuration error.
 
-    ``scenario`` (a scenario TOML with scheduled plant changes) and ``overrides`` (dotted
-    plant keys to values) are passed only when given, so that a factory taking just
-    ``(sensing, seed, params)`` still serves the plain runs.
+    ``faults`` and ``overrides`` are passed only when given, so that a factory taking
+    just ``(sensing, seed, params)`` still serves the plain runs.
+
+    Parameters
+    ----------
+    factory : callable
+        The plant factory, as :func:`load_plant_factory` loaded it.
+    sensing : str
+        The sensing model, as the factory names it.
+    seed : int
+        Seed of the sensor noise.
+    params : str or None
+        Plant file or preset name.
+    faults : str, optional
+        A fault scenario TOML (``gateway simulate --faults``, the file ``plant-emulator
+        run --faults`` takes), passed as ``faults=``: the plant applies what can happen
+        without a bus (the project's plant: sensor, valve and supply faults and the
+        scheduled plant changes) at its sample time, and refuses the rest.
+    overrides : dict, optional
+        Dotted plant keys to values, passed as ``overrides=``.
+
+    Returns
+    -------
+    SimulatedPlant
+        What the factory made.
+
+    Raises
+    ------
+    ConfigError
+        When the factory cannot be called so (naming the arguments), or refuses them.
     """
     extra: dict[str, Any] = {}
-    if scenario:
-        extra["scenario"] = scenario
+    if faults:
+        extra["faults"] = faults
     if overrides:
         extra["overrides"] = overrides
     try:
         return factory(sensing=sensing, seed=seed, params=params, **extra)
     except TypeError as exc:
         raise ConfigError(f"plant factory cannot be called as "
-                          f"factory(sensing, seed, params): {exc}") from exc
+                          f"factory({', '.join(['sensing', 'seed', 'params', *extra])}): "
+                          f"{exc}") from exc
 
 
 @dataclass(frozen=True)
@@ -106,6 +134,10 @@ class RunResult:
     trace: Trace
     command_limit_v: float = 10.0  # |u| at which the command counts as at its limit
     changes_detected: int | None = None  # parameter changes the estimator saw (DIARC)
+    #: Pressure readings found stepping, by sensor (their offsets taken out), and the
+    #: first such sample's time (s; None: none).
+    sensor_steps: dict[str, int] | None = None
+    first_sensor_step_s: float | None = None
 
     @property
     def error_rad(self) -> np.ndarray:
@@ -161,6 +193,8 @@ class RunResult:
                 "estimate_final": [float(v) for v in self.trace.theta[-1]],
                 "changes_detected": self.changes_detected,
             },
+            "sensor_steps": self.sensor_steps,
+            "first_sensor_step_s": self.first_sensor_step_s,
             "wall_time_s": self.wall_time_s,
         }
 
@@ -194,11 +228,14 @@ def simulate(cfg: GatewayConfig, controller: str, plant: SimulatedPlant, duratio
     command = np.empty(n)
     theta = np.empty((n, len(PARAMETER_NAMES)))
     step_every = max(1, n // 100)
+    first_step: float | None = None
     start = time.perf_counter()
     for k in range(n):
         r = plant.read()
         out = cycle.step(Measurement(t[k], r.angle_rad, r.velocity_rad_s, r.pressure_a_pa,
                                      r.pressure_b_pa))  # no supply transmitter: nominal
+        if out.sensed.stepped is not None and first_step is None:
+            first_step = float(t[k])
         ref[k] = out.reference.angle_rad
         angle[k] = plant.true_angle_rad
         theta[k] = ctrl.theta
@@ -216,4 +253,4 @@ def simulate(cfg: GatewayConfig, controller: str, plant: SimulatedPlant, duratio
         truth = None
     return RunResult(controller, sensing, duration_s, wall, truth,
                      Trace(t, ref, angle, command, theta), cfg.safety.command_limit_v,
-                     changes_detected(ctrl))
+                     changes_detected(ctrl), cycle.pressure.steps, first_step)

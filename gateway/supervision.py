@@ -1,7 +1,8 @@
 """What the loop does about its health; pure: every call takes what it judges.
 
 :class:`SampleChecks` judges each sensor sample (range, jumps, stuck signals), the supply
-and whether the valve follows; :class:`Supervisor` turns health into the gateway mode,
+and whether the valve follows; :class:`PressureSteps` finds a pressure transmitter's
+reading that stepped against the flow model and takes the step back out; :class:`Supervisor` turns health into the gateway mode,
 with hysteresis on the way back; :class:`CommandLimits` holds each command within the
 ``[safety]`` soft limits. How the frames and the loop keep time is :mod:`gateway.timing`.
 """
@@ -11,9 +12,11 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numba import njit
 
 from hydraulic_hil_dbc.values import GatewayMode
 
+from .actuator import _KQ, _PT, chamber_roots, kinematics
 from .config import SafetyConfig, SupervisionConfig
 from .timing import MAX_DELTA_COUNTER
 
@@ -163,6 +166,12 @@ class SampleChecks:
             why = "stuck"
         return why
 
+    @property
+    def angle_unchanged(self) -> int:
+        """Samples in a row the angle has not changed with the valve open (a stuck
+        encoder is flagged at ``stuck_samples``; learning stops at the first)."""
+        return self._angle_same
+
     def supply(self, supply_pa: float) -> tuple[bool, bool]:
         """``(low, too_low)``: below ``supply_low_fraction`` and ``supply_min_fraction``."""
         r = supply_pa / self.supply_nominal_pa if math.isfinite(supply_pa) else 0.0
@@ -194,3 +203,191 @@ class SampleChecks:
         elif self._valve_ok >= n:
             self._valve_fault = False
         return self._valve_fault
+
+
+# The pressure step check's array (PressureSteps.pc), float64: its state, then its
+# constants. State: the offsets taken out of A and B (Pa) and their variances (Pa^2:
+# what the steps that made them leave uncertain); the last corrected readings (Pa),
+# chamber volumes (m^3) and the valve map's supply (Pa); whether there is a last reading (1.0) to difference against;
+# the mean square of the disagreement over the recent past (V^2) and the samples it
+# has seen; the steps found on A and on B. Constants: the period (s); the
+# disagreement, in its standard deviations, above which a sample is a step; the
+# smallest step taken (Pa; 0: the check off); the mean square's weight per sample; the
+# samples it must have seen first; the share of the supply pressure at either rail in
+# which no step is looked for.
+(PC_OFF_A, PC_OFF_B, PC_OFF_VAR_A, PC_OFF_VAR_B, PC_P1, PC_P2, PC_V1, PC_V2, PC_PS,
+ PC_HAS_LAST, PC_VAR, PC_SEEN, PC_STEPS_A, PC_STEPS_B, PC_T, PC_SIGMAS, PC_MIN_STEP,
+ PC_WEIGHT, PC_WARMUP, PC_MARGIN, N_PC) = range(21)
+#: The time over which the disagreement's mean square is taken (s).
+PRESSURE_NOISE_WINDOW_S = 0.5
+#: Samples of the disagreement seen before a step is looked for.
+PRESSURE_WARMUP_SAMPLES = 100
+#: Within this share of the supply pressure of the tank or of the supply a metering
+#: edge's root is small and the flow it says is noise (and relief or anti-cavitation
+#: valves may be open): no step is looked for there.
+PRESSURE_RAIL_MARGIN = 0.05
+#: An offset left after a step within this many of its standard deviations (those of
+#: the steps that made it) is taken as none: the reading is back (a 0.5 MPa offset that
+#: went away otherwise left 9 to 69 kPa, the noise of two steps' estimates, for the rest
+#: of the run).
+PRESSURE_ZERO_SIGMAS = 3.0
+#: The sensors a step is found on (:meth:`PressureSteps.check`'s ``which``).
+STEPPED = (None, "pressure_a", "pressure_b")
+
+
+@njit(cache=True)
+def pressure_step(pc, act, p1, p2, q, spool_v, inv_beta, supply_pa,
+                  steps):  # pragma: no cover - compiled
+    """``(which, p1, p2, d, var, v1, v2)``: whether a chamber pressure reading stepped
+    (0: no, 1: A, 2: B), the readings with the offsets taken out (and this sample's
+    step), the disagreement ``d`` (V; NaN: not judged), the stepped sensor's offset's
+    variance after the step (Pa^2) and the chamber volumes (m^3). Changes nothing:
+    :func:`pressure_book` books the sample.
+
+    Each chamber's continuity equation over the period ending says what volume its
+    metering edge passed, and hence the mean spool opening (V, as the valve map takes
+    it) that passed it, from each transmitter alone::
+
+        xv_A = ((V1/beta) (p1_k - p1_k-1) + (V1_k - V1_k-1)) / (T kq r1)
+        xv_B = (-(V2/beta) (p2_k - p2_k-1) - (V2_k - V2_k-1)) / (T kq r2)
+
+    (``r1``, ``r2``: :func:`~gateway.actuator.chamber_roots` at the last sample's
+    readings, which a step of this one cannot bend: at the stepped ones a 0.5 MPa step
+    on B mid-move was taken as 0.55; the volumes from the angle ``q`` (rad) through the
+    linkage: the period's exact displacement, no velocity needed). One spool feeds both edges, so ``d = xv_A - xv_B`` is noise whatever the
+    spool did (neither its position nor ``kq`` is needed), while a reading that steps
+    by ``delta`` in one period adds ``(V/beta) delta / (T kq r)`` to its own side: 17 V
+    for 0.5 MPa on the default boom, against a noise of 0.4 V rms with 10 kPa
+    transmitter noise. A sample whose ``|d|`` passes ``PC_SIGMAS`` standard deviations
+    of its recent past and whose step is at least ``PC_MIN_STEP`` is a step of the
+    side whose opening lies further from the modelled spool ``spool_v`` (V), by
+    ``delta = d kq r T beta / V``: what the reading changed by beyond what the other
+    chamber's flow explains (``beta`` and ``kq`` cancel), with the variance of ``d``'s
+    noise times the same scale squared; an offset left within
+    :data:`PRESSURE_ZERO_SIGMAS` of its standard deviation is none. Judged only one
+    period after the last sample (``steps`` 1), with both readings and the last ones
+    clear of the rails, and under the supply of the last sample (one that changed, a
+    low supply measured, is no longer the period's: a 7 to 3 MPa drop read as a step).
+    ``inv_beta`` (1/Pa): the estimate of ``1/beta``; ``supply_pa``: the valve map's
+    supply.
+    """
+    raw1, raw2 = p1, p2
+    p1 = p1 - pc[PC_OFF_A]
+    p2 = p2 - pc[PC_OFF_B]
+    _, _, v1, v2 = kinematics(act, q)
+    if pc[PC_MIN_STEP] <= 0.0 or steps != 1 or pc[PC_HAS_LAST] == 0.0 or \
+            supply_pa != pc[PC_PS]:
+        return 0, p1, p2, math.nan, 0.0, v1, v2
+    margin = pc[PC_MARGIN] * supply_pa
+    lo, hi = act[_PT] + margin, supply_pa - margin
+    if not (lo < p1 < hi and lo < p2 < hi and lo < pc[PC_P1] < hi and lo < pc[PC_P2] < hi):
+        return 0, p1, p2, math.nan, 0.0, v1, v2
+    t = pc[PC_T]
+    r1, r2 = chamber_roots(act, spool_v >= 0.0, pc[PC_P1], pc[PC_P2], supply_pa)
+    kq = act[_KQ]
+    xv1 = (v1 * inv_beta * (p1 - pc[PC_P1]) + (v1 - pc[PC_V1])) / (t * kq * r1)
+    xv2 = (-v2 * inv_beta * (p2 - pc[PC_P2]) - (v2 - pc[PC_V2])) / (t * kq * r2)
+    d = xv1 - xv2
+    if pc[PC_SEEN] < pc[PC_WARMUP] or d * d <= pc[PC_SIGMAS] ** 2 * pc[PC_VAR]:
+        return 0, p1, p2, d, 0.0, v1, v2
+    a = abs(xv1 - spool_v) >= abs(xv2 - spool_v)
+    scale = kq * t / inv_beta * (r1 / v1 if a else r2 / v2)  # Pa per V of d
+    delta = d * scale
+    if abs(delta) < pc[PC_MIN_STEP]:
+        return 0, p1, p2, d, 0.0, v1, v2
+    # Back to no offset when what is left is within the noise of the steps that made it.
+    off = (pc[PC_OFF_A] if a else pc[PC_OFF_B]) + delta
+    var = (pc[PC_OFF_VAR_A] if a else pc[PC_OFF_VAR_B]) + pc[PC_VAR] * scale * scale
+    if off * off <= PRESSURE_ZERO_SIGMAS ** 2 * var:  # none: the reading as it came
+        if a:
+            return 1, raw1, p2, d, 0.0, v1, v2
+        return 2, p1, raw2, d, 0.0, v1, v2
+    if a:
+        return 1, p1 - delta, p2, d, var, v1, v2
+    return 2, p1, p2 - delta, d, var, v1, v2
+
+
+@njit(cache=True)
+def pressure_book(pc, which, p1_raw, p2_raw, p1, p2, d, var, v1, v2,
+                  supply_pa):  # pragma: no cover - compiled
+    """Book a sample :func:`pressure_step` judged: a step's offset and its variance,
+    else the noise of ``d``; the corrected readings ``p1``, ``p2`` (Pa), the volumes
+    ``v1``, ``v2`` (m^3) and the supply (Pa) are the next sample's last ones."""
+    if which == 1:
+        pc[PC_OFF_A] = p1_raw - p1
+        pc[PC_OFF_VAR_A] = var
+        pc[PC_STEPS_A] += 1.0
+    elif which == 2:
+        pc[PC_OFF_B] = p2_raw - p2
+        pc[PC_OFF_VAR_B] = var
+        pc[PC_STEPS_B] += 1.0
+    elif math.isfinite(d):
+        pc[PC_SEEN] += 1.0
+        pc[PC_VAR] += max(pc[PC_WEIGHT], 1.0 / pc[PC_SEEN]) * (d * d - pc[PC_VAR])
+    pc[PC_P1], pc[PC_P2], pc[PC_V1], pc[PC_V2], pc[PC_PS] = p1, p2, v1, v2, supply_pa
+    pc[PC_HAS_LAST] = 1.0
+
+
+@njit(cache=True)
+def suspect_free(pc, angle_unchanged) -> bool:  # pragma: no cover - compiled
+    """Whether the estimator may learn from this sample: no pressure offset taken out
+    (``pc``: :attr:`PressureSteps.pc`; what is left of a step's estimate, 1 to 10 % of
+    it, drew 1/beta to 2.5 times its value and the loop into a limit cycle in one run of
+    ten), and the angle changed since the last sample or the valve was not open
+    (``angle_unchanged``: :attr:`SampleChecks.angle_unchanged`; a stuck encoder is
+    flagged after ``stuck_samples``, and the estimator learnt from those samples:
+    1/beta +124 %)."""
+    return pc[PC_OFF_A] == 0.0 and pc[PC_OFF_B] == 0.0 and angle_unchanged == 0
+
+
+class PressureSteps:
+    """A chamber pressure reading that steps against the flow model, found and taken
+    back out (:func:`pressure_step`): a transmitter's offset appearing (or going), the
+    commonest fault of a pressure transmitter in service, which every range and rate
+    check passes. From the step on, the reading is used less the offset, so the law
+    and the estimator see the pressure, not the fault; the offset stays until the
+    reading steps back. Pure: its state is one float64 array (:attr:`pc`), which the
+    compiled sample kernel (:mod:`gateway.kernel`) shares.
+
+    Parameters
+    ----------
+    sup : SupervisionConfig
+        ``pressure_step_min_pa`` (Pa; 0 switches the check off) and
+        ``pressure_step_sigmas``.
+    period_s : float
+        The loop's period (s).
+    """
+
+    def __init__(self, sup: SupervisionConfig, period_s: float) -> None:
+        self.pc = np.zeros(N_PC)
+        self.pc[PC_T] = period_s
+        self.pc[PC_SIGMAS] = sup.pressure_step_sigmas
+        self.pc[PC_MIN_STEP] = sup.pressure_step_min_pa
+        self.pc[PC_WEIGHT] = 1.0 - math.exp(-period_s / PRESSURE_NOISE_WINDOW_S)
+        self.pc[PC_WARMUP] = PRESSURE_WARMUP_SAMPLES
+        self.pc[PC_MARGIN] = PRESSURE_RAIL_MARGIN
+
+    def check(self, act: np.ndarray, p1_pa: float, p2_pa: float, angle_rad: float,
+              spool_v: float, inv_beta: float, supply_pa: float,
+              steps: int) -> tuple[str | None, float, float]:
+        """``(which, p1, p2)``: the sensor whose reading stepped at this sample
+        (``pressure_a``, ``pressure_b``) or None, and the chamber pressures (Pa) with
+        the offsets taken out. ``act``: :attr:`gateway.actuator.Actuator.constants`."""
+        which, p1, p2, d, var, v1, v2 = pressure_step(
+            self.pc, act, p1_pa, p2_pa, angle_rad, spool_v, inv_beta, supply_pa, steps)
+        pressure_book(self.pc, which, p1_pa, p2_pa, p1, p2, d, var, v1, v2, supply_pa)
+        return STEPPED[which], p1, p2
+
+    def gap(self) -> None:
+        """A sample not judged (implausible): the next one has no last reading."""
+        self.pc[PC_HAS_LAST] = 0.0
+
+    @property
+    def offsets_pa(self) -> tuple[float, float]:
+        """The offsets taken out of the A and B readings now (Pa)."""
+        return float(self.pc[PC_OFF_A]), float(self.pc[PC_OFF_B])
+
+    @property
+    def steps(self) -> dict[str, int]:
+        """Steps found so far, by sensor."""
+        return {"pressure_a": int(self.pc[PC_STEPS_A]), "pressure_b": int(self.pc[PC_STEPS_B])}

@@ -13,7 +13,9 @@ It is computed from what happened, in this order:
 3. *faults*, named by the report's counters (``implausible_samples.range``,
    ``crc_errors``, ...), or the timing that preceded them (below);
 4. *timing* without a fault;
-5. *healthy*: only where the loop was in control for the whole run (a report without
+5. *sensor corrected*: in control, but a pressure reading stepped and its offset was
+   taken out (:class:`gateway.supervision.PressureSteps`): the transmitter needs a look;
+6. *healthy*: only where the loop was in control for the whole run (a report without
    the in-control counts, an older one, is judged on the rest).
 
 Within 3, the order of events decides the cause. On a real-time loop a starved CPU shows
@@ -56,7 +58,8 @@ FAULT_EVENTS = {"valve_fault": "the valve fault", "safe_state": "the safe state"
 #: The counters of ``report["loop"]`` that name a sensor, supply, valve or frame fault,
 #: in the order a verdict names them (``a.b``: ``loop["a"]["b"]``). Timing's own counts
 #: (stale frames, late and lost samples) are :func:`_timing`'s.
-FAULT_COUNTERS = ("implausible_samples.range", "implausible_samples.jump",
+FAULT_COUNTERS = ("sensor_steps.pressure_a", "sensor_steps.pressure_b",
+                  "implausible_samples.range", "implausible_samples.jump",
                   "implausible_samples.stuck", "supply_low_events", "valve_faults",
                   "valve_lost_events", "valve_dtc_events", "address_lost_events",
                   "crc_errors", "counter_jumps", "counter_repeats", "out_of_order",
@@ -83,6 +86,7 @@ class Cause(Enum):
     BUS_OVERLOAD = "bus overload"  # the messages do not fit the bitrate
     CPU_STARVATION = "cpu starvation"
     FAULT = "fault"  # the run's own error or safe states, with clean timing before them
+    SENSOR_CORRECTED = "sensor corrected"  # in control, a transmitter's offset taken out
     DEGRADED = "degraded"  # no fault, but the timing was not clean (and not this CPU's)
 
 
@@ -248,7 +252,7 @@ def _requested(report: Mapping[str, Any]) -> str:
 
 
 def _judge(report: Mapping[str, Any], error: str | None) -> Verdict:
-    """Steps 3 to 5 of the module docstring: faults, timing, healthy."""
+    """Steps 3 to 6 of the module docstring: faults, timing, sensor corrected, healthy."""
     loop = report.get("loop") or {}
     safe = int(loop.get("safe_state_entries") or 0)
     lockstep = report.get("plant_clock") == "lockstep"
@@ -291,6 +295,18 @@ def _judge(report: Mapping[str, Any], error: str | None) -> Verdict:
     tr = report.get("tracking") or {}
     e = tr.get("max_abs_error_rad")
     err = f"max |e| {e:.2e} rad, " if e is not None else ""
+    stepped = [n for n in named if n.startswith("sensor_steps.")]
+    if stepped:
+        offsets = loop.get("pressure_offsets_pa") or {}
+        left = ", ".join(f"{k} {v / 1e3:+.0f} kPa" for k, v in offsets.items() if v)
+        at = first.get("sensor_step")
+        return Verdict(Cause.SENSOR_CORRECTED,
+                       f"sensor corrected: {', '.join(stepped)}"
+                       + ("" if at is None else f", first at {at:.2f} s")
+                       + f" (offsets at the end: {left or 'none'}); in control, {err}"
+                       f"{int(loop.get('deadline_misses') or 0)} deadline misses",
+                       "a pressure reading stepped against the flow model and its step was "
+                       "taken out: check that transmitter's zero")
     rode = f"; in control through {', '.join(named)}" if named else ""
     return Verdict(Cause.HEALTHY, f"healthy: {err}{int(loop.get('deadline_misses') or 0)} "
                                   f"deadline misses, no safe state{rode}")

@@ -430,6 +430,10 @@ class FaultInjector:
     def _active(self, *kinds: str) -> list[_Active]:
         return [a for a in self._on if a.fault.kind in kinds]
 
+    def in_force(self) -> tuple[Fault, ...]:
+        """The faults in force this period (switched on by the last :meth:`begin_period`)."""
+        return tuple(a.fault for a in self._on)
+
     def started(self, kind: str) -> list[Fault]:
         """The faults of ``kind`` that started in this period (at its
         :meth:`begin_period`), each counted as injected once."""

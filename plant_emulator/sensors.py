@@ -15,11 +15,24 @@ Noise is drawn from a seeded :class:`numpy.random.Generator`, so runs are reprod
 A :class:`SensedPlant` may follow a :class:`~plant_emulator.faults.ParameterSchedule`
 (the ``payload`` and ``load_torque`` entries of a fault scenario): the overrides in force
 at the plant's sample time ``t_k`` hold over ``[t_k, t_k + dt)``, the state carries on.
+
+Given a whole fault scenario (``faults``, what ``gateway simulate --faults`` hands the
+plant factory) it also applies, through the bus emulator's
+:class:`~plant_emulator.faults.FaultInjector` (one rule for both), what can happen
+without frames, at its sample time ``t_k`` (so a fault over ``[start_s, end_s)`` hits
+exactly the samples a lockstep bus run hits): the sensor faults (``stuck``, ``offset``,
+``noise``, ``out_of_range``) to what :meth:`SensedPlant.read` returns, ``stuck_spool``
+and ``ignore_commands`` to what the valve holds over ``[t_k, t_k + dt)`` (commands
+ignored: the last one taken, and null after :data:`NULL_AFTER_PERIODS` periods, as the
+emulator's valve does) and ``supply_drop`` to the plant's supply pressure. The faults
+about frames (:data:`BUS_ONLY_KINDS`) and sensor faults on ``supply`` (a simulated
+plant reports no supply pressure) are refused: they need a bus.
 """
 
 from __future__ import annotations
 
 import math
+from collections import Counter
 from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Mapping
@@ -27,8 +40,15 @@ from typing import Mapping
 import numpy as np
 
 from .dynamics import Plant, equilibrium
-from .faults import ParameterSchedule, Scenario, load_scenario
+from .faults import (FRAME_KINDS, SENSOR_KINDS, FaultEvent, FaultInjector, ParameterSchedule,
+                     Scenario, load_scenario)
 from .params import ConfigError, PlantParams, load_params, params_from_dict
+
+#: Fault kinds that act on frames: without a bus (``gateway simulate``) they cannot happen.
+BUS_ONLY_KINDS = FRAME_KINDS + ("unknown_frame", "address_claim")
+#: Periods of commands ignored after which the valve returns to null by itself: the bus
+#: emulator's default (``plant-emulator run --null-after``).
+NULL_AFTER_PERIODS = 10
 
 
 @dataclass(frozen=True)
@@ -64,6 +84,46 @@ class SensorReading:
 
 def _quantise(x: float, quantum: float) -> float:
     return x if quantum <= 0.0 else round(x / quantum) * quantum
+
+
+def _no_frames(frame_id: int, data: bytes, counter: int) -> bytes:
+    """The fault injector's frame signer, for a plant without frames: never called."""
+    raise RuntimeError("a simulated plant has no frames to sign")
+
+
+def simulated_faults(scenario: Scenario, source: str = "fault scenario") -> Scenario:
+    """``scenario`` itself when every fault in it can happen without a bus.
+
+    Parameters
+    ----------
+    scenario : Scenario
+        The faults, as :func:`~plant_emulator.faults.load_scenario` read them.
+    source : str
+        What to name in an error message: the scenario's file.
+
+    Returns
+    -------
+    Scenario
+        ``scenario``, unchanged.
+
+    Raises
+    ------
+    ConfigError
+        One line naming the file and the fault, for a fault about frames
+        (:data:`BUS_ONLY_KINDS`) or a sensor fault on ``supply``: they need a bus.
+    """
+    for i, f in enumerate(scenario.faults):
+        if f.kind in BUS_ONLY_KINDS:
+            why = "acts on frames"
+        elif f.kind in SENSOR_KINDS and f.target == "supply":
+            why = "acts on the supply transmitter, which a simulated plant has not"
+        else:
+            continue
+        raise ConfigError(f"{source}: fault[{i}] {f.label} {why}: it needs a bus "
+                          f"(plant-emulator run --faults {source}, with gateway run); "
+                          f"without one only {', '.join(SENSOR_KINDS)}, stuck_spool, "
+                          f"ignore_commands, supply_drop, payload and load_torque apply")
+    return scenario
 
 
 def override_params(params: PlantParams, overrides: Mapping[str, float | bool],
@@ -122,10 +182,32 @@ class SensedPlant:
     schedule : ParameterSchedule, optional
         Scheduled parameter changes; the plant starts at rest with the ones in force at
         ``t = 0``.
+    faults : Scenario, optional
+        A whole fault scenario to apply in simulated time (no bus): its sensor, valve and
+        supply faults, and its ``payload`` and ``load_torque`` entries as the schedule
+        (give ``schedule`` too only if it is the same). Noise faults draw from the
+        scenario's ``seed``, as the emulator's do. Not for a plant the bus emulator
+        wraps: the emulator applies its scenario itself.
+    null_after_periods : int
+        Periods of ignored commands after which the valve returns to null.
+
+    Raises
+    ------
+    ConfigError
+        For faults that need a bus (see :func:`simulated_faults`), or a ``schedule``
+        other than the ``faults``' own.
     """
 
     def __init__(self, params: PlantParams, sensing: SensingModel, seed: int = 0,
-                 schedule: ParameterSchedule | None = None) -> None:
+                 schedule: ParameterSchedule | None = None, faults: Scenario | None = None,
+                 null_after_periods: int = NULL_AFTER_PERIODS) -> None:
+        if faults is not None:
+            own = ParameterSchedule.from_scenario(simulated_faults(faults))
+            if schedule is not None and schedule != own:
+                raise ConfigError("give the plant a parameter schedule or a fault scenario "
+                                  "(whose payload and load_torque entries are its schedule), "
+                                  "not both")
+            schedule = own
         #: The plant without scheduled changes; ``params`` is the plant in force now.
         self.base_params = params
         self.sensing = sensing
@@ -134,6 +216,20 @@ class SensedPlant:
         self.params = override_params(params, self._in_force, "parameter schedule at 0 s")
         self.plant = Plant.at_rest(self.params)
         self._rng = np.random.default_rng(seed)
+        # The faults applied here (None: none, or the bus emulator's business).
+        self._injector = None if faults is None else FaultInjector(faults, {}, _no_frames)
+        self.null_after_periods = null_after_periods
+        self._supply_nominal_pa = self.params.supply.supply_pressure_pa
+        self._k = 0  # sample index: intervals advanced
+        self._begun = -1  # the sample whose faults are switched
+        self._accepted_v = 0.0  # the last command the valve took (V)
+        self._ignored_periods = 0
+        #: What the valve held over the last interval (V): the command taken, or a stuck
+        #: spool's value, or an older command while commands are ignored.
+        self.valve_v = 0.0
+        #: The faults' starts and ends, at the sample they happened.
+        self.fault_events: list[FaultEvent] = []
+        self._samples_in_force: Counter = Counter()
 
     def follow(self, schedule: ParameterSchedule) -> None:
         """Follow ``schedule`` from now on (the bus emulator hands its scenario's on).
@@ -144,8 +240,12 @@ class SensedPlant:
         Raises
         ------
         ConfigError
-            When the plant already follows a different, non-empty schedule.
+            When the plant already follows a different, non-empty schedule, or applies a
+            fault scenario itself (made with ``faults``).
         """
+        if self._injector is not None:
+            raise ConfigError("this plant applies its fault scenario itself (made with "
+                              "faults=); for the bus emulator make it with scenario=")
         if self.schedule and schedule != self.schedule:
             raise ConfigError("the plant already follows a different parameter schedule")
         self.schedule = schedule
@@ -166,25 +266,68 @@ class SensedPlant:
         self._in_force = overrides
         return True
 
+    def _begin_sample(self) -> FaultInjector | None:
+        """Switch the faults for this sample once (as the emulator at its period's
+        start), set the supply they say; return the injector (None without faults)."""
+        inj = self._injector
+        if inj is None or self._begun == self._k:
+            return inj
+        self._begun = self._k
+        self.fault_events.extend(inj.begin_period(self._k, self.plant.t_s))
+        self._samples_in_force.update(f.label for f in inj.in_force())
+        ps_pa = inj.supply_pressure_pa(self._supply_nominal_pa)
+        if ps_pa != self.plant.supply_pressure_pa:
+            self.plant.supply_pressure_pa = ps_pa
+        return inj
+
     @property
     def overrides_in_force(self) -> dict[str, float]:
         """The scheduled overrides in force now: dotted plant key -> value."""
         return dict(self._in_force)
 
+    @property
+    def faults_injected(self) -> dict[str, int]:
+        """Per fault (``kind:target``), the samples it was in force for so far; empty
+        without a fault scenario."""
+        return dict(self._samples_in_force)
+
     def read(self) -> SensorReading:
+        """The sensors' sample at the plant's time, with the sensor faults in force.
+
+        Returns
+        -------
+        SensorReading
+            Quantised and noisy as the sensing model says, then faulty as the bus
+            emulator's frames would be (``velocity_rad_s`` None when not sensed: a
+            velocity fault then changes nothing).
+        """
+        inj = self._begin_sample()
         s, x = self.sensing, self.plant.x
         p1, p2 = float(x[2]), float(x[3])
         if s.pressure_noise_rms_pa > 0.0:
             n1, n2 = self._rng.normal(0.0, s.pressure_noise_rms_pa, 2)
             p1, p2 = p1 + n1, p2 + n2
-        return SensorReading(
-            t_s=self.plant.t_s,
-            angle_rad=_quantise(float(x[0]), s.angle_quantum_rad),
-            velocity_rad_s=_quantise(float(x[1]), s.velocity_quantum_rad_s)
-            if s.reports_velocity else None,
-            pressure_a_pa=_quantise(p1, s.pressure_quantum_pa),
-            pressure_b_pa=_quantise(p2, s.pressure_quantum_pa),
-        )
+        angle = _quantise(float(x[0]), s.angle_quantum_rad)
+        vel = _quantise(float(x[1]), s.velocity_quantum_rad_s) if s.reports_velocity else None
+        pa, pb = _quantise(p1, s.pressure_quantum_pa), _quantise(p2, s.pressure_quantum_pa)
+        if inj is not None:  # in the emulator's order (the noise faults' draws)
+            vel = None if vel is None else inj.sensor("velocity", vel)
+            angle = inj.sensor("angle", angle)
+            pa, pb = inj.sensor("pressure_a", pa), inj.sensor("pressure_b", pb)
+        return SensorReading(t_s=self.plant.t_s, angle_rad=angle, velocity_rad_s=vel,
+                             pressure_a_pa=pa, pressure_b_pa=pb)
+
+    def _valve_holds_v(self, u_v: float, inj: FaultInjector) -> float:
+        """What the valve holds this interval (V) given the command it received."""
+        if inj.commands_ignored():
+            self._ignored_periods += 1
+            if self._ignored_periods >= self.null_after_periods:
+                self._accepted_v = 0.0
+        else:
+            self._ignored_periods = 0
+            self._accepted_v = u_v
+        stuck_v = inj.stuck_spool_v()
+        return self._accepted_v if stuck_v is None else stuck_v
 
     def advance(self, u_v: float, dt_s: float) -> float:
         """Hold ``u_v`` (V) for ``dt_s`` (s); return the command the valve got (V), after
@@ -192,11 +335,17 @@ class SensedPlant:
 
         The parameters over the interval are those scheduled for its start; on return
         the ones scheduled for its end are in force (``true_parameters()`` says so).
+        A stuck spool or ignored commands (the faults in force at the interval's start)
+        change what the valve holds (:attr:`valve_v`), not the command returned: a
+        gateway on a bus is not told either.
         """
         u = _quantise(u_v, self.sensing.command_quantum_v)
+        inj = self._begin_sample()
+        self.valve_v = u if inj is None else self._valve_holds_v(u, inj)
         self._follow_schedule()
-        self.plant.advance(u, dt_s)
+        self.plant.advance(self.valve_v, dt_s)
         self._follow_schedule()
+        self._k += 1
         return u
 
     @property
@@ -208,9 +357,17 @@ class SensedPlant:
         return self.params.true_parameters()
 
 
+def _scenario(value: str | Path | Scenario) -> tuple[Scenario, str]:
+    """A scenario and the name an error gives it: its file, if it came from one."""
+    if isinstance(value, Scenario):
+        return value, "fault scenario"
+    return load_scenario(value), str(value)
+
+
 def make_plant(sensing: str = "ideal", seed: int = 0, params: str | None = None,
                overrides: Mapping[str, float | bool] | None = None,
-               scenario: str | Path | Scenario | None = None) -> SensedPlant:
+               scenario: str | Path | Scenario | None = None,
+               faults: str | Path | Scenario | None = None) -> SensedPlant:
     """Factory used by ``gateway simulate --plant plant_emulator.sensors:make_plant``.
 
     Parameters
@@ -227,20 +384,29 @@ def make_plant(sensing: str = "ideal", seed: int = 0, params: str | None = None,
     scenario : str, Path or Scenario, optional
         Fault scenario TOML (or one already loaded) whose ``payload`` and
         ``load_torque`` entries the plant follows; its other faults are the bus
-        emulator's and are ignored here.
+        emulator's and are ignored here (the plant a bus emulator wraps).
+    faults : str, Path or Scenario, optional
+        Fault scenario TOML (or one already loaded) applied whole in simulated time
+        (``gateway simulate --faults``): sensor, valve and supply faults and the
+        scheduled changes; see :class:`SensedPlant`. Not with ``scenario``.
 
     Raises
     ------
     ConfigError
-        For an unknown sensing model, plant key or bad scenario.
+        For an unknown sensing model, plant key or bad scenario; for ``faults`` that
+        need a bus (frame faults, ``unknown_frame``, ``address_claim``, sensor faults
+        on ``supply``), one line naming the file and the fault.
     """
     if sensing not in SENSING:
         raise ConfigError(f"unknown sensing model {sensing!r} (choose from {', '.join(SENSING)})")
+    if scenario is not None and faults is not None:
+        raise ConfigError("give the plant scenario (its payload and load_torque, for the bus "
+                          "emulator) or faults (the whole scenario, in simulated time), not both")
     base = override_params(load_params(params or "default"), overrides or {})
-    if scenario is None:
-        schedule = None
-    else:
-        if not isinstance(scenario, Scenario):
-            scenario = load_scenario(scenario)
-        schedule = ParameterSchedule.from_scenario(scenario)
-    return SensedPlant(base, SENSING[sensing], seed, schedule)
+    schedule = None
+    if scenario is not None:
+        schedule = ParameterSchedule.from_scenario(_scenario(scenario)[0])
+    simulated = None
+    if faults is not None:
+        simulated = simulated_faults(*_scenario(faults))
+    return SensedPlant(base, SENSING[sensing], seed, schedule, faults=simulated)

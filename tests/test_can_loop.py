@@ -468,7 +468,8 @@ def test_waking_early_sleeps_until_the_next_sample_is_nearly_due_then_polls():
                        clock=lambda: now[0])
     assert node._poll_from(1e-3) == 1e-3  # no sample yet
     plant = PlantCodec(load_plant_dbc())
-    frames = [(codec.encoder.frame_id, plant.encode_encoder(0, 0.1, None)),
+    # At the reference's start (no ramp onto it): the kernel takes the loop at once.
+    frames = [(codec.encoder.frame_id, plant.encode_encoder(0, 0.17, None)),
               (codec.pressures.frame_id, plant.encode_pressures(0, 3e6, 2e6, 7e6))]
     for fid, data in frames:
         node.on_message(can.Message(timestamp=now[0], arbitration_id=fid, data=data,

@@ -114,6 +114,17 @@ def test_faults_in_and_out_of_the_steady_state_give_the_same_bytes():
     assert k.takes >= 10 and 1000 < k.cycles < 3000
 
 
+def test_pressure_offsets_taken_out_give_the_same_bytes():
+    """A pressure reading that steps (an offset on A, then one on B): the kernel leaves
+    each step's sample to the Python path and takes the offsets out as it does."""
+    faults = (Fault("offset", "pressure_a", 1.0, 1.6, value=4e5),
+              Fault("offset", "pressure_b", 2.0, 2.4, value=-3e5))
+    rig = _same_run(2.8, faults=faults)
+    steps = rig.report()["loop"]["sensor_steps"]
+    assert steps == {"pressure_a": 2, "pressure_b": 2}
+    assert rig.node.kernel.takes >= 5 and rig.node.kernel.cycles > 2700
+
+
 @pytest.mark.parametrize("setup", ["realistic", "first_order", "ideal_sensing", "2khz"])
 def test_valve_models_sensing_and_rates_give_the_same_bytes(setup, tmp_path):
     """A compensated second-order spool (realistic), a first-order one, an encoder that
