@@ -139,6 +139,17 @@ class Actuator:
         self._kin_q: float | None = None
         self._kin: Kinematics | None = None
 
+    def speed_limit_rad_s(self, command_v: float, angle_min_rad: float,
+                          angle_max_rad: float) -> float:
+        """The joint's speed (rad/s) at the command ``command_v`` (V), extending (the
+        larger area: the slower way), with half the supply across the metering edge,
+        at the linkage's largest ``Jx`` over ``[angle_min_rad, angle_max_rad]``: the
+        valve map's model, no load (the default boom: 1.43 rad/s at 10 V)."""
+        jx = max(self.kinematics(float(q)).jx
+                 for q in np.linspace(angle_min_rad, angle_max_rad, 33))
+        flow = self.kq * command_v * math.sqrt(0.5 * self.cfg.supply_pressure_pa)
+        return flow / (self.s1 * jx)
+
     def kinematics(self, q: float) -> Kinematics:
         """:func:`kinematics` at angle ``q`` (rad); the last result is kept."""
         if q != self._kin_q:

@@ -233,6 +233,11 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
             print("       final estimate error: " + ", ".join(cells))
         if par.get("changes_detected"):
             print(f"       parameter changes seen by the estimator: {par['changes_detected']}")
+        ref = s.get("reference") or {}
+        if ref.get("extra_s_per_move"):
+            print(f"       moves slowed to what the valve can drive: {ref['move_s']:.2f} s "
+                  f"each, not {ref['move_asked_s']:.2f} (+{ref['extra_s_per_move']:.2f} s, "
+                  f"peak {ref['speed_peak_rad_s']:.2f} rad/s)")
         if any((s.get("sensor_steps") or {}).values()):
             print("       pressure readings stepping (offsets taken out, learning held): "
                   + ", ".join(f"{k} {n}" for k, n in s["sensor_steps"].items() if n)

@@ -26,11 +26,8 @@ What went out to the valve is booked by the caller (:meth:`ControlCycle.sent`, a
 
 from __future__ import annotations
 
-import math
 from dataclasses import replace
 from typing import Callable, NamedTuple
-
-import numpy as np
 
 from hydraulic_hil_dbc.values import CommandMode, GatewayMode
 
@@ -40,7 +37,7 @@ from .controller import CONTROLLERS, StateEstimate
 from .measurement import Measurement, SampleFeed, StateObserver
 from .supervision import CommandLimits, PressureSteps, SampleChecks, Supervisor, suspect_free
 from .timing import MAX_DELTA_COUNTER
-from .trajectory import PointToPoint, Reference, resume
+from .trajectory import SEPTIC_PEAK_SLOPE, PointToPoint, Reference, resume
 
 #: Healthy samples in a row before the loop leaves a safe state (``gateway run
 #: --recover-cycles``).
@@ -48,25 +45,25 @@ RECOVER_CYCLES = 20
 #: A ramp onto the reference asks at most this share of the speed the valve's flow can
 #: give (:func:`flow_limited_speed_rad_s`); the rest is the law's, to correct with.
 RAMP_SPEED_SHARE = 0.5
+#: A move of the cycle asks at most this share of it (the benchmark's 4 s move peaks at
+#: 0.77 rad/s, 54 % of the default boom's 1.43 rad/s, with the command at 5.3 V at most;
+#: a 2 s move asked 107 % and held the valve at +-10 V 5 % of the time; at 90 % the
+#: realistic plant held the valve at its limit 0.17 % of the time): one asked faster is
+#: slowed.
+MOVE_SPEED_SHARE = 0.75
 #: The boom further than this from the reference when the loop first takes control
 #: (rad): it joins the reference along a ramp, as after a safe state, instead of the
 #: law pulling it there at once (0.63 rad off: DARC never recovered).
 START_RAMP_MIN_OFFSET_RAD = 0.01
-#: The septic's largest slope, ``max s'(tau) = 35/16``: a ramp of ``r`` s over an offset
-#: ``x`` moves at most ``35/16 x / r``.
-_SEPTIC_PEAK = 35.0 / 16.0
 
 
 def flow_limited_speed_rad_s(cfg: GatewayConfig) -> float:
-    """The joint's speed (rad/s) at the full command (``[safety] command_limit_v``),
-    extending (the larger area, the slower way), with half the supply across the
-    metering edge, at the linkage's largest ``Jx`` over ``[safety]``'s range: what a
-    ramp onto the reference is sized by (the valve map's model, no load)."""
-    act = Actuator(cfg.actuator)
-    lo, hi = cfg.safety.angle_min_rad, cfg.safety.angle_max_rad
-    jx = max(act.kinematics(float(q)).jx for q in np.linspace(lo, hi, 33))
-    flow = act.kq * cfg.safety.command_limit_v * math.sqrt(0.5 * cfg.actuator.supply_pressure_pa)
-    return flow / (act.s1 * jx)
+    """The joint's speed (rad/s) at the full command (``[safety] command_limit_v``) over
+    ``[safety]``'s range (:meth:`~gateway.actuator.Actuator.speed_limit_rad_s`): what
+    the reference's moves and ramps are sized by."""
+    s = cfg.safety
+    return Actuator(cfg.actuator).speed_limit_rad_s(s.command_limit_v, s.angle_min_rad,
+                                                    s.angle_max_rad)
 
 
 # The records of a cycle are named tuples, as the measurement is: immutable as frozen
@@ -128,7 +125,8 @@ class ControlCycle:
         self.controller = CONTROLLERS[controller](cfg, self.actuator)
         self.observer = StateObserver(tuning(cfg).observer_hz, self.period_s)
         self.feed = SampleFeed(self.observer, self.controller, MAX_DELTA_COUNTER)
-        self.trajectory = PointToPoint(cfg.trajectory)
+        self.trajectory = PointToPoint(cfg.trajectory,
+                                       MOVE_SPEED_SHARE * flow_limited_speed_rad_s(cfg))
         self.supervisor = Supervisor(recover_cycles)
         self.limits = CommandLimits(cfg.safety)
         self.checks = SampleChecks(cfg.supervision, cfg.actuator.supply_pressure_pa,
@@ -239,7 +237,7 @@ class ControlCycle:
             offset = angle_rad - paused.angle_rad
             if self.supervisor.safe_entries or abs(offset) > START_RAMP_MIN_OFFSET_RAD:
                 ramp = max(self.cfg.supervision.resume_ramp_s,
-                           _SEPTIC_PEAK * abs(offset) / self._ramp_speed)
+                           SEPTIC_PEAK_SLOPE * abs(offset) / self._ramp_speed)
                 self._resume_from = (t_s, self._t_ref, offset, ramp)
         if mode == GatewayMode.RUN and self._resume_from is not None:
             t_resumed, tau0, offset, ramp = self._resume_from

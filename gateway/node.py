@@ -1033,6 +1033,8 @@ class GatewayNode:
                 **res.tracking(),
                 "note": "measured angle (DBC resolution) against the reference, in run mode",
             },
+            # The reference's moves asked and run (slowed to what the valve can drive).
+            "reference": self.cycle.trajectory.summary(),
             "parameters": {
                 "names": list(PARAMETER_NAMES),
                 "true": self.truth if all(v is not None for v in self.truth) else None,

@@ -138,6 +138,8 @@ class RunResult:
     #: first such sample's time (s; None: none).
     sensor_steps: dict[str, int] | None = None
     first_sensor_step_s: float | None = None
+    #: The reference's moves, asked and run (:meth:`gateway.trajectory.PointToPoint.summary`).
+    reference: dict[str, float] | None = None
 
     @property
     def error_rad(self) -> np.ndarray:
@@ -193,6 +195,7 @@ class RunResult:
                 "estimate_final": [float(v) for v in self.trace.theta[-1]],
                 "changes_detected": self.changes_detected,
             },
+            "reference": self.reference,
             "sensor_steps": self.sensor_steps,
             "first_sensor_step_s": self.first_sensor_step_s,
             "wall_time_s": self.wall_time_s,
@@ -253,4 +256,5 @@ def simulate(cfg: GatewayConfig, controller: str, plant: SimulatedPlant, duratio
         truth = None
     return RunResult(controller, sensing, duration_s, wall, truth,
                      Trace(t, ref, angle, command, theta), cfg.safety.command_limit_v,
-                     changes_detected(ctrl), cycle.pressure.steps, first_step)
+                     changes_detected(ctrl), cycle.pressure.steps, first_step,
+                     cycle.trajectory.summary())

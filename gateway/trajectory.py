@@ -3,7 +3,9 @@
 One cycle: dwell at ``low``, move up, dwell at ``high``, move down (engineering notes,
 section 2). Each move follows the septic ``s(tau) = 35 tau^4 - 84 tau^5 + 70 tau^6 -
 20 tau^7``, whose first three derivatives vanish at both ends, so position, velocity,
-acceleration and jerk are continuous, as the backstepping controller needs.
+acceleration and jerk are continuous, as the backstepping controller needs. A move
+asked faster than the valve can drive the joint is slowed to what it can
+(:class:`PointToPoint`'s ``speed_max_rad_s``), not asked of a saturated valve.
 """
 
 from __future__ import annotations
@@ -37,15 +39,45 @@ def septic(tau: float) -> tuple[float, float, float, float]:  # pragma: no cover
     return s, ds, d2s, d3s
 
 
-class PointToPoint:
-    """Periodic dwell / up / dwell / down cycle."""
+#: The septic's largest slope, ``max s'(tau) = 35/16`` (at ``tau = 1/2``): a move of
+#: ``x`` rad in ``T`` s peaks at ``35/16 x / T`` rad/s.
+SEPTIC_PEAK_SLOPE = 35.0 / 16.0
 
-    def __init__(self, cfg: TrajectoryConfig) -> None:
+
+class PointToPoint:
+    """Periodic dwell / up / dwell / down cycle.
+
+    Parameters
+    ----------
+    cfg : TrajectoryConfig
+        The cycle asked: ``low_rad``, ``high_rad`` (rad), ``dwell_s``, ``move_s`` (s).
+    speed_max_rad_s : float, optional
+        The fastest the joint may be asked to move (rad/s): a move asked faster is
+        slowed to it, its time stretched to ``35/16 |high - low| / speed_max_rad_s``
+        (:attr:`move_asked_s` keeps what was asked). None: as asked.
+    """
+
+    def __init__(self, cfg: TrajectoryConfig, speed_max_rad_s: float | None = None) -> None:
         self.low = cfg.low_rad
         self.span = cfg.high_rad - cfg.low_rad
         self.dwell = cfg.dwell_s
+        #: The move time asked (s); :attr:`move` is the one run.
+        self.move_asked_s = cfg.move_s
         self.move = cfg.move_s
-        self.period = 2.0 * (cfg.dwell_s + cfg.move_s)
+        if speed_max_rad_s is not None and speed_max_rad_s > 0.0:
+            self.move = max(cfg.move_s, SEPTIC_PEAK_SLOPE * abs(self.span) / speed_max_rad_s)
+        self.period = 2.0 * (cfg.dwell_s + self.move)
+
+    @property
+    def stretch(self) -> float:
+        """The move time run over the one asked (1: as asked)."""
+        return self.move / self.move_asked_s
+
+    def summary(self) -> dict[str, float]:
+        """What the reference is, asked against run: for reports."""
+        return {"move_asked_s": self.move_asked_s, "move_s": self.move,
+                "extra_s_per_move": self.move - self.move_asked_s,
+                "speed_peak_rad_s": SEPTIC_PEAK_SLOPE * abs(self.span) / self.move}
 
     def at(self, t_s: float) -> Reference:
         """The reference at time ``t_s`` (s); constant at ``low`` for ``t_s < 0``."""
