@@ -31,6 +31,7 @@ try:  # seconds on a slow machine (python-can, numpy, numba): Ctrl-C meanwhile i
     from .session import (BusError, RunSettings, cycles_ms as session_cycles_ms, open_bus,
                           run_demo, run_gateway)
     from .simulate import DEFAULT_PLANT, load_plant_factory, make_plant, simulate
+    from .trajectory import parse_reference
 except KeyboardInterrupt:
     sys.stderr.write("error: interrupted\n")
     raise SystemExit(130) from None
@@ -195,6 +196,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     config = config_for_machine(args.config, args.plant_params)
     cfg = load_config(config)
     factory = load_plant_factory(args.plant)
+    reference = parse_reference(args.reference)
     controllers = [c.strip() for c in args.controller.split(",") if c.strip()]
     if not controllers:
         raise GatewayError("--controller names no controller")
@@ -202,7 +204,7 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     for name in controllers:
         plant = make_plant(factory, args.sensing, args.seed, args.plant_params, args.faults)
         bar = _progress(f"{name:6s}")
-        run = simulate(cfg, name, plant, args.duration, args.sensing, bar)
+        run = simulate(cfg, name, plant, args.duration, args.sensing, bar, reference)
         if bar is not None:
             bar(1.0)
             sys.stderr.write("\n")
@@ -234,10 +236,8 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
         if par.get("changes_detected"):
             print(f"       parameter changes seen by the estimator: {par['changes_detected']}")
         ref = s.get("reference") or {}
-        if ref.get("extra_s_per_move"):
-            print(f"       moves slowed to what the valve can drive: {ref['move_s']:.2f} s "
-                  f"each, not {ref['move_asked_s']:.2f} (+{ref['extra_s_per_move']:.2f} s, "
-                  f"peak {ref['speed_peak_rad_s']:.2f} rad/s)")
+        if ref.get("slowed"):
+            print(f"       {ref['slowed']}")
         if any((s.get("sensor_steps") or {}).values()):
             print("       pressure readings stepping (offsets taken out, learning held): "
                   + ", ".join(f"{k} {n}" for k, n in s["sensor_steps"].items() if n)
@@ -264,6 +264,9 @@ def _summary_table(report: dict) -> str:
     if tr["max_abs_error_rad"] is not None:
         lines.append(f"tracking   max |e| {tr['max_abs_error_rad']:.3e} rad, "
                      f"rms {tr['rms_error_rad']:.3e} rad")
+    slowed = (report.get("reference") or {}).get("slowed")
+    if slowed:
+        lines.append(f"reference  {slowed}")
     lines.append(f"{'parameter':10s} {'estimate':>12s} {'true':>12s} {'error':>8s}")
     true = par["true"] or [None] * len(par["names"])
     for n, e, t in zip(par["names"], par["estimate_final"], true):
@@ -298,6 +301,7 @@ def _settings(args: argparse.Namespace) -> RunSettings:
                              wake_early_s=getattr(args, "wake_early_us", 0.0) * 1e-6,
                              dry_run=not getattr(args, "arm", True),
                              first_sample_s=args.give_up or 0.0,
+                             reference=parse_reference(args.reference),
                              kernel_filters=getattr(args, "kernel_filters", True),
                              compiled_cycle=getattr(args, "compiled_cycle", True),
                              plant_lockstep=getattr(args, "plant_lockstep", False))
@@ -621,6 +625,15 @@ def _add_profile_argument(p: argparse.ArgumentParser) -> None:
                         "emulator, dbc/hydraulic_hil.profile.toml)")
 
 
+def _add_reference_argument(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--reference", default=None, metavar="REF",
+                   help="the reference to follow: cycle (the config's [trajectory] "
+                        "point-to-point cycle, the default), sine:CENTER_RAD,AMPLITUDE_RAD,"
+                        "FREQUENCY_HZ, or a CSV file of setpoints (rows t_s,angle_rad; "
+                        "steps allowed: shaped to what the valve can drive); every "
+                        "reference starts where the boom stands")
+
+
 def _add_run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--controller", default="diarc",
                    help=f"{' or '.join(CONTROLLERS)} (default: diarc)")
@@ -635,6 +648,7 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
                         "when none came yet (default: the config's give_up_s, counted "
                         "from the last sample, the first one awaited for ever; 0: wait "
                         "for ever)")
+    _add_reference_argument(p)
     realtime.add_arguments(p)
 
 
@@ -667,6 +681,7 @@ def build_parser() -> argparse.ArgumentParser:
                         "stuck_spool, ignore_commands, supply_drop and the scheduled plant "
                         "changes (payload, load_torque), and refuses the faults about frames, "
                         "which need a bus (--scenario: the same option)")
+    _add_reference_argument(p)
     p.add_argument("--plant", default=DEFAULT_PLANT,
                    help=f"plant factory as module:callable (default: {DEFAULT_PLANT})")
     p.add_argument("--json", help="write the result as JSON to this file")

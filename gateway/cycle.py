@@ -37,7 +37,7 @@ from .controller import CONTROLLERS, StateEstimate
 from .measurement import Measurement, SampleFeed, StateObserver
 from .supervision import CommandLimits, PressureSteps, SampleChecks, Supervisor, suspect_free
 from .timing import MAX_DELTA_COUNTER
-from .trajectory import SEPTIC_PEAK_SLOPE, PointToPoint, Reference, resume
+from .trajectory import SEPTIC_PEAK_SLOPE, Reference, ReferenceSpec, make_reference, resume
 
 #: Healthy samples in a row before the loop leaves a safe state (``gateway run
 #: --recover-cycles``).
@@ -114,19 +114,24 @@ class ControlCycle:
     as_sent : callable, optional
         The command as the frame carries it (V -> V: the DBC's resolution and range);
         the identity where no frame carries it.
+    reference : optional
+        The reference to follow, as :func:`gateway.trajectory.parse_reference` read
+        ``--reference`` (None: the config's ``[trajectory]`` cycle).
     """
 
     def __init__(self, cfg: GatewayConfig, controller: str = "diarc",
                  recover_cycles: int = RECOVER_CYCLES,
-                 as_sent: Callable[[float], float] | None = None) -> None:
+                 as_sent: Callable[[float], float] | None = None,
+                 reference: ReferenceSpec = None) -> None:
         self.cfg = cfg
         self.period_s = cfg.loop.period_s
         self.actuator = Actuator(cfg.actuator)
         self.controller = CONTROLLERS[controller](cfg, self.actuator)
         self.observer = StateObserver(tuning(cfg).observer_hz, self.period_s)
         self.feed = SampleFeed(self.observer, self.controller, MAX_DELTA_COUNTER)
-        self.trajectory = PointToPoint(cfg.trajectory,
-                                       MOVE_SPEED_SHARE * flow_limited_speed_rad_s(cfg))
+        #: The reference followed (:func:`~gateway.trajectory.make_reference`).
+        self.trajectory = make_reference(cfg, reference,
+                                         MOVE_SPEED_SHARE * flow_limited_speed_rad_s(cfg))
         self.supervisor = Supervisor(recover_cycles)
         self.limits = CommandLimits(cfg.safety)
         self.checks = SampleChecks(cfg.supervision, cfg.actuator.supply_pressure_pa,
@@ -225,9 +230,10 @@ class ControlCycle:
                    angle_rad: float) -> Reference:
         """The reference at sample time ``t_s``: it advances only while in control.
 
-        Where the loop takes control, back from a safe state or at the start with the
-        boom more than :data:`START_RAMP_MIN_OFFSET_RAD` away, the reference starts
-        where the boom stands and joins the cycle along a septic ramp
+        Where the loop takes control, back from a safe state, or at the start with the
+        boom more than :data:`START_RAMP_MIN_OFFSET_RAD` away or the reference not at
+        rest (a sine), the reference starts where the boom stands, from rest, and joins
+        the reference along a septic ramp
         (:func:`~gateway.trajectory.resume`) of ``[supervision] resume_ramp_s``, or
         longer where the offset needs it: at most :data:`RAMP_SPEED_SHARE` of the
         valve's flow-limited speed (a 0.63 rad offset: 2 s on the default boom).
@@ -235,10 +241,15 @@ class ControlCycle:
         if mode == GatewayMode.RUN and not was_run:
             paused = self.trajectory.at(self._t_ref)
             offset = angle_rad - paused.angle_rad
-            if self.supervisor.safe_entries or abs(offset) > START_RAMP_MIN_OFFSET_RAD:
+            moving = paused.velocity_rad_s or paused.accel_rad_s2 or paused.jerk_rad_s3
+            if self.supervisor.safe_entries or abs(offset) > START_RAMP_MIN_OFFSET_RAD or \
+                    moving:
                 ramp = max(self.cfg.supervision.resume_ramp_s,
                            SEPTIC_PEAK_SLOPE * abs(offset) / self._ramp_speed)
-                self._resume_from = (t_s, self._t_ref, offset, ramp)
+                # At the start the command's ramp-in ([safety] ramp_in_s) limits the
+                # valve: the reference holds where the boom stands until it is over.
+                hold = self.cfg.safety.ramp_in_s if self._armed_t is None else 0.0
+                self._resume_from = (t_s + hold, self._t_ref, offset, ramp)
         if mode == GatewayMode.RUN and self._resume_from is not None:
             t_resumed, tau0, offset, ramp = self._resume_from
             ref, self._t_ref = resume(self.trajectory.at, tau0, offset, ramp, t_s - t_resumed)

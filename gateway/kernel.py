@@ -50,7 +50,7 @@ from .cycle import ControlCycle
 from .estimator import _TH, update_step
 from .measurement import StateEstimate
 from .supervision import pressure_book, pressure_step, suspect_free
-from .trajectory import point_to_point
+from .trajectory import ReferenceKind, reference_at
 
 # The state the kernel holds (float64): the observer's [q, v, b]; the last sample's
 # state (the sample feed's); the checks' last angle and raw readings, and the angle at
@@ -66,12 +66,12 @@ from .trajectory import point_to_point
 I_ANGLE_SAME, I_HEALTHY_RUN, I_RING, I_TX_COUNTER, I_CMD_COUNT, N_I = range(6)
 # The constants (float64).
 (K_T, K_SUP_QMIN, K_SUP_QMAX, K_PMAX, K_RATE_MAX, K_STUCK_CMD, K_STUCK_N, K_TANK,
- K_TRAVEL, K_SUPPLY, K_LOW_FRAC, K_MIN_FRAC, K_OBS0, K_OBS1, K_OBS2, K_LOW, K_SPAN,
- K_DWELL, K_MOVE, K_PERIOD, K_DC_W, K_G_DC1, K_G_DC2, K_DC1_MAX, K_DC2_MAX, K_ORDER,
+ K_TRAVEL, K_SUPPLY, K_LOW_FRAC, K_MIN_FRAC, K_OBS0, K_OBS1, K_OBS2, K_REF_KIND, K_REF1,
+ K_REF2, K_REF3, K_REF4, K_REF5, K_DC_W, K_G_DC1, K_G_DC2, K_DC1_MAX, K_DC2_MAX, K_ORDER,
  K_COMP, K_SPOOL_K, K_A1, K_A2, K_AF1, K_AF2, K_B1, K_B2, K_SPOOL_UMAX, K_CMD_LIMIT,
  K_SAFE_QMIN, K_SAFE_QMAX, K_RAMP_IN, K_SENT_RAW_LO, K_SENT_RAW_HI, K_SENT_GAIN,
  K_SENT_BIAS, K_SENT_SCALE, K_SENT_OFFSET, K_MODE_VALUE, K_SLOT_MODE, K_SLOT_SOURCE,
- K_SLOT_COUNTER, K_OWN_MODULUS, K_LENGTH, K_DATA_ID, N_K) = range(53)
+ K_SLOT_COUNTER, K_OWN_MODULUS, K_LENGTH, K_DATA_ID, N_K) = range(54)
 
 #: :meth:`SampleKernel.step`: the sample left to the Python path (implausible, low
 #: supply); otherwise the soft limit that acted: none, command, angle, ramp.
@@ -190,8 +190,8 @@ def sample_step(f, i, k, ring, est_st, est_c, act, law_act, gains, psi, spec, pa
     # -- reference: it advances while in control
     f[F_T_REF] += t_s - f[F_T_LAST]
     f[F_T_LAST] = t_s
-    qd, wd, ad, jd = point_to_point(k[K_LOW], k[K_SPAN], k[K_DWELL], k[K_MOVE],
-                                    k[K_PERIOD], f[F_T_REF])
+    qd, wd, ad, jd = reference_at(k[K_REF_KIND], k[K_REF1], k[K_REF2], k[K_REF3],
+                                  k[K_REF4], k[K_REF5], f[F_T_REF])
     # -- DIARC: the spool model over the period ending, the estimator, the law
     u_held = f[F_U_HELD]
     if order == 0:
@@ -434,6 +434,8 @@ def unavailable(cycle: ControlCycle, codec: GatewayCodec) -> str | None:
         return "a valve command it cannot write in one call"
     if cycle._as_sent is None:
         return "no command frame's resolution"
+    if cycle.trajectory.kind == ReferenceKind.RECORDED:
+        return "a reference from a file"
     return None
 
 
@@ -470,8 +472,8 @@ class SampleKernel:
                 (K_TRAVEL, sup.stuck_travel_rad), (K_SUPPLY, chk.supply_nominal_pa),
                 (K_LOW_FRAC, sup.supply_low_fraction), (K_MIN_FRAC, sup.supply_min_fraction),
                 (K_OBS0, cycle.observer.gain[0]), (K_OBS1, cycle.observer.gain[1]),
-                (K_OBS2, cycle.observer.gain[2]), (K_LOW, traj.low), (K_SPAN, traj.span),
-                (K_DWELL, traj.dwell), (K_MOVE, traj.move), (K_PERIOD, traj.period),
+                (K_OBS2, cycle.observer.gain[2]),
+                *zip((K_REF_KIND, K_REF1, K_REF2, K_REF3, K_REF4, K_REF5), traj.params()),
                 (K_DC_W, ctrl.dc_weight), (K_G_DC1, ctrl.gamma_dc1),
                 (K_G_DC2, ctrl.gamma_dc2), (K_DC1_MAX, ctrl.dc1_max),
                 (K_DC2_MAX, ctrl.dc2_max), (K_ORDER, spool.order),

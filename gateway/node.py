@@ -56,6 +56,7 @@ from .simulate import RunResult, Trace, changes_detected
 from .socketcan import ForeignFrames, kernel_drops, loop_filters
 from .timing import (FRAME_OK, FRAME_OLD, FRAME_REPEAT, FrameMonitor,
                      LoopStats, percentiles_us)
+from .trajectory import ReferenceSpec
 
 if TYPE_CHECKING:
     from .cia408 import ValveLink
@@ -161,6 +162,9 @@ class GatewayOptions:
     # The plant is known to run in lockstep (``gateway demo --mode lockstep`` started
     # it), whether or not its frames say so: a machine's profile maps no emulator flag.
     plant_lockstep: bool = False
+    # The reference to follow (``gateway run --reference``), as
+    # gateway.trajectory.parse_reference read it; None: the config's [trajectory] cycle.
+    reference: ReferenceSpec = None
 
 
 class GatewayNode:
@@ -203,7 +207,7 @@ class GatewayNode:
             self.cfg = cfg
         #: What happens to each sample: checks, supervisor, reference, controller, limits.
         self.cycle = ControlCycle(cfg, options.controller, options.recover_cycles,
-                                  codec.command_as_sent)
+                                  codec.command_as_sent, options.reference)
         self.actuator, self.controller = self.cycle.actuator, self.cycle.controller
         self.supervisor, self.checks = self.cycle.supervisor, self.cycle.checks
         #: The steady samples' compiled path (None: every sample runs ``self.cycle``).

@@ -30,6 +30,7 @@ from hydraulic_hil_dbc.values import PARAMETER_NAMES
 from .config import ConfigError, GatewayConfig
 from .controller import CONTROLLERS
 from .cycle import ControlCycle
+from .trajectory import ReferenceSpec
 from .measurement import Measurement
 
 DEFAULT_PLANT = "plant_emulator.sensors:make_plant"
@@ -209,8 +210,11 @@ def changes_detected(ctrl: Any) -> int | None:
 
 
 def simulate(cfg: GatewayConfig, controller: str, plant: SimulatedPlant, duration_s: float,
-             sensing: str = "", progress: Callable[[float], None] | None = None) -> RunResult:
-    """Run the closed loop for ``duration_s`` seconds of simulated time."""
+             sensing: str = "", progress: Callable[[float], None] | None = None,
+             reference: ReferenceSpec = None) -> RunResult:
+    """Run the closed loop for ``duration_s`` seconds of simulated time, following
+    ``reference`` (:func:`gateway.trajectory.parse_reference`'s; None: the config's
+    ``[trajectory]`` cycle)."""
     if controller not in CONTROLLERS:
         raise ConfigError(f"unknown controller {controller!r} (choose from "
                           f"{', '.join(CONTROLLERS)})")
@@ -222,7 +226,7 @@ def simulate(cfg: GatewayConfig, controller: str, plant: SimulatedPlant, duratio
         raise ConfigError(f"duration must be at most {MAX_SAMPLES * period:g} s at a "
                           f"{period * 1e3:g} ms period (the run's trace is kept in memory: "
                           f"{MAX_SAMPLES:.0e} samples), got {duration_s:g}")
-    cycle = ControlCycle(cfg, controller)  # what the gateway does with each sample
+    cycle = ControlCycle(cfg, controller, reference=reference)  # each sample's rule
     ctrl = cycle.controller
     n = int(round(duration_s / period))
     t = np.arange(n) * period

@@ -1,20 +1,36 @@
-"""Reference trajectory: a C3 point-to-point cycle with derivatives up to jerk.
+"""Reference trajectories with derivatives up to jerk (C3, as the backstepping law needs).
 
-One cycle: dwell at ``low``, move up, dwell at ``high``, move down (engineering notes,
-section 2). Each move follows the septic ``s(tau) = 35 tau^4 - 84 tau^5 + 70 tau^6 -
-20 tau^7``, whose first three derivatives vanish at both ends, so position, velocity,
-acceleration and jerk are continuous, as the backstepping controller needs. A move
-asked faster than the valve can drive the joint is slowed to what it can
-(:class:`PointToPoint`'s ``speed_max_rad_s``), not asked of a saturated valve.
+Three kinds (:class:`ReferenceKind`), each an object with ``at(t_s)``:
+
+- :class:`PointToPoint` (the config's ``[trajectory]``): dwell at ``low``, move up,
+  dwell at ``high``, move down (engineering notes, section 2). Each move follows the
+  septic ``s(tau) = 35 tau^4 - 84 tau^5 + 70 tau^6 - 20 tau^7``, whose first three
+  derivatives vanish at both ends.
+- :class:`Sine`: ``center + amplitude sin(2 pi f t)``.
+- :class:`Recorded`: a file of ``(t, angle)`` points (an operator's or a planner's
+  setpoints, steps allowed), shaped into a C3 reference by a speed limit and a
+  critically damped fourth-order filter (:func:`shape`).
+
+A reference asked faster than the valve can drive the joint is slowed to what it can
+(``speed_max_rad_s``: a move stretched, a sine's frequency lowered, a recorded
+setpoint's speed limited), not asked of a saturated valve; ``summary()`` says by how
+much. Where the loop takes control, the reference starts where the boom stands and from
+rest (:func:`resume`, :class:`gateway.cycle.ControlCycle`). :func:`parse_reference`
+reads ``--reference``. Pure: no clock, no bus.
 """
 
 from __future__ import annotations
 
+import csv
+import math
+from enum import IntEnum
+from pathlib import Path
 from typing import NamedTuple
 
+import numpy as np
 from numba import njit
 
-from .config import TrajectoryConfig
+from .config import ConfigError, GatewayConfig, TrajectoryConfig
 
 
 class Reference(NamedTuple):  # a per-sample record: see gateway.measurement.Measurement
@@ -44,6 +60,14 @@ def septic(tau: float) -> tuple[float, float, float, float]:  # pragma: no cover
 SEPTIC_PEAK_SLOPE = 35.0 / 16.0
 
 
+class ReferenceKind(IntEnum):
+    """The reference's kind: its ``params()[0]`` for the compiled :func:`reference_at`."""
+
+    POINT_TO_POINT = 0
+    SINE = 1
+    RECORDED = 2  # a table: the Python path only
+
+
 class PointToPoint:
     """Periodic dwell / up / dwell / down cycle.
 
@@ -56,6 +80,8 @@ class PointToPoint:
         slowed to it, its time stretched to ``35/16 |high - low| / speed_max_rad_s``
         (:attr:`move_asked_s` keeps what was asked). None: as asked.
     """
+
+    kind = ReferenceKind.POINT_TO_POINT
 
     def __init__(self, cfg: TrajectoryConfig, speed_max_rad_s: float | None = None) -> None:
         self.low = cfg.low_rad
@@ -73,11 +99,20 @@ class PointToPoint:
         """The move time run over the one asked (1: as asked)."""
         return self.move / self.move_asked_s
 
-    def summary(self) -> dict[str, float]:
-        """What the reference is, asked against run: for reports."""
-        return {"move_asked_s": self.move_asked_s, "move_s": self.move,
-                "extra_s_per_move": self.move - self.move_asked_s,
-                "speed_peak_rad_s": SEPTIC_PEAK_SLOPE * abs(self.span) / self.move}
+    def summary(self) -> dict:
+        """What the reference is, asked against run: for reports (``slowed``: one line,
+        None where it runs as asked)."""
+        extra = self.move - self.move_asked_s
+        peak = SEPTIC_PEAK_SLOPE * abs(self.span) / self.move
+        return {"kind": "point_to_point", "move_asked_s": self.move_asked_s,
+                "move_s": self.move, "extra_s_per_move": extra, "speed_peak_rad_s": peak,
+                "slowed": None if extra <= 0.0 else
+                f"moves slowed to what the valve can drive: {self.move:.2f} s each, not "
+                f"{self.move_asked_s:.2f} (+{extra:.2f} s, peak {peak:.2f} rad/s)"}
+
+    def params(self) -> tuple[float, ...]:
+        """``(kind, low, span, dwell, move, period)``: :func:`reference_at`'s."""
+        return (float(self.kind), self.low, self.span, self.dwell, self.move, self.period)
 
     def at(self, t_s: float) -> Reference:
         """The reference at time ``t_s`` (s); constant at ``low`` for ``t_s < 0``."""
@@ -105,6 +140,299 @@ def point_to_point(low: float, span: float, dwell: float, move: float, period: f
     k = sign * span
     m = move
     return start + k * s, k * ds / m, k * d2s / m ** 2.0, k * d3s / m ** 3.0
+
+
+class Sine:
+    """``q_d = center + amplitude sin(2 pi f t)`` (rad), from ``t = 0``.
+
+    Parameters
+    ----------
+    center_rad, amplitude_rad : float
+        Its middle and half its swing (rad, amplitude > 0).
+    frequency_hz : float
+        The frequency asked (Hz, > 0).
+    speed_max_rad_s : float, optional
+        The fastest the joint may be asked to move (rad/s): a sine whose peak speed
+        ``2 pi f amplitude`` is above it runs at the frequency that peaks at it
+        (:attr:`frequency_asked_hz` keeps what was asked).
+    """
+
+    kind = ReferenceKind.SINE
+
+    def __init__(self, center_rad: float, amplitude_rad: float, frequency_hz: float,
+                 speed_max_rad_s: float | None = None) -> None:
+        self.center, self.amplitude = center_rad, amplitude_rad
+        self.frequency_asked_hz = frequency_hz
+        f = frequency_hz
+        if speed_max_rad_s is not None and speed_max_rad_s > 0.0:
+            f = min(f, speed_max_rad_s / (2.0 * math.pi * amplitude_rad))
+        self.frequency_hz = f
+        self.omega = 2.0 * math.pi * f
+
+    def summary(self) -> dict:
+        """What the reference is, asked against run (``slowed``: one line, or None)."""
+        peak = self.omega * self.amplitude
+        slowed = self.frequency_hz < self.frequency_asked_hz
+        return {"kind": "sine", "center_rad": self.center, "amplitude_rad": self.amplitude,
+                "frequency_asked_hz": self.frequency_asked_hz,
+                "frequency_hz": self.frequency_hz, "speed_peak_rad_s": peak,
+                "slowed": None if not slowed else
+                f"sine slowed to what the valve can drive: {self.frequency_hz:.3g} Hz, not "
+                f"{self.frequency_asked_hz:.3g} (peak {peak:.2f} rad/s)"}
+
+    def params(self) -> tuple[float, ...]:
+        """``(kind, center, amplitude, omega, 0, 0)``: :func:`reference_at`'s."""
+        return (float(self.kind), self.center, self.amplitude, self.omega, 0.0, 0.0)
+
+    def at(self, t_s: float) -> Reference:
+        """The reference at time ``t_s`` (s); constant at ``center`` for ``t_s < 0``."""
+        return Reference(*sine_wave(self.center, self.amplitude, self.omega, float(t_s)))
+
+
+@njit(cache=True)
+def sine_wave(center: float, amplitude: float, omega: float,
+              t_s: float) -> tuple:  # pragma: no cover - compiled
+    """:meth:`Sine.at` as ``(angle, velocity, acceleration, jerk)`` (rad, rad/s^n);
+    ``omega`` in rad/s."""
+    if t_s < 0.0:
+        return center, 0.0, 0.0, 0.0
+    s, c = math.sin(omega * t_s), math.cos(omega * t_s)
+    a = amplitude
+    return center + a * s, a * omega * c, -a * omega * omega * s, -a * omega ** 3.0 * c
+
+
+@njit(cache=True)
+def reference_at(kind: float, p1: float, p2: float, p3: float, p4: float, p5: float,
+                 t_s: float) -> tuple:  # pragma: no cover - compiled
+    """The analytic references' rule, compiled: ``params()`` of a :class:`PointToPoint`
+    or a :class:`Sine` and the reference time (s) -> ``(angle, velocity, acceleration,
+    jerk)``."""
+    if kind == 1.0:
+        return sine_wave(p1, p2, p3, t_s)
+    return point_to_point(p1, p2, p3, p4, p5, t_s)
+
+
+#: :func:`shape`'s filter: a critically damped fourth order ``(w / (s + w))^4`` at this
+#: ``w`` (rad/s). A step settles to 1 % in about 1 s; behind a speed limit ``v`` the
+#: shaped reference lags a ramp by ``4 / w`` = 0.4 s and its acceleration peaks at
+#: ``27 e^-3 / 6 w v`` = 0.22 w v (2.4 rad/s^2 at 1.07 rad/s). Four times slower than the
+#: position loop (``[diarc] k1`` 40 /s): the loop follows it with its tracking error,
+#: not with a lag of its own.
+SHAPING_RAD_S = 10.0
+
+
+def shape(setpoint_rad: np.ndarray, period_s: float, speed_max_rad_s: float,
+          bandwidth_rad_s: float = SHAPING_RAD_S) -> np.ndarray:
+    """A setpoint sampled every ``period_s`` (s) as a C3 reference: ``(n, 4)`` of angle
+    (rad) and its first three derivatives (rad/s^n), at rest at the first setpoint.
+
+    The setpoint is first limited in speed to ``speed_max_rad_s`` (it moves toward its
+    target at most ``speed_max_rad_s period_s`` a sample), then filtered by
+    ``(w / (s + w))^4``, exactly discretised with the setpoint held over each period.
+    The filter's impulse response is positive, so the reference's speed stays within the
+    limit; its states are the angle and its derivatives up to jerk, all continuous.
+    """
+    from scipy.linalg import expm
+
+    r = np.asarray(setpoint_rad, dtype=float)
+    limited = _rate_limited(r, speed_max_rad_s * period_s)
+    w = bandwidth_rad_s
+    a = np.zeros((5, 5))  # states: angle, its three derivatives, the held setpoint
+    a[0, 1] = a[1, 2] = a[2, 3] = 1.0
+    a[3, :] = (-w ** 4, -4.0 * w ** 3, -6.0 * w ** 2, -4.0 * w, w ** 4)
+    phi = expm(a * period_s)
+    return _filtered(limited, phi[:4, :4].copy(), phi[:4, 4].copy())
+
+
+@njit(cache=True)
+def _rate_limited(r: np.ndarray, step: float) -> np.ndarray:  # pragma: no cover - compiled
+    out = np.empty_like(r)
+    y = r[0]
+    for i in range(r.size):
+        y += min(max(r[i] - y, -step), step)
+        out[i] = y
+    return out
+
+
+@njit(cache=True)
+def _filtered(r: np.ndarray, phi: np.ndarray,
+              gamma: np.ndarray) -> np.ndarray:  # pragma: no cover - compiled
+    out = np.empty((r.size, 4))
+    x = np.zeros(4)
+    x[0] = r[0]
+    for i in range(r.size):
+        out[i] = x
+        x = phi @ x + gamma * r[i]
+    return out
+
+
+class Recorded:
+    """A reference recorded as setpoints ``(t, angle)``, shaped to what the joint can
+    follow (:func:`shape`) on a grid of the loop's period.
+
+    Before its first point and after its last the setpoint holds; the table runs on
+    until the shaped reference has settled at the last (at rest). :meth:`at`
+    interpolates the table linearly: at the loop's sample times it is the table.
+
+    Parameters
+    ----------
+    t_s, angle_rad : array_like
+        The setpoints: times (s, increasing, from 0) and angles (rad); between two
+        points the setpoint is interpolated linearly (a step: two points at one time).
+    period_s : float
+        The loop's period (s): the table's step.
+    speed_max_rad_s : float
+        The fastest the joint may be asked to move (rad/s).
+    source : str
+        Where the setpoints came from (for reports).
+    """
+
+    kind = ReferenceKind.RECORDED
+
+    def __init__(self, t_s, angle_rad, period_s: float, speed_max_rad_s: float,
+                 source: str = "") -> None:
+        t = np.asarray(t_s, dtype=float)
+        q = np.asarray(angle_rad, dtype=float)
+        self.period = period_s
+        settle = 20.0 / SHAPING_RAD_S + float(np.ptp(q)) / speed_max_rad_s  # to 1e-5
+        grid = np.arange(0.0, t[-1] + settle + period_s, period_s)
+        asked = np.interp(grid, t, q)
+        #: ``(n, 4)``: the shaped reference every period from 0 (rad, rad/s^n).
+        self.table = shape(asked, period_s, speed_max_rad_s)
+        dev = np.abs(self.table[:, 0] - asked)
+        i = int(np.argmax(dev))
+        dt = np.diff(t)
+        jumps = np.abs(np.diff(q))
+        asked_speed = float(np.max(np.where(dt > 0, jumps / np.where(dt > 0, dt, 1.0),
+                                            np.where(jumps > 0, np.inf, 0.0)))) \
+            if t.size > 1 else 0.0
+        self._summary = {
+            "kind": "recorded", "source": source, "points": int(t.size),
+            "duration_s": float(t[-1]),
+            "speed_asked_rad_s": asked_speed,
+            "speed_peak_rad_s": float(np.max(np.abs(self.table[:, 1]))),
+            "speed_limit_rad_s": speed_max_rad_s,
+            "accel_peak_rad_s2": float(np.max(np.abs(self.table[:, 2]))),
+            "max_deviation_rad": float(dev[i]), "max_deviation_at_s": float(grid[i]),
+            "slowed": None if asked_speed <= speed_max_rad_s else
+            f"setpoints shaped to what the valve can drive: at most {speed_max_rad_s:.2f} "
+            f"rad/s (asked up to {'a step' if math.isinf(asked_speed) else f'{asked_speed:.3g} rad/s'})"
+            f", at most {dev[i]:.3g} rad behind the setpoint (at {grid[i]:.2f} s)"}
+
+    def summary(self) -> dict:
+        """What the reference is, asked against run (``slowed``: one line, or None)."""
+        return dict(self._summary)
+
+    def at(self, t_s: float) -> Reference:
+        """The shaped reference at time ``t_s`` (s): at rest at the first setpoint
+        before 0, at the last one after the table."""
+        x = float(t_s) / self.period
+        n = self.table.shape[0]
+        if x <= 0.0:
+            return Reference(float(self.table[0, 0]), 0.0, 0.0, 0.0)
+        i = int(x)
+        if i >= n - 1:
+            return Reference(float(self.table[-1, 0]), 0.0, 0.0, 0.0)
+        w = x - i
+        row = (1.0 - w) * self.table[i] + w * self.table[i + 1]
+        return Reference(float(row[0]), float(row[1]), float(row[2]), float(row[3]))
+
+
+#: ``--reference``'s forms (the default: the config's ``[trajectory]`` cycle).
+REFERENCE_FORMS = ("cycle", "sine:CENTER_RAD,AMPLITUDE_RAD,FREQUENCY_HZ", "FILE.csv")
+#: A reference as ``--reference`` names it (:func:`parse_reference`): None (the config's
+#: cycle), a sine's ``(center_rad, amplitude_rad, frequency_hz)`` or a setpoint file.
+ReferenceSpec = tuple[float, float, float] | Path | None
+
+
+def parse_reference(text: str | None) -> ReferenceSpec:
+    """``--reference``: None or ``cycle`` (the config's cycle), ``sine:c,a,f`` (rad, rad,
+    Hz: a tuple) or a CSV file's path; :class:`ConfigError` naming the form if none."""
+    if text is None or text == "cycle":
+        return None
+    if text.startswith("sine:"):
+        parts = text[5:].split(",")
+        try:
+            c, a, f = (float(x) for x in parts)
+        except ValueError:
+            raise ConfigError(f"--reference {text}: a sine is sine:CENTER_RAD,AMPLITUDE_RAD,"
+                              f"FREQUENCY_HZ, e.g. sine:0.8,0.3,0.2") from None
+        if not (math.isfinite(c) and math.isfinite(a) and math.isfinite(f)) or a <= 0 or f <= 0:
+            raise ConfigError(f"--reference {text}: the amplitude and the frequency must be "
+                              f"finite and > 0")
+        return (c, a, f)
+    path = Path(text)
+    if not path.is_file():
+        raise ConfigError(f"--reference {text}: no such file (the forms: "
+                          f"{', '.join(REFERENCE_FORMS)})")
+    return path
+
+
+def _numbers(row: list[str]) -> bool:
+    """Whether any field of a CSV row is a number (a header row has none)."""
+    for x in row:
+        try:
+            float(x)
+            return True
+        except ValueError:
+            pass
+    return False
+
+
+def read_setpoints(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """A CSV file of setpoints: rows ``t_s, angle_rad`` (a header row of names allowed,
+    ``#`` comments skipped), times from 0 and never back; :class:`ConfigError` naming the
+    file and the row where not."""
+    t: list[float] = []
+    q: list[float] = []
+    try:
+        with open(path, newline="") as fh:
+            for n, row in enumerate(csv.reader(fh), start=1):
+                if not row or row[0].lstrip().startswith("#"):
+                    continue
+                try:
+                    a, b = (float(x) for x in row)
+                except ValueError:
+                    if n == 1 and not _numbers(row):
+                        continue  # a header
+                    raise ConfigError(f"{path}: row {n}: want two numbers, t_s and angle_rad, "
+                                      f"got {','.join(row)!r}") from None
+                if not (math.isfinite(a) and math.isfinite(b)):
+                    raise ConfigError(f"{path}: row {n}: not a finite number")
+                if (t and a < t[-1]) or (not t and a < 0.0):
+                    raise ConfigError(f"{path}: row {n}: time {a:g} s runs back "
+                                      f"(times start at 0 or later and never decrease)")
+                t.append(a)
+                q.append(b)
+    except OSError as exc:
+        raise ConfigError(f"cannot read {path}: {exc.strerror}") from exc
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not a text file") from None
+    if not t:
+        raise ConfigError(f"{path}: no setpoints (rows t_s, angle_rad)")
+    return np.array(t), np.array(q)
+
+
+def make_reference(cfg: GatewayConfig, spec: ReferenceSpec,
+                   speed_max_rad_s: float) -> PointToPoint | Sine | Recorded:
+    """The reference the loop follows: ``spec`` from :func:`parse_reference` (None: the
+    config's ``[trajectory]`` cycle), slowed to ``speed_max_rad_s`` (rad/s). A sine or
+    setpoints outside ``[safety] angle_min_rad .. angle_max_rad`` are refused."""
+    if spec is None:
+        return PointToPoint(cfg.trajectory, speed_max_rad_s)
+    lo, hi = cfg.safety.angle_min_rad, cfg.safety.angle_max_rad
+    if isinstance(spec, tuple):
+        c, a, f = spec
+        if not lo <= c - a < c + a <= hi:
+            raise ConfigError(f"--reference sine: {c - a:g} .. {c + a:g} rad leaves [safety] "
+                              f"angle_min_rad .. angle_max_rad ({lo:g} .. {hi:g})")
+        return Sine(c, a, f, speed_max_rad_s)
+    t, q = read_setpoints(spec)
+    bad = np.flatnonzero((q < lo) | (q > hi))
+    if bad.size:
+        raise ConfigError(f"{spec}: setpoint {q[bad[0]]:g} rad at t = {t[bad[0]]:g} s leaves "
+                          f"[safety] angle_min_rad .. angle_max_rad ({lo:g} .. {hi:g})")
+    return Recorded(t, q, cfg.loop.period_s, speed_max_rad_s, str(spec))
 
 
 def resume(reference_at, tau0_s: float, offset_rad: float, ramp_s: float,

@@ -66,6 +66,9 @@ GC_YOUNG_EVERY = 16  # periods between collections of the collector's youngest g
 GC_MIDDLE_EVERY = 16  # young collections between collections of the middle generation
 #: J1939: the EmulatorClock goes out in every this many periods (the DBC's comment).
 CLOCK_EVERY_PERIODS = 10
+#: Lockstep on a J1939 machine: how often (wall s) the valve asks for the bus's address
+#: claims while no gateway is heard (one that started first asked before we listened).
+ASK_GATEWAY_EVERY_S = 1.0
 #: NAME 0: the highest priority there is, which the address_claim fault claims with.
 TOP_NAME = j1939.Name.from_value(0)
 
@@ -535,18 +538,37 @@ class Emulator:
     def _wait_for_gateway(self, stop: threading.Event) -> None:
         """Lockstep: hold at t = 0 until a gateway is on the bus (its status or command;
         J1939: its Request for Address Claimed, which it sends once its own claim's
-        250 ms are over and it may talk, or an AVC)."""
+        250 ms are over and it may talk, or an AVC).
+
+        A J1939 gateway that started first has asked before this process listened, and
+        waits for samples that will not come: the valve asks the bus for its claims every
+        :data:`ASK_GATEWAY_EVERY_S` while it waits, and a claim from an address none of
+        the emulator's devices hold is a gateway, that may talk ``CLAIM_WAIT_S`` after
+        it (at the latest: a claim that answers the request is an old one)."""
         if self.j1939 is not None:
+            own = {d.address for d in self.j1939.devices.values()}
+            asked = talks_at = None
             while not stop.is_set():
-                msg = self._recv(0.1)
+                now = self.clock()
+                if talks_at is not None and now >= talks_at:
+                    return
+                if talks_at is None and (asked is None or now - asked >= ASK_GATEWAY_EVERY_S):
+                    asked = now
+                    f = j1939.request(j1939.PGN_ADDRESS_CLAIMED,
+                                      self.j1939.devices["valve"].address)
+                    self._send(f.frame_id, f.data)
+                msg = self._recv(0.1 if talks_at is None else max(0.0, talks_at - now))
                 if msg is None or not msg.is_extended_id:
                     continue
                 self.on_message(msg)  # claims answered, an AVC taken
-                pgn = j1939.parse_id(msg.arbitration_id).pgn
-                if pgn == self.codec.avc_pgn or (
-                        pgn == j1939.PGN_REQUEST and len(msg.data) >= 3 and
+                pid = j1939.parse_id(msg.arbitration_id)
+                if pid.pgn == self.codec.avc_pgn or (
+                        pid.pgn == j1939.PGN_REQUEST and len(msg.data) >= 3 and
                         int.from_bytes(bytes(msg.data[:3]), "little") == j1939.PGN_ADDRESS_CLAIMED):
                     return
+                if pid.pgn == j1939.PGN_ADDRESS_CLAIMED and talks_at is None and \
+                        pid.source_address not in own | {j1939.NULL_ADDRESS}:
+                    talks_at = self.clock() + j1939.CLAIM_WAIT_S
             return
         if self.codec.gateway_status_id is None and self.valve is None:
             return  # a machine's gateway speaks only to answer: the loop sends until it does

@@ -154,7 +154,48 @@ def test_lockstep_run_claims_before_it_waits_for_the_gateway(machine):
     e.opt = EmulatorOptions(mode="lockstep", duration_s=0.0)
     e._recv = lambda timeout: stop.set()  # nobody on the bus: stop at the first wait
     e.run(stop)
-    assert keys(frames(sniffer)) == [(j1939.PGN_ADDRESS_CLAIMED, a) for a in (0x30, 0x40, 0x41)]
+    # The three claims, then the valve asks who else is there (for a gateway that started
+    # first and asked before this process listened).
+    assert keys(frames(sniffer)) == [(j1939.PGN_ADDRESS_CLAIMED, a) for a in (0x30, 0x40, 0x41)
+                                     ] + [(j1939.PGN_REQUEST, 0x30)]
+    assert e.stats.periods == 0
+
+
+def test_lockstep_finds_a_gateway_that_started_first(machine):
+    """A gateway already past its claim (it asked for claims before the emulator listened)
+    only answers the valve's request: its claim is enough, and the first sample goes out
+    CLAIM_WAIT_S after it, without the gateway's own request. In simulated time: every
+    wait returns at its timeout."""
+    make, sniffer = machine
+    e = make()
+    import threading
+
+    now = [0.0]
+    e.clock = lambda: now[0]
+    answer = j1939.address_claimed(j1939.Name.from_value(0x1234), GATEWAY)
+    heard, answered = [], []
+
+    def recv(timeout):
+        sent = frames(sniffer)
+        heard.extend(sent)
+        now[0] += timeout
+        if any(j1939.parse_id(m.arbitration_id).pgn == j1939.PGN_REQUEST for m in sent) \
+                and now[0] > 2.5 and not answered:  # the gateway answers from 2.5 s on
+            answered.append(now[0])
+            return can.Message(arbitration_id=answer.frame_id, data=answer.data,
+                               is_extended_id=True, timestamp=now[0])
+        return None
+
+    e._recv = recv
+    stop = threading.Event()
+    e.opt = EmulatorOptions(mode="lockstep")
+    e._boot_j1939()
+    e._wait_for_gateway(stop)
+    asks = [m for m in heard if j1939.parse_id(m.arbitration_id).pgn == j1939.PGN_REQUEST]
+    assert len(asks) == 4 and all(m.arbitration_id & 0xFF == 0x30 for m in asks)
+    assert all(int.from_bytes(bytes(m.data[:3]), "little") == j1939.PGN_ADDRESS_CLAIMED
+               for m in asks)
+    assert answered[0] + j1939.CLAIM_WAIT_S <= now[0] <= answered[0] + j1939.CLAIM_WAIT_S + 1e-9
     assert e.stats.periods == 0
 
 

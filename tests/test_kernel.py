@@ -18,6 +18,7 @@ from gateway.cycle import ControlCycle
 from gateway.kernel import O_U, REFUSED, SampleKernel, address_table, unavailable
 from gateway.node import GatewayOptions
 from gateway.profile import DBC_DIR, load_profile
+from gateway.trajectory import ReferenceKind
 from plant_emulator.faults import Fault
 
 CODEC = GatewayCodec(load_dbc())
@@ -281,3 +282,20 @@ def test_a_late_pressures_frame_and_a_silence_on_the_pair_path_as_on_the_python_
     assert ours.counts == theirs.counts and ours.counts["late_samples"] == 1
     assert ours.samples.k == theirs.samples.k and ours.counts["samples_lost"] == 17  # (and the stale pair)
     assert ours.kernel.pairs > 2000
+
+
+def test_a_sine_reference_gives_the_same_bytes():
+    """A sine (the compiled reference rule's other kind), joined from rest at the start
+    as the Python cycle joins it."""
+    options = GatewayOptions(duration_s=1e9, reference=(0.6, 0.3, 0.5))
+    rig = _same_run(3.5, options=options)
+    assert rig.node.cycle.trajectory.kind == ReferenceKind.SINE
+    assert rig.node.kernel.cycles > 1500  # from the end of the ramp onto the sine
+
+
+def test_a_reference_from_a_file_runs_on_the_python_path(tmp_path):
+    path = tmp_path / "setpoints.csv"
+    path.write_text("0,0.17\n1,0.5\n")
+    cycle = ControlCycle(load_config(), "diarc", as_sent=CODEC.command_as_sent,
+                         reference=path)
+    assert unavailable(cycle, CODEC) == "a reference from a file"

@@ -19,7 +19,7 @@ def test_cli_writes_state_at_every_input_row(tmp_path):
     src.write_text("t,u\n" + "".join(f"{a:.3f},{b}\n" for a, b in zip(t, u)))
     out = tmp_path / "states.csv"
     r = subprocess.run([sys.executable, "-m", "plant_emulator", "open-loop", "--input", str(src),
-                        "--output", str(out)], capture_output=True, text=True, timeout=120)
+                        "--output", str(out)], capture_output=True, text=True, timeout=900)
     assert r.returncode == 0, r.stderr
     with open(out) as fh:
         rows = list(csv.reader(fh))

@@ -15,7 +15,10 @@ from gateway.cycle import (MOVE_SPEED_SHARE, RAMP_SPEED_SHARE, START_RAMP_MIN_OF
                            ControlCycle, flow_limited_speed_rad_s)
 from gateway.measurement import Measurement
 from gateway.simulate import simulate
-from gateway.trajectory import SEPTIC_PEAK_SLOPE, PointToPoint
+from gateway.config import ConfigError
+from gateway.trajectory import (SEPTIC_PEAK_SLOPE, SHAPING_RAD_S, PointToPoint, Recorded, Sine,
+                                make_reference, parse_reference, read_setpoints,
+                                reference_at, shape)
 from plant_emulator.sensors import make_plant
 
 
@@ -80,3 +83,136 @@ def test_the_benchmark_asked_faster_keeps_the_valve_off_its_limit(move_s):
     assert ref["move_asked_s"] == move_s and ref["move_s"] > move_s
     assert ref["speed_peak_rad_s"] == pytest.approx(
         MOVE_SPEED_SHARE * flow_limited_speed_rad_s(cfg), rel=1e-6)
+
+
+# -- a sine, setpoints from a file (issue 31, item 1) ---------------------------------
+def _derivatives_agree(at, t0, t1, dt=1e-4, rtol=2e-3):
+    """Each derivative of ``at`` is the central difference of the one before it."""
+    ts = np.arange(t0, t1, 0.01)
+    for t in ts:
+        lo, hi, mid = at(t - dt), at(t + dt), at(t)
+        for j in range(3):
+            fd = (hi[j] - lo[j]) / (2 * dt)
+            assert fd == pytest.approx(mid[j + 1], rel=rtol, abs=1e-6 * (1 + abs(mid[j + 1]))), (t, j)
+
+
+def test_a_sine_and_its_derivatives_and_the_compiled_rule():
+    sine = Sine(0.8, 0.3, 0.5)
+    _derivatives_agree(sine.at, 0.01, 3.0)
+    assert sine.at(0.5) == pytest.approx((0.8 + 0.3, 0.0, -0.3 * np.pi ** 2, 0.0), abs=1e-12)
+    for t in (0.0, 0.37, 2.2):
+        assert reference_at(*sine.params(), t) == pytest.approx(tuple(sine.at(t)), abs=0)
+    p2p = PointToPoint(load_config().trajectory)
+    for t in (0.5, 2.7, 6.1):
+        assert reference_at(*p2p.params(), t) == pytest.approx(tuple(p2p.at(t)), abs=0)
+    assert sine.summary()["slowed"] is None
+
+
+def test_a_sine_asked_too_fast_runs_slower_and_says_by_how_much():
+    sine = Sine(0.8, 0.5, 1.0, speed_max_rad_s=1.0)  # asks 3.14 rad/s
+    assert sine.frequency_hz == pytest.approx(1.0 / (2 * np.pi * 0.5))
+    peak = max(abs(sine.at(t).velocity_rad_s) for t in np.arange(0, 4, 1e-3))
+    assert peak == pytest.approx(1.0, rel=1e-4)
+    s = sine.summary()
+    assert s["frequency_asked_hz"] == 1.0 and "0.318 Hz, not 1" in s["slowed"]
+
+
+def test_shaping_keeps_to_the_speed_limit_and_is_smooth_to_the_jerk():
+    T, v = 1e-3, 0.8
+    setpoint = np.r_[np.full(500, 0.2), np.full(4000, 1.0), np.full(3000, 0.6)]  # two steps
+    table = shape(setpoint, T, v)
+    assert table[0] == pytest.approx((0.2, 0, 0, 0))  # at rest at the first setpoint
+    assert np.max(np.abs(table[:, 1])) <= v * (1 + 1e-9)
+    assert table[-1, 0] == pytest.approx(0.6, abs=1e-6)  # settled
+    assert np.max(np.abs(table[4400, 1:])) < 1e-3
+    # The columns are one another's derivatives (the exact discretisation's states) and
+    # none of them jumps: the jerk's largest step is that of a 4th-order chain, w^4 T.
+    for j in range(3):
+        fd = np.diff(table[:, j]) / T
+        mid = 0.5 * (table[1:, j + 1] + table[:-1, j + 1])
+        assert np.max(np.abs(fd - mid)) <= 1e-3 * np.max(np.abs(table[:, j + 1])) + 1e-9
+    assert np.max(np.abs(np.diff(table[:, 3]))) <= SHAPING_RAD_S ** 4 * T * 0.81
+
+
+def test_setpoints_from_a_file_are_read_and_refused_with_the_row(tmp_path):
+    good = tmp_path / "good.csv"
+    good.write_text("t_s,angle_rad\n# the operator's setpoints\n0,0.3\n2,0.3\n2,0.9\n")
+    t, q = read_setpoints(good)
+    assert list(t) == [0, 2, 2] and list(q) == [0.3, 0.3, 0.9]
+    for text, why in (("0,0.3\n1\n", "row 2: want two numbers"),
+                      ("0,0.3\n2,0.4\n1,0.5\n", "row 3: time 1 s runs back"),
+                      ("0,0.3\n1,nan\n", "row 2: not a finite number"),
+                      ("t,q\n", "no setpoints"), ("0,0.3,7\n", "row 1: want two numbers")):
+        bad = tmp_path / "bad.csv"
+        bad.write_text(text)
+        with pytest.raises(ConfigError, match=why):
+            read_setpoints(bad)
+    cfg = load_config()
+    out = tmp_path / "out.csv"
+    out.write_text("0,0.3\n5,2.5\n")
+    with pytest.raises(ConfigError, match=r"setpoint 2.5 rad at t = 5 s leaves \[safety\]"):
+        make_reference(cfg, out, 1.0)
+    with pytest.raises(ConfigError, match=r"sine: -0.2 .. 1.8 rad leaves \[safety\]"):
+        make_reference(cfg, parse_reference("sine:0.8,1.0,0.1"), 1.0)
+    for text in ("sine:0.8,0.3", "sine:a,b,c", "sine:0.8,-1,0.2", "nofile.csv"):
+        with pytest.raises(ConfigError, match="--reference"):
+            parse_reference(text)
+    assert parse_reference("cycle") is None and parse_reference(None) is None
+    assert parse_reference("sine:0.8,0.3,0.2") == (0.8, 0.3, 0.2)
+
+
+def test_a_recorded_reference_holds_before_and_after_and_is_its_table_on_the_grid():
+    ref = Recorded([0.0, 1.0, 1.0], [0.3, 0.3, 0.7], 1e-3, 1.0, "steps")
+    assert ref.at(-1.0) == (0.3, 0.0, 0.0, 0.0)
+    assert tuple(ref.at(0.9)) == pytest.approx(tuple(ref.table[900]))
+    assert ref.at(1e6) == pytest.approx((0.7, 0.0, 0.0, 0.0), abs=1e-6)
+    s = ref.summary()
+    assert s["speed_asked_rad_s"] == np.inf and "asked up to a step" in s["slowed"]
+    assert s["max_deviation_at_s"] == pytest.approx(1.0, abs=2e-3)
+
+
+def test_steps_from_a_file_are_followed_within_their_shaped_reference(tmp_path):
+    """An operator's steps (0.3 -> 0.9 -> 0.5 rad), the boom starting at 0.17 rad: the
+    loop joins from where the boom stands (after the command's ramp-in) and tracks the
+    shaped reference; no sample at the valve's limit. Realistic preset, plant, sensing."""
+    path = tmp_path / "steps.csv"
+    path.write_text("t_s,angle_rad\n0,0.3\n2,0.3\n2,0.9\n6,0.9\n6,0.5\n")
+    cfg = load_config("realistic")
+    run = simulate(cfg, "diarc", make_plant("realistic", 0, "realistic"), 10.0,
+                   reference=parse_reference(str(path)))
+    ref, angle = run.trace.reference_rad, run.trace.angle_rad
+    assert ref[0] == pytest.approx(angle[0], abs=1e-4)
+    tr = run.tracking()
+    assert tr["max_abs_error_rad"] <= 2e-4 and tr["command_at_limit_share"] == 0.0
+    assert ref[-1] == pytest.approx(0.5, abs=1e-3)
+    assert run.reference["kind"] == "recorded" and run.reference["slowed"]
+
+
+def test_a_sine_starts_from_rest_where_the_boom_stands():
+    cfg = load_config("realistic")
+    run = simulate(cfg, "diarc", make_plant("realistic", 0, "realistic"), 6.0,
+                   reference=(0.8, 0.4, 0.3))
+    ref, angle = run.trace.reference_rad, run.trace.angle_rad
+    assert ref[0] == pytest.approx(angle[0], abs=1e-4)
+    speed = np.abs(np.diff(ref[:50])) / cfg.loop.period_s
+    assert speed.max() < 1e-3  # from rest (and held over the command's ramp-in)
+    assert run.tracking()["max_abs_error_rad"] <= 2e-4
+    t = run.trace.t_s
+    late = t > 5.0  # on the sine by now, half a ramp behind
+    assert np.all(np.abs(ref[late] - 0.8) <= 0.4 + 1e-9)
+    assert np.ptp(ref[t > 2.5]) == pytest.approx(0.8, abs=0.01)
+
+
+def test_the_cli_follows_a_sine_asked_too_fast_and_says_so(tmp_path, capsys):
+    from gateway.cli import main
+
+    out = tmp_path / "sim.json"
+    assert main(["simulate", "--duration", "2", "--reference", "sine:0.9,0.5,1",
+                 "--json", str(out)]) == 0
+    assert "sine slowed to what the valve can drive: 0.341 Hz, not 1" in capsys.readouterr().out
+    import json
+
+    ref = json.loads(out.read_text())["reference"]
+    assert ref["kind"] == "sine" and ref["frequency_asked_hz"] == 1.0
+    assert main(["simulate", "--duration", "1", "--reference", "sine:0.9,3,1"]) == 2
+    assert "error: --reference sine: -2.1 .. 3.9 rad leaves [safety]" in capsys.readouterr().err
