@@ -19,6 +19,10 @@ and controllers to run each case with::
     [grid]                             # the cartesian product of these lists
     "plant.boom.tip_mass_kg" = [0.5, 1.0, 1.58]
     "config.loop.period_s" = [0.001, 0.002, 0.005]
+    "scenario.faults" = [["payload@7-14,value=1.58"], ["payload@7,value=1.0"]]
+                                       # each value: one case's scheduled plant events,
+                                       # in plant-emulator's --fault form (not with
+                                       # [sweep] scenario)
 
     [random]                           # n draws, seeded by seed, for each grid case
     n = 50
@@ -77,6 +81,10 @@ AGGREGATED = ("max_abs_error_rad", "max_abs_error_after_startup_rad",
 _HEADINGS = {"max_abs_error_rad": "max|e|", "max_abs_error_after_startup_rad": "late|e|",
              "command_at_limit_share": "at-limit", "command_step_std_v": "chatter"}
 PREFIXES = ("plant.", "config.")
+#: The grid key of the plant's scheduled events: each value one case's list of faults in
+#: ``--fault``'s form (``["payload@7-14,value=1.58"]``), handed to the plant factory as
+#: its ``scenario`` (in place of ``[sweep] scenario``'s file).
+FAULTS_KEY = "scenario.faults"
 SWEEP_KEYS = ("duration_s", "controllers", "sensing", "seeds", "plant_params", "config",
               "scenario", "plant")
 #: Points that end with one of these are error rows; anything else is a bug and raises.
@@ -179,10 +187,15 @@ def check_key(key: str, where: str, scalar: bool = False) -> None:
     ConfigError
         Naming ``where`` and the key.
     """
+    if key == FAULTS_KEY:
+        if scalar:
+            raise ConfigError(f"{where}: {key!r} is a list of faults: it can be swept in "
+                              f"[grid], not drawn in [random]")
+        return
     parts = key.split(".")
     if parts[0] + "." not in PREFIXES or len(parts) != 3 or not all(p.strip() for p in parts):
-        raise ConfigError(f"{where}: key {key!r} must be plant.SECTION.KEY or "
-                          f"config.SECTION.KEY")
+        raise ConfigError(f"{where}: key {key!r} must be plant.SECTION.KEY, "
+                          f"config.SECTION.KEY or {FAULTS_KEY}")
     if parts[0] == "config":
         known = _config_fields()
         if parts[1] not in known:
@@ -258,6 +271,12 @@ def _grid(table: Any, where: str) -> tuple[tuple[str, tuple[Any, ...]], ...]:
             raise ConfigError(f"{where}: {key!r} must be a non-empty list of values")
         frozen = []
         for v in values:
+            if key == FAULTS_KEY and not (isinstance(v, str) or (
+                    isinstance(v, list) and all(isinstance(f, str) for f in v))):
+                raise ConfigError(f"{where}: {key!r}: each value is a case's faults, a list "
+                                  f"of --fault texts (\"payload@7-14,value=1.58\"), got {v!r}")
+            if key == FAULTS_KEY and isinstance(v, str):
+                v = [v]
             if isinstance(v, dict):
                 raise ConfigError(f"{where}: {key!r}: a value must be a number, a boolean "
                                   f"or a list, got a table")
@@ -369,6 +388,9 @@ def spec_from_dict(doc: Mapping[str, Any], source: str = "<sweep>",
     both = {k for k, _ in grid} & {r.key for r in ranges}
     if both:
         raise ConfigError(f"{source}: {sorted(both)[0]!r} is in both [grid] and [random]")
+    if scenario and any(k == FAULTS_KEY for k, _ in grid):
+        raise ConfigError(f"{source}: [sweep] scenario and [grid] {FAULTS_KEY!r} both give "
+                          f"the plant's events: give one")
     return SweepSpec(
         source=source,
         duration_s=_duration(sw["duration_s"], f"{where} duration_s"),
@@ -540,6 +562,9 @@ def plant_kwargs(setup: Setup, sensing: str, seed: int, values: Values) -> dict[
         kwargs["overrides"] = overrides
     if setup.scenario is not None:
         kwargs["scenario"] = setup.scenario
+    for k, v in values:
+        if k == FAULTS_KEY:
+            kwargs["scenario"] = _thaw(v)
     return kwargs
 
 
@@ -668,7 +693,7 @@ def prepare(spec: SweepSpec) -> Setup:
     needs = []
     if any(key.startswith("plant.") for key in spec.keys):
         needs.append("overrides")
-    if spec.scenario is not None:
+    if spec.scenario is not None or FAULTS_KEY in spec.keys:
         needs.append("scenario")
     for name in needs:
         if not factory_accepts(factory, name):
@@ -680,6 +705,13 @@ def prepare(spec: SweepSpec) -> Setup:
             _call_factory(factory, plant_kwargs(setup, sensing, spec.seeds[0], ()))
         except (GatewayError, ValueError) as exc:
             raise ConfigError(f"{spec.source}: plant (sensing {sensing!r}): {exc}") from exc
+    for key, values in spec.grid:
+        for v in values if key == FAULTS_KEY else ():
+            try:
+                _call_factory(factory, plant_kwargs(setup, spec.sensing[0], spec.seeds[0],
+                                                    ((key, v),)))
+            except (GatewayError, ValueError) as exc:
+                raise ConfigError(f"{spec.source}: [grid] {key!r}: {exc}") from exc
     return setup
 
 

@@ -35,13 +35,13 @@ import math
 from collections import Counter
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Mapping
+from typing import Mapping, Sequence
 
 import numpy as np
 
 from .dynamics import Plant, equilibrium
 from .faults import (FRAME_KINDS, SENSOR_KINDS, FaultEvent, FaultInjector, ParameterSchedule,
-                     Scenario, load_scenario)
+                     Scenario, load_scenario, parse_fault)
 from .params import ConfigError, PlantParams, load_params, params_from_dict
 
 #: Fault kinds that act on frames: without a bus (``gateway simulate``) they cannot happen.
@@ -357,17 +357,20 @@ class SensedPlant:
         return self.params.true_parameters()
 
 
-def _scenario(value: str | Path | Scenario) -> tuple[Scenario, str]:
-    """A scenario and the name an error gives it: its file, if it came from one."""
+def _scenario(value: str | Path | Scenario | Sequence[str]) -> tuple[Scenario, str]:
+    """A scenario and the name an error gives it: its file, if it came from one; a list
+    of faults in ``--fault``'s form (``payload@7-14,value=1.58``) is one too."""
     if isinstance(value, Scenario):
         return value, "fault scenario"
+    if isinstance(value, (list, tuple)):
+        return Scenario(tuple(parse_fault(text) for text in value)), "faults"
     return load_scenario(value), str(value)
 
 
 def make_plant(sensing: str = "ideal", seed: int = 0, params: str | None = None,
                overrides: Mapping[str, float | bool] | None = None,
-               scenario: str | Path | Scenario | None = None,
-               faults: str | Path | Scenario | None = None) -> SensedPlant:
+               scenario: str | Path | Scenario | Sequence[str] | None = None,
+               faults: str | Path | Scenario | Sequence[str] | None = None) -> SensedPlant:
     """Factory used by ``gateway simulate --plant plant_emulator.sensors:make_plant``.
 
     Parameters
@@ -381,12 +384,13 @@ def make_plant(sensing: str = "ideal", seed: int = 0, params: str | None = None,
         Dotted plant key -> value applied to the loaded parameters, e.g.
         ``{"boom.tip_mass_kg": 1.58, "valve.spool_dynamics": True}``; see
         :func:`override_params`. A scheduled change that ends goes back to these values.
-    scenario : str, Path or Scenario, optional
-        Fault scenario TOML (or one already loaded) whose ``payload`` and
-        ``load_torque`` entries the plant follows; its other faults are the bus
+    scenario : str, Path, Scenario or list of str, optional
+        Fault scenario TOML (or one already loaded, or faults in ``--fault``'s form:
+        ``["payload@7-14,value=1.58"]``, as ``gateway sweep``'s ``scenario.faults``
+        gives them) whose ``payload`` and ``load_torque`` entries the plant follows; its other faults are the bus
         emulator's and are ignored here (the plant a bus emulator wraps).
-    faults : str, Path or Scenario, optional
-        Fault scenario TOML (or one already loaded) applied whole in simulated time
+    faults : str, Path, Scenario or list of str, optional
+        Fault scenario TOML (or one already loaded, or faults as ``scenario``) applied whole in simulated time
         (``gateway simulate --faults``): sensor, valve and supply faults and the
         scheduled changes; see :class:`SensedPlant`. Not with ``scenario``.
 

@@ -13,8 +13,8 @@ import pytest
 
 from gateway.config import ConfigError, GatewayError
 from gateway.sweep import (AGGREGATED, Point, Range, Row, SweepResult, aggregate, cases,
-                           draws, load_spec, points, prepare, run_point, run_sweep,
-                           spec_from_dict, table, to_json, with_duration)
+                           draws, load_spec, plant_kwargs, points, prepare, run_point,
+                           run_sweep, spec_from_dict, table, to_json, with_duration)
 from gateway.sweep import add_parser
 from gateway.sweep import plot as plot_sweep
 
@@ -121,6 +121,9 @@ def test_shipped_specs_parse():
     assert seeds.config == "default"
     for spec in (seeds, realistic):
         prepare(spec)  # the base configuration, the plant factory and preset all load
+    moves, changes = load_spec(SWEEPS / "moves.toml"), load_spec(SWEEPS / "payload_changes.toml")
+    assert len(points(moves)) == 120 and len(points(changes)) == 60
+    prepare(changes)  # every case's faults parse
 
 
 @pytest.mark.parametrize("text, message", [
@@ -531,3 +534,34 @@ def test_scenario_relative_to_the_spec_reaches_the_plant(tmp_path):
                     + f"plant = '{__name__}:plain_factory'\n")
     with pytest.raises(ConfigError, match="takes no 'scenario' argument"):
         run_sweep(refused)
+
+
+def test_payload_changes_swept_as_fault_lists_reach_the_plant(tmp_path):
+    """``"scenario.faults"`` in [grid]: each value one case's scheduled plant events in
+    --fault's form; the plant factory gets them as its scenario, the rows differ by
+    them, and a bad one is refused before any point runs."""
+    text = ("[sweep]\nduration_s = 2.0\ncontrollers = ['diarc']\nsensing = ['ideal']\n"
+            "[grid]\n\"scenario.faults\" = {}\n")
+    spec = load_spec(write(tmp_path / "a.toml", text.format(
+        '[[], "load_torque@0.5,value=15", ["payload@0.5-1.5,value=1.58"]]')))
+    assert len(points(spec)) == 3
+    setup = prepare(spec)
+    kwargs = [plant_kwargs(setup, "ideal", 0, p.values) for p in points(spec)]
+    assert [k["scenario"] for k in kwargs] == [[], ["load_torque@0.5,value=15"],
+                                               ["payload@0.5-1.5,value=1.58"]]
+    result = run_sweep(spec)
+    assert not result.failed
+    quiet, load, payload = (r.max_abs_error_rad for r in result.rows)
+    assert load > 2 * quiet and payload > quiet
+    assert "[payload@0.5-1.5,value=1.58]" in table(result)
+    for value, message in (('["payload@x"]', "times must be numbers"),
+                           ("[[1.5]]", "a list of --fault texts")):
+        with pytest.raises(ConfigError, match=message):
+            run_sweep(write(tmp_path / "b.toml", text.format(value)))
+    (tmp_path / "load.toml").write_text("")
+    with pytest.raises(ConfigError, match="give one"):
+        load_spec(write(tmp_path / "c.toml", text.format('[["payload@1,value=1"]]')
+                        .replace("[grid]", "scenario = 'load.toml'\n[grid]")))
+    with pytest.raises(ConfigError, match="not drawn in \\[random\\]"):
+        load_spec(write(tmp_path / "d.toml", text.split("[grid]")[0]
+                        + '[random]\nn = 2\n"scenario.faults" = [0, 1]\n'))
