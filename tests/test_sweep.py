@@ -160,7 +160,7 @@ def test_shipped_specs_parse():
     ("[sweep]\nduration_s = 1\ncontrollers = ['diarc']\nscenario = 1\n",
      "scenario must be a file name"),
     (BASE + "grid = 1\n", "[sweep]: unknown key 'grid'"),
-    (BASE + "[grid]\n'boom.tip_mass_kg' = [1.0]\n", "must be plant.SECTION.KEY or config"),
+    (BASE + "[grid]\n'boom.tip_mass_kg' = [1.0]\n", "must be plant.SECTION.KEY, config.SECTION.KEY or scenario.faults"),
     (BASE + "[grid]\n'plant.boom' = [1.0]\n", "must be plant.SECTION.KEY"),
     (BASE + "[grid]\n'plant.boom.tip.mass' = [1.0]\n", "must be plant.SECTION.KEY"),
     (BASE + "[grid]\n'config.looop.period_s' = [1.0]\n", "has no section [looop]"),
