@@ -31,6 +31,7 @@ try:  # seconds on a slow machine (python-can, numpy, numba): Ctrl-C meanwhile i
     from .session import (BusError, RunSettings, cycles_ms as session_cycles_ms, open_bus,
                           run_demo, run_gateway)
     from .simulate import DEFAULT_PLANT, load_plant_factory, make_plant, simulate
+    from .timing import TIMEOUT_CYCLES
     from .trajectory import parse_reference
 except KeyboardInterrupt:
     sys.stderr.write("error: interrupted\n")
@@ -444,7 +445,7 @@ def _check_tolerance(args: argparse.Namespace) -> None:
 
 
 def _add_tolerance_argument(p: argparse.ArgumentParser, timeout: bool = True) -> None:
-    from .check import CYCLE_TOLERANCE, JITTER_LIMIT, TIMEOUT_CYCLES
+    from .check import CYCLE_TOLERANCE, JITTER_LIMIT
 
     p.add_argument("--cycle-tolerance", type=float, default=CYCLE_TOLERANCE, metavar="F",
                    help="a needed message's mean cycle may be off the DBC's by this "
@@ -641,8 +642,9 @@ def _add_run_arguments(p: argparse.ArgumentParser) -> None:
                    help="seconds of sample time to run (default 20)")
     p.add_argument("--config", default="default",
                    help="gateway TOML file or preset name (default: default)")
-    p.add_argument("--timeout-cycles", type=float, default=10.0,
-                   help="a sensor message is stale after this many DBC cycle times (default 10)")
+    p.add_argument("--timeout-cycles", type=float, default=TIMEOUT_CYCLES,
+                   help="a sensor message is stale after this many DBC cycle times "
+                        f"(default {TIMEOUT_CYCLES:g})")
     p.add_argument("--give-up", type=float, default=None, metavar="S",
                    help="stop with an error after S s without a sensor sample, also "
                         "when none came yet (default: the config's give_up_s, counted "

@@ -48,13 +48,13 @@ from .codec import (CrcError, DiagnosticFrame, EncoderFrame, FrameError, Gateway
                     PlantClockFrame, PressureFrame, StopRequestFrame, TruthFrame,
                     ValveStatusFrame)
 from .config import ConfigError, GatewayConfig
-from .cycle import ControlCycle, with_period
+from .cycle import RECOVER_CYCLES, ControlCycle, with_period
 from .j1939 import J1939Link
 from .kernel import LIMITS, REFUSED, SampleKernel, unavailable
 from .measurement import Measurement
 from .simulate import RunResult, Trace, changes_detected
 from .socketcan import ForeignFrames, kernel_drops, loop_filters
-from .timing import (FRAME_OK, FRAME_OLD, FRAME_REPEAT, FrameMonitor,
+from .timing import (FRAME_OK, FRAME_OLD, FRAME_REPEAT, TIMEOUT_CYCLES, FrameMonitor,
                      LoopStats, percentiles_us)
 from .trajectory import ReferenceSpec
 
@@ -131,9 +131,9 @@ class BackgroundLogger(can.Listener):
 class GatewayOptions:
     controller: str = "diarc"
     duration_s: float = 20.0  # sample time to run
-    timeout_cycles: float = 10.0  # a message is stale after this many cycle times
+    timeout_cycles: float = TIMEOUT_CYCLES  # a message is stale after this many cycle times
     lockstep_timeout_s: float = 0.5  # ... or this much wall time with a lockstep plant
-    recover_cycles: int = 20  # healthy samples in a row before leaving the safe state
+    recover_cycles: int = RECOVER_CYCLES  # healthy samples in a row before leaving safe state
     send_retries: int = 2  # extra tries when the tx queue is full (ENOBUFS)
     # Wait for frames by polling the bus, never sleeping in the kernel: the lowest
     # latency (no wake-up of a sleeping process, or of an idle virtual CPU), for one CPU

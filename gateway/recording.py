@@ -55,7 +55,7 @@ from .codec import (CommandFrame, EncoderFrame, EstimateFrame, FrameError, Gatew
                     PlantClockFrame, PressureFrame, TruthFrame, UnknownFrameError,
                     ValveStatusFrame)
 from .config import GatewayConfig, GatewayError
-from .timing import FRAME_OLD, FRAME_REPEAT, MAX_DELTA_COUNTER, FrameMonitor
+from .timing import FRAME_OLD, FRAME_REPEAT, MAX_DELTA_COUNTER, TIMEOUT_CYCLES, FrameMonitor
 
 #: Sensor frames pausing this long (s), or time stamps jumping back as far, start a new run.
 RUN_GAP_S = 1.0
@@ -451,7 +451,7 @@ def _split_runs(frames: Frames, ids: np.ndarray,
 
 
 def build_runs(frames: Frames, codec: GatewayCodec, cfg: GatewayConfig,
-               timeout_cycles: float = 10.0) -> list[Run]:
+               timeout_cycles: float = TIMEOUT_CYCLES) -> list[Run]:
     """The runs in a log's frames.
 
     Raises

@@ -28,6 +28,9 @@ READ_FLOOR_DRIFT = 1e-3
 
 #: Largest alive-counter step still taken as "frames lost" rather than "out of order".
 MAX_DELTA_COUNTER = 7
+#: A message is stale after this many of its cycle times without a frame (``gateway run
+#: --timeout-cycles``; the pre-flight check's largest gap, the log replay's too).
+TIMEOUT_CYCLES = 10.0
 FRAME_OK, FRAME_LOST, FRAME_REPEAT, FRAME_OLD = "ok", "lost", "repeat", "old"
 
 
