@@ -201,13 +201,16 @@ def sine_wave(center: float, amplitude: float, omega: float,
     return center + a * s, a * omega * c, -a * omega * omega * s, -a * omega ** 3.0 * c
 
 
+_SINE = float(ReferenceKind.SINE)  # (a compile-time constant of reference_at)
+
+
 @njit(cache=True)
 def reference_at(kind: float, p1: float, p2: float, p3: float, p4: float, p5: float,
                  t_s: float) -> tuple:  # pragma: no cover - compiled
     """The analytic references' rule, compiled: ``params()`` of a :class:`PointToPoint`
     or a :class:`Sine` and the reference time (s) -> ``(angle, velocity, acceleration,
     jerk)``."""
-    if kind == 1.0:
+    if kind == _SINE:
         return sine_wave(p1, p2, p3, t_s)
     return point_to_point(p1, p2, p3, p4, p5, t_s)
 
