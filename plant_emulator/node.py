@@ -66,8 +66,11 @@ GC_YOUNG_EVERY = 16  # periods between collections of the collector's youngest g
 GC_MIDDLE_EVERY = 16  # young collections between collections of the middle generation
 #: J1939: the EmulatorClock goes out in every this many periods (the DBC's comment).
 CLOCK_EVERY_PERIODS = 10
-#: Lockstep on a J1939 machine: how often (wall s) the valve asks for the bus's address
-#: claims while no gateway is heard (one that started first asked before we listened).
+#: Lockstep on a J1939 machine: after how long (wall s) without a gateway heard the valve
+#: starts asking for the bus's address claims (a gateway that started first asked before
+#: this process listened; one starting now is heard asking by itself), how often it asks,
+#: and how long after a gateway's claim it waits for that gateway's own Request.
+ASK_GATEWAY_AFTER_S = 60.0
 ASK_GATEWAY_EVERY_S = 1.0
 #: NAME 0: the highest priority there is, which the address_claim fault claims with.
 TOP_NAME = j1939.Name.from_value(0)
@@ -541,18 +544,21 @@ class Emulator:
         250 ms are over and it may talk, or an AVC).
 
         A J1939 gateway that started first has asked before this process listened, and
-        waits for samples that will not come: the valve asks the bus for its claims every
-        :data:`ASK_GATEWAY_EVERY_S` while it waits, and a claim from an address none of
-        the emulator's devices hold is a gateway, that may talk ``CLAIM_WAIT_S`` after
-        it (at the latest: a claim that answers the request is an old one)."""
+        waits for samples that will not come: after :data:`ASK_GATEWAY_AFTER_S` of that,
+        the valve asks the bus for its claims every :data:`ASK_GATEWAY_EVERY_S`. A claim from an address none of the
+        emulator's devices hold is a gateway: one that is starting sends its Request
+        ``CLAIM_WAIT_S`` after it, as without the question; one that was up already only
+        answers, and the samples start :data:`ASK_GATEWAY_EVERY_S` after its answer."""
         if self.j1939 is not None:
             own = {d.address for d in self.j1939.devices.values()}
             asked = talks_at = None
+            waiting_since = self.clock()
             while not stop.is_set():
                 now = self.clock()
                 if talks_at is not None and now >= talks_at:
                     return
-                if talks_at is None and (asked is None or now - asked >= ASK_GATEWAY_EVERY_S):
+                if talks_at is None and now - waiting_since >= ASK_GATEWAY_AFTER_S and \
+                        (asked is None or now - asked >= ASK_GATEWAY_EVERY_S):
                     asked = now
                     f = j1939.request(j1939.PGN_ADDRESS_CLAIMED,
                                       self.j1939.devices["valve"].address)
@@ -568,7 +574,7 @@ class Emulator:
                     return
                 if pid.pgn == j1939.PGN_ADDRESS_CLAIMED and talks_at is None and \
                         pid.source_address not in own | {j1939.NULL_ADDRESS}:
-                    talks_at = self.clock() + j1939.CLAIM_WAIT_S
+                    talks_at = self.clock() + ASK_GATEWAY_EVERY_S
             return
         if self.codec.gateway_status_id is None and self.valve is None:
             return  # a machine's gateway speaks only to answer: the loop sends until it does

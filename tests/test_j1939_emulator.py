@@ -20,7 +20,8 @@ from plant_emulator.cli import main
 from plant_emulator.codec import PlantCodec, load_dbc
 from plant_emulator.faults import Fault, Scenario, check_address_claims
 from plant_emulator.j1939_devices import device_name
-from plant_emulator.node import Emulator, EmulatorOptions
+from plant_emulator.node import (ASK_GATEWAY_AFTER_S, ASK_GATEWAY_EVERY_S, Emulator,
+                                 EmulatorOptions)
 from plant_emulator.params import ConfigError
 from plant_emulator.sensors import make_plant
 
@@ -154,18 +155,17 @@ def test_lockstep_run_claims_before_it_waits_for_the_gateway(machine):
     e.opt = EmulatorOptions(mode="lockstep", duration_s=0.0)
     e._recv = lambda timeout: stop.set()  # nobody on the bus: stop at the first wait
     e.run(stop)
-    # The three claims, then the valve asks who else is there (for a gateway that started
-    # first and asked before this process listened).
-    assert keys(frames(sniffer)) == [(j1939.PGN_ADDRESS_CLAIMED, a) for a in (0x30, 0x40, 0x41)
-                                     ] + [(j1939.PGN_REQUEST, 0x30)]
+    # The three claims, and no question yet (it asks after ASK_GATEWAY_AFTER_S).
+    assert keys(frames(sniffer)) == [(j1939.PGN_ADDRESS_CLAIMED, a) for a in (0x30, 0x40, 0x41)]
     assert e.stats.periods == 0
 
 
 def test_lockstep_finds_a_gateway_that_started_first(machine):
     """A gateway already past its claim (it asked for claims before the emulator listened)
-    only answers the valve's request: its claim is enough, and the first sample goes out
-    CLAIM_WAIT_S after it, without the gateway's own request. In simulated time: every
-    wait returns at its timeout."""
+    only answers the valve's request (asked from ASK_GATEWAY_AFTER_S on, every
+    ASK_GATEWAY_EVERY_S): its claim is enough, and the first sample goes out
+    ASK_GATEWAY_EVERY_S after it, without the gateway's own request. In simulated time:
+    every wait returns at its timeout."""
     make, sniffer = machine
     e = make()
     import threading
@@ -180,7 +180,7 @@ def test_lockstep_finds_a_gateway_that_started_first(machine):
         heard.extend(sent)
         now[0] += timeout
         if any(j1939.parse_id(m.arbitration_id).pgn == j1939.PGN_REQUEST for m in sent) \
-                and now[0] > 2.5 and not answered:  # the gateway answers from 2.5 s on
+                and now[0] > ASK_GATEWAY_AFTER_S + 2.5 and not answered:  # it answers late
             answered.append(now[0])
             return can.Message(arbitration_id=answer.frame_id, data=answer.data,
                                is_extended_id=True, timestamp=now[0])
@@ -195,7 +195,7 @@ def test_lockstep_finds_a_gateway_that_started_first(machine):
     assert len(asks) == 4 and all(m.arbitration_id & 0xFF == 0x30 for m in asks)
     assert all(int.from_bytes(bytes(m.data[:3]), "little") == j1939.PGN_ADDRESS_CLAIMED
                for m in asks)
-    assert answered[0] + j1939.CLAIM_WAIT_S <= now[0] <= answered[0] + j1939.CLAIM_WAIT_S + 1e-9
+    assert answered[0] + ASK_GATEWAY_EVERY_S <= now[0] <= answered[0] + ASK_GATEWAY_EVERY_S + 1e-9
     assert e.stats.periods == 0
 
 

@@ -88,7 +88,11 @@ def wait_for_frames(path, n, timeout=300, pattern="", alive=()):
                                          f"{proc.returncode}) before {path} held {n} "
                                          f"frames: {err[-2000:]}")
         time.sleep(0.2)
-    raise AssertionError(f"{path} did not reach {n} frames")
+    try:
+        tail = "".join(open(path).readlines()[-15:])
+    except OSError:
+        tail = ""
+    raise AssertionError(f"{path} did not reach {n} frames; it ends with:\n{tail}")
 
 
 def lockstep_pair(tmp_path, duration, gateway_args=(), emulator_args=(), wait_for=None):
@@ -524,8 +528,7 @@ def test_j1939_machine_and_an_address_conflict_with_j1939acd(tmp_path):
     can-utils' j1939acd, the address claim daemon of the kernel's J1939 stack, claiming
     the gateway's address 0x80 mid-run with a NAME of higher priority (1). J1939-81:
     the lower NAME keeps the address; the gateway moves to 0x81 and says so in its log
-    and report. candump's log decoded by PGN and source address. The gateway starts
-    first: a lockstep emulator that comes up after it finds it all the same."""
+    and report. candump's log decoded by PGN and source address."""
     from hydraulic_hil_dbc import j1939 as j
 
     capture = tmp_path / "candump.log"
@@ -534,15 +537,11 @@ def test_j1939_machine_and_an_address_conflict_with_j1939acd(tmp_path):
     spy = subprocess.Popen(["stdbuf", "-oL", "j1939spy", "-P", "vcan0"],
                            stdout=open(spied, "w"), stderr=subprocess.STDOUT)
     STARTED.append(spy)
+    plant = emulator("--dbc", "dbc/j1939_machine.dbc", "--bitrate", "250000",
+                     "--duration", "5")
     report = tmp_path / "report.json"
     gw = _start("gateway", "run", "-i", "socketcan", "-c", "vcan0", *ARMED, "--profile",
                 str(J1939_PROFILE), "--duration", "4", "--report", str(report))
-    # The gateway first, its Request for Address Claimed heard before the emulator
-    # listens (in CI the processes' start-ups raced, and this one waited for ever): the
-    # emulator asks for the claims itself.
-    wait_for_frames(capture, 1, pattern=" 18EAFF80#", alive=(gw,))
-    plant = emulator("--dbc", "dbc/j1939_machine.dbc", "--bitrate", "250000",
-                     "--duration", "5")
     wait_for_frames(capture, 50, pattern=" 0CFE3080#", alive=(gw, plant))  # AVC from 0x80
     acd = subprocess.Popen(["j1939acd", "-r", "128", "0000000000000001", "vcan0"],
                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
