@@ -304,11 +304,10 @@ class Recorded:
         self.table = shape(asked, period_s, speed_max_rad_s)
         dev = np.abs(self.table[:, 0] - asked)
         i = int(np.argmax(dev))
-        dt = np.diff(t)
         jumps = np.abs(np.diff(q))
-        asked_speed = float(np.max(np.where(dt > 0, jumps / np.where(dt > 0, dt, 1.0),
-                                            np.where(jumps > 0, np.inf, 0.0)))) \
-            if t.size > 1 else 0.0
+        with np.errstate(divide="ignore", invalid="ignore"):  # a step: two rows at one time
+            speeds = np.where(jumps > 0, jumps / np.diff(t), 0.0)
+        asked_speed = float(speeds.max(initial=0.0))
         self._summary = {
             "kind": "recorded", "source": source, "points": int(t.size),
             "duration_s": float(t[-1]),
@@ -396,8 +395,8 @@ def read_setpoints(path: Path) -> tuple[np.ndarray, np.ndarray]:
                 try:
                     a, b = (float(x) for x in row)
                 except ValueError:
-                    if n == 1 and not _numbers(row):
-                        continue  # a header
+                    if not t and not _numbers(row):
+                        continue  # a header (before any setpoint, after any comment)
                     raise ConfigError(f"{path}: row {n}: want two numbers, t_s and angle_rad, "
                                       f"got {','.join(row)!r}") from None
                 if not (math.isfinite(a) and math.isfinite(b)):

@@ -139,6 +139,9 @@ def test_setpoints_from_a_file_are_read_and_refused_with_the_row(tmp_path):
     good.write_text("t_s,angle_rad\n# the operator's setpoints\n0,0.3\n2,0.3\n2,0.9\n")
     t, q = read_setpoints(good)
     assert list(t) == [0, 2, 2] and list(q) == [0.3, 0.3, 0.9]
+    commented = tmp_path / "commented.csv"
+    commented.write_text("# the operator's setpoints\nt_s,angle_rad\n0,0.3\n")
+    assert [list(a) for a in read_setpoints(commented)] == [[0.0], [0.3]]
     for text, why in (("0,0.3\n1\n", "row 2: want two numbers"),
                       ("0,0.3\n2,0.4\n1,0.5\n", "row 3: time 1 s runs back"),
                       ("0,0.3\n1,nan\n", "row 2: not a finite number"),
