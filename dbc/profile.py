@@ -24,6 +24,12 @@ pressure transmitters and valve are another, with no code changed::
     [outputs]
     valve_command = { message = "ValveSetpoint", signal = "Setpoint", unit = "%" }
 
+An operator's setpoint for ``gateway run --reference bus`` is one more input, in a
+message of its own with a cycle time (its timeout is cycles of it): ``setpoint_angle``
+(an angle unit), or a joystick's ``setpoint_velocity`` (an angular velocity unit)::
+
+    setpoint_velocity = { message = "Joystick", signal = "BoomLever", unit = "deg/s" }
+
 A signal's value in SI units is ``sign * (scale * x + offset) * unit`` where ``x`` is the
 DBC's physical value (raw times the DBC's factor plus its offset) and ``unit`` the
 factor of the unit to SI (deg: pi/180 rad, bar: 1e5 Pa, %: 1 % of
@@ -115,7 +121,8 @@ NUMBER = {"": 1.0}
 #: mapping is by its neutral and range, not by a unit's factor).
 SETPOINT_UNITS = ("V", "mV", "%", "mA", "permille", "\u2030", "")
 
-#: Quantity -> (its units, required, in the sensor sample).
+#: Quantity -> (its units, required). The setpoint (an angle, or a velocity demand: a
+#: joystick) comes in a message of its own, for ``gateway run --reference bus``.
 INPUTS: dict[str, tuple[dict, bool]] = {
     "angle": (ANGLE, True),
     "velocity": (ANGULAR_VELOCITY, False),
@@ -125,7 +132,11 @@ INPUTS: dict[str, tuple[dict, bool]] = {
     "spool_position": (VOLTAGE, False),
     "valve_state": (NUMBER, False),
     "valve_lockstep": (NUMBER, False),
+    "setpoint_angle": (ANGLE, False),
+    "setpoint_velocity": (ANGULAR_VELOCITY, False),
 }
+#: The setpoint's quantities: a profile maps one of them, or neither.
+SETPOINTS = ("setpoint_angle", "setpoint_velocity")
 OUTPUTS: dict[str, tuple[dict, bool]] = {
     "valve_command": (VOLTAGE, True),
     "mode": (NUMBER, False),
@@ -233,11 +244,19 @@ _default_data: dict | None = None
 
 def default_profile(db: cantools.database.can.Database,
                     error: type[Exception] = ProfileError) -> DeviceProfile:
-    """The project's own profile on ``db`` (the project's DBC, or a variant of it)."""
+    """The project's own profile on ``db`` (the project's DBC, or a variant of it: one
+    without the Setpoint message has no bus setpoint)."""
     global _default_data
     if _default_data is None:
         _default_data = read_toml(DEFAULT_PROFILE, error, "profile")
-    return profile_from_dict(_default_data, DEFAULT_PROFILE, db=db, error=error)
+    data = _default_data
+    names = {m.name for m in db.messages}
+    setpoint = {n for q, spec in data["inputs"].items() if q in SETPOINTS
+                for n in [spec["message"]]}
+    if not setpoint <= names:
+        data = {**data, "inputs": {q: v for q, v in data["inputs"].items() if q not in SETPOINTS},
+                "messages": {n: v for n, v in data["messages"].items() if n not in setpoint}}
+    return profile_from_dict(data, DEFAULT_PROFILE, db=db, error=error)
 
 
 def load_profile(path: str | Path | None = None, dbc: str | Path | None = None,
@@ -547,6 +566,16 @@ def _check_layout(p: DeviceProfile, names: dict, fail) -> None:
             raise fail(f"[outputs] {q}", f"must be in the message of valve_command ({cmd})")
     if cmd in (enc, prs, *status):
         raise fail("[outputs] valve_command", "the command must be a message of its own")
+    setpoint = [q for q in SETPOINTS if q in p.inputs]
+    if len(setpoint) > 1:
+        raise fail("[inputs]", "map setpoint_angle or setpoint_velocity, not both")
+    if setpoint:
+        name = p.inputs[setpoint[0]].message
+        if name in (enc, prs, cmd, *status):
+            raise fail(f"[inputs] {setpoint[0]}", "the setpoint must be a message of its own")
+        if p.messages[name].cycle_ms is None and not cycle_time_s(names[name]):
+            raise fail(f"[messages.{name}]", f"{name} {no_cycle_time(names[name])}, or set "
+                                             "cycle_ms (a setpoint's timeout is cycles of it)")
     for name in (enc, prs):
         if p.integrity(name) == "none" and p.sync is None:
             raise fail(f"[messages.{name}]", "a sample message without counter or CRC needs "
@@ -581,10 +610,10 @@ def _maps(table: dict, allowed: dict, section: str, names: dict, full_scale: flo
             raise fail(f"{where} message", f"the DBC has no message {spec['message']!r}")
         sig = _signal(msg, spec["signal"], f"{where} signal", fail)
         units = allowed[q][0]
-        setpoint = q == "valve_command" and "neutral" in spec
-        if setpoint:
+        by_neutral = q == "valve_command" and "neutral" in spec
+        if by_neutral:
             units = dict.fromkeys(SETPOINT_UNITS, 1.0)
-        unit = spec.get("unit", "" if units is NUMBER or setpoint else None)
+        unit = spec.get("unit", "" if units is NUMBER or by_neutral else None)
         if unit not in units:
             raise fail(f"{where} unit", f"{unit!r} is not a unit of {q} (one of "
                                         f"{', '.join(repr(u) for u in units)})")
@@ -597,7 +626,7 @@ def _maps(table: dict, allowed: dict, section: str, names: dict, full_scale: flo
             warn(f"{where}: the DBC gives {spec['message']}.{sig.name} in {dbc_unit!r}, a unit "
                  f"the project cannot read: taken as the profile's {unit!r}")
         factor = units[unit] if units[unit] is not None else full_scale / 100.0
-        if setpoint and ("scale" in spec or "offset" in spec):
+        if by_neutral and ("scale" in spec or "offset" in spec):
             raise fail(where, "neutral maps the command by itself: give scale and offset "
                               "or neutral, not both")
         nums = {}
@@ -631,7 +660,7 @@ def _maps(table: dict, allowed: dict, section: str, names: dict, full_scale: flo
                                   or not math.isfinite(v)):
                 raise fail(f"{where} {key}", f"must be a finite number, got {v!r}")
             bounds[key] = None if v is None else float(v)
-        if (bounds["min"] is not None or bounds["max"] is not None) and not setpoint:
+        if (bounds["min"] is not None or bounds["max"] is not None) and not by_neutral:
             raise fail(where, "min and max are the range of a command with a neutral: give "
                               "neutral too")
         raw = None if sig.is_float or section != "outputs" else \
@@ -649,7 +678,7 @@ def _maps(table: dict, allowed: dict, section: str, names: dict, full_scale: flo
                               f"{_g(bounds['min'])}..{_g(bounds['max'])} (its bits and the "
                               f"DBC's range {_g(sig.minimum)}..{_g(sig.maximum)})")
         span = _span(sig, raw, bounds["min"], bounds["max"])
-        if setpoint:
+        if by_neutral:
             neutral = bounds["neutral"]
             half = min(span[1] - neutral, neutral - span[0])
             if not half > 0:

@@ -67,6 +67,7 @@ class FaultFlag(IntFlag):
     VALVE_LOST = 1 << 11  # a CANopen valve's heartbeat late, or not OPERATIONAL
     CPU_STARVED = 1 << 12  # a sample read more than half a period after it arrived
     PRESSURE_OFFSET = 1 << 13  # a chamber pressure reading stepped: its offset taken out
+    SETPOINT_LOST = 1 << 14  # the bus setpoint silent for its timeout: the reference holds
 
 
 #: The flags that report events since the last status frame.
@@ -90,6 +91,7 @@ FAULT_WORDS = {
     FaultFlag.VALVE_LOST: "valve lost",
     FaultFlag.CPU_STARVED: "CPU starved",
     FaultFlag.PRESSURE_OFFSET: "pressure offset taken out",
+    FaultFlag.SETPOINT_LOST: "setpoint lost",
 }
 
 

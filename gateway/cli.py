@@ -13,8 +13,10 @@ import json
 import math
 import os
 import signal
+import logging
 import sys
 import threading
+import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Callable, Sequence
 
@@ -32,10 +34,12 @@ try:  # seconds on a slow machine (python-can, numpy, numba): Ctrl-C meanwhile i
                           run_demo, run_gateway)
     from .simulate import DEFAULT_PLANT, load_plant_factory, make_plant, simulate
     from .timing import TIMEOUT_CYCLES
-    from .trajectory import parse_reference
+    from .trajectory import StreamSpec, parse_reference
 except KeyboardInterrupt:
     sys.stderr.write("error: interrupted\n")
     raise SystemExit(130) from None
+
+log = logging.getLogger(__name__)
 
 if TYPE_CHECKING:
     from .check import CheckResult, LinkInfo
@@ -198,6 +202,9 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
     cfg = load_config(config)
     factory = load_plant_factory(args.plant)
     reference = parse_reference(args.reference)
+    if isinstance(reference, StreamSpec):
+        raise GatewayError("--reference bus needs a bus: simulate follows cycle, sine:... or "
+                           "a setpoint file (run and demo follow the bus)")
     controllers = [c.strip() for c in args.controller.split(",") if c.strip()]
     if not controllers:
         raise GatewayError("--controller names no controller")
@@ -265,9 +272,15 @@ def _summary_table(report: dict) -> str:
     if tr["max_abs_error_rad"] is not None:
         lines.append(f"tracking   max |e| {tr['max_abs_error_rad']:.3e} rad, "
                      f"rms {tr['rms_error_rad']:.3e} rad")
-    slowed = (report.get("reference") or {}).get("slowed")
-    if slowed:
-        lines.append(f"reference  {slowed}")
+    ref = report.get("reference") or {}
+    if ref.get("slowed"):
+        lines.append(f"reference  {ref['slowed']}")
+    if ref.get("kind") == "bus":
+        losses = ref["losses"]
+        lines.append(f"reference  {ref['setpoints']} setpoints from {ref['source']}"
+                     + (f", {ref['clipped']} clipped to the soft limits" if ref["clipped"] else "")
+                     + (f", lost {len(losses)} times (first at {losses[0]['lost_at_s']:.2f} s: "
+                        f"held)" if losses else ", never lost"))
     lines.append(f"{'parameter':10s} {'estimate':>12s} {'true':>12s} {'error':>8s}")
     true = par["true"] or [None] * len(par["names"])
     for n, e, t in zip(par["names"], par["estimate_final"], true):
@@ -556,6 +569,59 @@ def _cmd_stop(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cmd_setpoint(args: argparse.Namespace) -> int:
+    from .trajectory import setpoint_source
+
+    codec = _codec(args)
+    if codec.setpoint is None:
+        raise GatewayError(f"{codec.profile.source} maps no setpoint (an [inputs] "
+                           "setpoint_angle or setpoint_velocity)")
+    value_at, length = setpoint_source(args.setpoint)
+    duration = args.duration if args.duration is not None else length
+    if duration is not None:
+        _check_seconds("--duration", duration, zero=True, most=math.inf)
+    sm = codec.setpoint_map
+    unit = "rad/s" if sm.quantity == "setpoint_velocity" else "rad"
+    stop = _stop_on_signals()
+    bus = open_bus(args)
+    try:
+        print(f"sending {sm.message}.{sm.signal} ({unit}) every "
+              f"{codec.cycle_s(codec.setpoint.frame_id) * 1e3:g} ms"
+              f"{'' if duration is None else f' for {duration:g} s'}; Ctrl-C stops")
+        sent, failed = send_setpoints(bus, codec, value_at, duration, stop)
+    finally:
+        bus.shutdown()
+    print(f"sent {sent} setpoints" + (f", {failed} not sent (the bus refused them)"
+                                      if failed else ""))
+    return 0
+
+
+def send_setpoints(bus: can.BusABC, codec: "GatewayCodec", value_at: Callable[[float], float],
+                   duration_s: float | None, stop: threading.Event,
+                   clock: Callable[[], float] = time.monotonic) -> tuple[int, int]:
+    """Send the profile's setpoint message every cycle (its DBC's or profile's), on
+    absolute deadlines from the start, ``value_at(t)`` at ``t`` s since the start,
+    until ``duration_s`` (None: until ``stop``); the frames sent and those the bus
+    refused (a full queue: counted, the next one tried on time)."""
+    fid, cycle = codec.setpoint.frame_id, codec.cycle_s(codec.setpoint.frame_id)
+    extended = codec.is_extended(fid)
+    start, k, sent, failed = clock(), 0, 0, 0
+    while not stop.is_set() and (duration_s is None or k * cycle <= duration_s + 1e-9):
+        data = codec.encode_setpoint(k, value_at(k * cycle))
+        try:
+            bus.send(can.Message(arbitration_id=fid, data=data, is_extended_id=extended),
+                     timeout=cycle)
+            sent += 1
+        except can.CanError as exc:
+            failed += 1
+            log.debug("setpoint %d not sent: %s", k, exc)
+        k += 1
+        delay = start + k * cycle - clock()
+        if delay > 0:
+            stop.wait(delay)
+    return sent, failed
+
+
 def _output_per_run(path: str, source: str, several: bool) -> Path:
     """``out.png`` for one run; ``out_<log>[_<run>].png`` beside it for several."""
     p = Path(path)
@@ -630,9 +696,11 @@ def _add_reference_argument(p: argparse.ArgumentParser) -> None:
     p.add_argument("--reference", default=None, metavar="REF",
                    help="the reference to follow: cycle (the config's [trajectory] "
                         "point-to-point cycle, the default), sine:CENTER_RAD,AMPLITUDE_RAD,"
-                        "FREQUENCY_HZ, or a CSV file of setpoints (rows t_s,angle_rad; "
-                        "steps allowed: shaped to what the valve can drive); every "
-                        "reference starts where the boom stands")
+                        "FREQUENCY_HZ, a CSV file of setpoints (rows t_s,angle_rad; "
+                        "steps allowed: shaped to what the valve can drive), or bus (run, "
+                        "demo: the profile's setpoint message, as gateway setpoint sends "
+                        "it; a silent source holds); every reference starts where the "
+                        "boom stands")
 
 
 def _add_run_arguments(p: argparse.ArgumentParser) -> None:
@@ -755,6 +823,24 @@ def build_parser() -> argparse.ArgumentParser:
     st.add_argument("--reason", type=int, default=0,
                     help="0 operator (default), 1 emergency stop, 2 supervisor")
     st.set_defaults(func=_cmd_stop)
+
+    sp = sub.add_parser("setpoint", help="send setpoints for a gateway run --reference bus",
+                        description="Send the profile's setpoint message (the project's: "
+                                    "Setpoint.SetpointAngle) every cycle of it, as an "
+                                    "operator's panel or a planner would: a gateway run "
+                                    "with --reference bus follows it, shaped to what the "
+                                    "valve can drive, and holds where this stops.")
+    can.cli.add_bus_arguments(sp)
+    _add_profile_argument(sp)
+    sp.add_argument("--dbc", default=None, help="DBC file (default: the profile's, or the "
+                                                "project's)")
+    sp.add_argument("setpoint", metavar="SETPOINT",
+                    help="a number (rad, or rad/s where the profile maps a velocity "
+                         "demand), sine:CENTER,AMPLITUDE,FREQUENCY_HZ, or a CSV file of rows "
+                         "t_s,value")
+    sp.add_argument("--duration", type=float, default=None, metavar="S",
+                    help="seconds to send (default: a file's length, else until Ctrl-C)")
+    sp.set_defaults(func=_cmd_setpoint)
 
     d = sub.add_parser("demo", help="gateway and plant emulator together, in one command",
                        description="Start the plant emulator on vcan0 as a separate process "

@@ -24,6 +24,7 @@ from numba import njit, typeof
 
 from hydraulic_hil_dbc import DBC_DIR, cycle_time_s, no_cycle_time, read_dbc, signal_problem
 from hydraulic_hil_dbc import e2e, j1939
+from hydraulic_hil_dbc.profile import SETPOINTS
 from hydraulic_hil_dbc.values import CommandMode, PARAMETER_NAMES, ValveState
 
 from .config import ConfigError, GatewayError
@@ -457,8 +458,18 @@ class DiagnosticFrame:
     dtcs: tuple[tuple[int, int, int], ...]
 
 
+@dataclass(frozen=True)
+class SetpointFrame:
+    """A setpoint from an operator's joystick or a planner: the profile's
+    ``setpoint_angle`` (rad) or ``setpoint_velocity`` (rad/s, positive lifting);
+    ``counter`` None where the message has none."""
+
+    counter: int | None
+    value: float
+
+
 Decoded = (EncoderFrame | PressureFrame | ValveStatusFrame | TruthFrame | StopRequestFrame
-           | PlantClockFrame | DiagnosticFrame)
+           | PlantClockFrame | DiagnosticFrame | SetpointFrame)
 
 
 @dataclass(frozen=True)
@@ -606,6 +617,12 @@ class GatewayCodec:
             self._decoders[self.stop_request.frame_id] = self._stop
         if self.sync is not None:
             self._decoders[self.sync.frame_id] = self._on_sync
+        #: The setpoint's mapping (``setpoint_angle`` or ``setpoint_velocity``) and its
+        #: message, None where the profile maps none.
+        self.setpoint_map = next((inp[q] for q in SETPOINTS if q in inp), None)
+        self.setpoint = None if self.setpoint_map is None else m(self.setpoint_map.message)
+        if self.setpoint is not None:
+            self._decoders[self.setpoint.frame_id] = self._setpoint_decoder()
         self._own = {msg.frame_id for msg in (self.command, self.status, self.estimate)
                      if msg is not None}
         self._own_decoders: dict | None = None  # decode_own's, built when first used
@@ -703,6 +720,50 @@ class GatewayCodec:
             return build(c, raw)
 
         return run
+
+    def _setpoint_decoder(self) -> Callable[[bytes], SetpointFrame]:
+        """The setpoint's decoder: its length and integrity checked; a frame that
+        repeats its counter is not news (:class:`CounterError`), a value that is not a
+        number is refused."""
+        msg, sm = self.setpoint, self.setpoint_map
+        fid, integrity = msg.frame_id, self.profile.integrity(msg.name)
+        counter = self._counter_signal(msg)
+        decode = self._layouts[fid].decoder(sm.signal, *([counter] if counter else []))
+        last: list[int | None] = [None]
+
+        def run(data: bytes) -> SetpointFrame:
+            self._checked(fid, data, msg.length, integrity == "e2e")
+            raw = decode(data)
+            c = None if counter is None else int(raw[1])
+            if c is not None and c == last[0]:
+                raise CounterError(f"setpoint frame 0x{fid:03X} repeats its counter {c}")
+            value = sm.to_si(raw[0])
+            if not math.isfinite(value):
+                raise FrameError(f"setpoint frame 0x{fid:03X} carries {value}")
+            last[0] = c
+            return SetpointFrame(c, value)
+
+        return run
+
+    def encode_setpoint(self, counter: int, value: float) -> bytes:
+        """The setpoint message carrying ``value`` (rad or rad/s, as the profile maps it),
+        within the signal's DBC range, with its integrity (``gateway setpoint``, for an
+        operator's panel or a planner)."""
+        msg, sm = self.setpoint, self.setpoint_map
+        if msg is None:
+            raise ConfigError("the profile maps no setpoint (inputs setpoint_angle or "
+                              "setpoint_velocity)")
+        sig = msg.get_signal_by_name(sm.signal)
+        x = sm.from_si(value)
+        lo = -math.inf if sig.minimum is None else sig.minimum
+        hi = math.inf if sig.maximum is None else sig.maximum
+        values = {sm.signal: min(max(x, lo), hi)}
+        integrity, name = self.profile.integrity(msg.name), self._counter_signal(msg)
+        if integrity == "e2e":
+            return self._build(msg, counter, values)
+        if name is not None:
+            values[name] = counter % (1 << msg.get_signal_by_name(name).length)
+        return bytes(self._layouts[msg.frame_id].encode(values))
 
     def _plant_clock(self, msg, clock) -> Callable[[bytes], PlantClockFrame]:
         fid, decode = msg.frame_id, self._layouts[msg.frame_id].decoder(clock.signal)
@@ -854,10 +915,13 @@ class GatewayCodec:
         self._sync_count = (data[0] if data else self._sync_count + 1) & 0x0F
         return None
 
-    def _checked(self, frame_id: int, data: bytes) -> None:
-        if len(data) != 8:
-            raise LengthError(f"frame 0x{frame_id:03X} has {len(data)} bytes, expected 8")
-        if not self.e2e.ok(frame_id, data):
+    def _checked(self, frame_id: int, data: bytes, length: int = 8, e2e: bool = True) -> None:
+        """A frame's length, and with ``e2e`` its CRC: :class:`LengthError`,
+        :class:`CrcError`."""
+        if len(data) != length:
+            raise LengthError(f"frame 0x{frame_id:03X} has {len(data)} bytes, expected "
+                              f"{length}")
+        if e2e and not self.e2e.ok(frame_id, data):
             raise CrcError(f"frame 0x{frame_id:03X} fails its E2E CRC")
 
     def _stop(self, data: bytes) -> StopRequestFrame:
@@ -935,11 +999,7 @@ class GatewayCodec:
                                 a.command_fraction * full_scale, None)
 
         def command(data: bytes) -> CommandFrame:
-            if len(data) != msg.length:
-                raise LengthError(f"frame 0x{cfid:03X} has {len(data)} bytes, "
-                                  f"expected {msg.length}")
-            if integrity == "e2e" and not self.e2e.ok(cfid, data):
-                raise CrcError(f"frame 0x{cfid:03X} fails its E2E CRC")
+            self._checked(cfid, data, msg.length, integrity == "e2e")
             r = dec_cmd(data)
             c = (data[1] & 0x0F if integrity == "e2e" else
                  int(r[-1]) if counter is not None else None)

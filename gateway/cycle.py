@@ -13,7 +13,8 @@ written here once:
 2. :meth:`ControlCycle.supervise`: health into the gateway mode (RUN, SAFE with
    hysteresis on the way back).
 3. :meth:`ControlCycle.step` (online): the reference (which advances only while in
-   control, and after a safe state resumes from rest along a ramp), the controller and
+   control, and after a safe state resumes from rest along a ramp; a setpoint from the
+   bus, :meth:`ControlCycle.setpoint`, holds while its source is silent), the controller and
    its estimator, the soft limits and the ramp-in after arming; out of control, the
    valve at null while the estimator keeps watching.
 4. :meth:`ControlCycle.follow` (offline): the same learning with the mode and the
@@ -37,7 +38,8 @@ from .controller import CONTROLLERS, StateEstimate
 from .measurement import Measurement, SampleFeed, StateObserver
 from .supervision import CommandLimits, PressureSteps, SampleChecks, Supervisor, suspect_free
 from .timing import MAX_DELTA_COUNTER
-from .trajectory import SEPTIC_PEAK_SLOPE, Reference, ReferenceSpec, make_reference, resume
+from .trajectory import (SEPTIC_PEAK_SLOPE, Reference, ReferenceSpec, Streamed, make_reference,
+                         resume)
 
 #: Healthy samples in a row before the loop leaves a safe state (``gateway run
 #: --recover-cycles``).
@@ -132,6 +134,8 @@ class ControlCycle:
         #: The reference followed (:func:`~gateway.trajectory.make_reference`).
         self.trajectory = make_reference(cfg, reference,
                                          MOVE_SPEED_SHARE * flow_limited_speed_rad_s(cfg))
+        #: The reference where it comes from the bus (:meth:`setpoint`), else None.
+        self.stream = self.trajectory if isinstance(self.trajectory, Streamed) else None
         self.supervisor = Supervisor(recover_cycles)
         self.limits = CommandLimits(cfg.safety)
         self.checks = SampleChecks(cfg.supervision, cfg.actuator.supply_pressure_pa,
@@ -205,6 +209,8 @@ class ControlCycle:
         health apart from the sample itself (frames fresh, the valve following)."""
         sensed = self.sense(s)
         t_s = s.t_s
+        if self.stream is not None:
+            self.stream.check(t_s)  # a silent setpoint source: the reference holds
         mode, entered_safe, was_run = self.supervise(
             healthy and sensed.implausible is None and not sensed.supply_too_low)
         ref = self._reference(t_s, mode, was_run, s.angle_rad)
@@ -238,12 +244,14 @@ class ControlCycle:
         longer where the offset needs it: at most :data:`RAMP_SPEED_SHARE` of the
         valve's flow-limited speed (a 0.63 rad offset: 2 s on the default boom).
         """
+        if self.stream is not None and self._armed_t is None:
+            self.stream.begin(angle_rad, self._t_ref)  # until the loop takes control
         if mode == GatewayMode.RUN and not was_run:
             paused = self.trajectory.at(self._t_ref)
             offset = angle_rad - paused.angle_rad
             moving = paused.velocity_rad_s or paused.accel_rad_s2 or paused.jerk_rad_s3
             if self.supervisor.safe_entries or abs(offset) > START_RAMP_MIN_OFFSET_RAD or \
-                    moving:
+                    moving or self.stream is not None:
                 ramp = max(self.cfg.supervision.resume_ramp_s,
                            SEPTIC_PEAK_SLOPE * abs(offset) / self._ramp_speed)
                 # At the start the command's ramp-in ([safety] ramp_in_s) limits the
@@ -261,6 +269,11 @@ class ControlCycle:
             ref = self.trajectory.at(self._t_ref)
         self._t_last = t_s
         return ref
+
+    def setpoint(self, t_s: float, value: float) -> None:
+        """A setpoint from the bus heard at sample time ``t_s`` (s): an angle (rad) or a
+        velocity demand (rad/s), as :attr:`stream`'s spec says."""
+        self.stream.on_setpoint(t_s, value)
 
     def sent(self, command_v: float) -> None:
         """Book the command that went out to the valve (V): the stuck-angle check and

@@ -436,6 +436,8 @@ def unavailable(cycle: ControlCycle, codec: GatewayCodec) -> str | None:
         return "no command frame's resolution"
     if cycle.trajectory.kind == ReferenceKind.RECORDED:
         return "a reference from a file"
+    if cycle.trajectory.kind == ReferenceKind.STREAMED:
+        return "a reference from the bus"
     return None
 
 

@@ -45,8 +45,8 @@ from hydraulic_hil_dbc.values import (FAULT_BITS, PARAMETER_NAMES, CommandMode, 
 
 from .assembler import PAIR_WAIT_PERIODS, Sample, SampleAssembler
 from .codec import (CrcError, DiagnosticFrame, EncoderFrame, FrameError, GatewayCodec,
-                    PlantClockFrame, PressureFrame, StopRequestFrame, TruthFrame,
-                    ValveStatusFrame)
+                    PlantClockFrame, PressureFrame, SetpointFrame, StopRequestFrame,
+                    TruthFrame, ValveStatusFrame)
 from .config import ConfigError, GatewayConfig
 from .cycle import RECOVER_CYCLES, ControlCycle, with_period
 from .j1939 import J1939Link
@@ -56,7 +56,7 @@ from .simulate import RunResult, Trace, changes_detected
 from .socketcan import ForeignFrames, kernel_drops, loop_filters
 from .timing import (FRAME_OK, FRAME_OLD, FRAME_REPEAT, TIMEOUT_CYCLES, FrameMonitor,
                      LoopStats, percentiles_us)
-from .trajectory import ReferenceSpec
+from .trajectory import ReferenceSpec, StreamSpec
 
 if TYPE_CHECKING:
     from .cia408 import ValveLink
@@ -167,6 +167,19 @@ class GatewayOptions:
     reference: ReferenceSpec = None
 
 
+def bus_setpoint(codec: GatewayCodec, timeout_cycles: float) -> StreamSpec:
+    """``--reference bus`` on ``codec``'s profile: the setpoint it maps, lost after
+    ``timeout_cycles`` of its message's cycle time; :class:`ConfigError` where it maps
+    none."""
+    sm = codec.setpoint_map
+    if sm is None:
+        raise ConfigError(f"--reference bus: {codec.profile.source} maps no setpoint (an "
+                          "[inputs] setpoint_angle or setpoint_velocity)")
+    return StreamSpec(sm.quantity == "setpoint_velocity",
+                      timeout_cycles * codec.cycle_s(codec.setpoint.frame_id),
+                      f"{sm.message}.{sm.signal}")
+
+
 class GatewayNode:
     """DIARC/DARC gateway behind one CAN bus."""
 
@@ -205,9 +218,12 @@ class GatewayNode:
             # The estimator's filters and the fast compensation integrate over it too.
             cfg = with_period(cfg, self.period_s)
             self.cfg = cfg
+        reference = options.reference
+        if isinstance(reference, StreamSpec):
+            reference = bus_setpoint(codec, options.timeout_cycles)
         #: What happens to each sample: checks, supervisor, reference, controller, limits.
         self.cycle = ControlCycle(cfg, options.controller, options.recover_cycles,
-                                  codec.command_as_sent, options.reference)
+                                  codec.command_as_sent, reference)
         self.actuator, self.controller = self.cycle.actuator, self.cycle.controller
         self.supervisor, self.checks = self.cycle.supervisor, self.cycle.checks
         #: The steady samples' compiled path (None: every sample runs ``self.cycle``).
@@ -256,6 +272,8 @@ class GatewayNode:
         self._waiting_since: float | None = None
         self._valve_dtc = False  # J1939: the valve's DM1 has an active trouble code
         self._quiet_from = -math.inf  # lockstep: silence counts from here (a stall's end)
+        self._turn_from = -math.inf  # lockstep: the plant's samples are due from here on
+        self._last_tx_t: float | None = None  # when the last command went out (clock s)
         self._warned_waiting = False
         self._sample_timeout_s = options.timeout_cycles * self.period_s
         self._events = 0  # fault flags since the last status frame
@@ -506,6 +524,11 @@ class GatewayNode:
             self._on_dtcs(frame.dtcs, t)
         elif isinstance(frame, TruthFrame):
             self.truth[frame.index] = frame.value
+        elif isinstance(frame, SetpointFrame):
+            if self.cycle.stream is None:
+                self.counts["setpoints_ignored"] += 1  # (not --reference bus)
+            else:  # heard at the last sample's time: the loss is judged in sample time
+                self.cycle.setpoint(max(self._k, 0) * self.period_s, frame.value)
         elif isinstance(frame, StopRequestFrame) and self.stop_request is None:
             self.stop_request = frame.reason
             log.warning("stop requested over the bus (reason %d): valve to null, stopping",
@@ -549,6 +572,18 @@ class GatewayNode:
                 self.monitor.set_timeout(fid, self.opt.lockstep_timeout_s)
             self._sample_timeout_s = self.opt.lockstep_timeout_s
             self._pair_wait_s = 0.5 * self.opt.lockstep_timeout_s  # the plant waits for us
+            if self._last_tx_t is not None:
+                self._plants_turn(self._last_tx_t)
+
+    def _plants_turn(self, tx_t: float) -> None:
+        """Lockstep: a command went out at ``tx_t``; the plant steps on it, so its silence
+        counts from then, not from its last frames (the time this process took to
+        answer them is its own: a first cycle that loads the compiled code took 0.45 to
+        0.8 s under TCG, before the plant's clock frame said lockstep, and made a
+        sample timeout in CI). Its sensor frames only: a CANopen valve's heartbeat
+        keeps its own clock."""
+        self._turn_from = tx_t
+        self.monitor.excuse(tx_t)
 
     def _on_valve_status(self, frame: ValveStatusFrame) -> None:
         self._on_plant_clock(frame.lockstep)
@@ -667,6 +702,16 @@ class GatewayNode:
                         "B %.0f Pa", out.sensed.stepped, sample.t_s,
                         *self.cycle.pressure.offsets_pa)
         self._set(FAULT_BITS.PRESSURE_OFFSET, any(self.cycle.pressure.offsets_pa))
+        stream = self.cycle.stream
+        if stream is not None:
+            if stream.lost and not self._conditions & FAULT_BITS.SETPOINT_LOST:
+                self.counts["setpoint_lost_events"] += 1
+                self._note("setpoint_lost")
+                log.warning("no setpoint (%s) for %.3g s at %.3f s: the reference holds",
+                            stream.spec.source, stream.spec.timeout_s, sample.t_s)
+            elif not stream.lost and self._conditions & FAULT_BITS.SETPOINT_LOST:
+                log.info("setpoint (%s) back at %.3f s", stream.spec.source, sample.t_s)
+            self._set(FAULT_BITS.SETPOINT_LOST, stream.lost)
         if out.sensed.supply_low and not self._conditions & FAULT_BITS.SUPPLY_LOW:
             self.counts["supply_low_events"] += 1
         self._set(FAULT_BITS.SUPPLY_LOW, out.sensed.supply_low)
@@ -710,6 +755,9 @@ class GatewayNode:
         diagnostics due."""
         self._compute_max_s = max(self._compute_max_s, compute)
         if tx_t is not None:
+            self._last_tx_t = tx_t
+            if self.lockstep:
+                self._plants_turn(tx_t)
             if self.stats.on_cycle(t_s, tx_t, compute, check_deadline=not self.lockstep):
                 self._events |= FAULT_BITS.DEADLINE_MISS
                 self._note("deadline_miss")
@@ -778,7 +826,8 @@ class GatewayNode:
             return
         if enc in stale or prs in stale:
             self._note("stale")
-        if now - max(self.samples.last_t_s, self._quiet_from) > self._sample_timeout_s:
+        if now - max(self.samples.last_t_s, self._quiet_from, self._turn_from) > \
+                self._sample_timeout_s:
             if not self._conditions & FAULT_BITS.NO_COMPLETE_SAMPLE:
                 self.counts["sample_timeouts"] += 1
                 self._note("stale")
@@ -1112,6 +1161,10 @@ class GatewayNode:
                 "frames_before_start": c["frames_before_start"],
                 "frames_not_sent": c["frames_not_sent"],
                 "commands_limited": {k: c[f"limited_{k}"] for k in ("command", "angle", "ramp")},
+                # --reference bus: the setpoint source silent for its timeout; setpoint
+                # frames heard by a loop that follows another reference.
+                "setpoint_lost_events": c["setpoint_lost_events"],
+                "setpoints_ignored": c["setpoints_ignored"],
                 "first_events_s": dict(sorted(self.first_events_s.items(),
                                               key=lambda kv: kv[1])),
             },

@@ -21,7 +21,7 @@ import importlib
 import math
 import time
 from dataclasses import dataclass
-from typing import Any, Callable, Protocol
+from typing import Any, Callable, Protocol, Sequence
 
 import numpy as np
 
@@ -211,10 +211,16 @@ def changes_detected(ctrl: Any) -> int | None:
 
 def simulate(cfg: GatewayConfig, controller: str, plant: SimulatedPlant, duration_s: float,
              sensing: str = "", progress: Callable[[float], None] | None = None,
-             reference: ReferenceSpec = None) -> RunResult:
+             reference: ReferenceSpec = None,
+             setpoints: Sequence[tuple[float, float]] = ()) -> RunResult:
     """Run the closed loop for ``duration_s`` seconds of simulated time, following
     ``reference`` (:func:`gateway.trajectory.parse_reference`'s; None: the config's
-    ``[trajectory]`` cycle)."""
+    ``[trajectory]`` cycle).
+
+    ``setpoints``: for a :class:`~gateway.trajectory.StreamSpec` reference (its timeout
+    given), the setpoints a bus would bring, ``(t_s, value)`` in time order (rad, or
+    rad/s for a velocity demand), each heard at the first sample at or after its time;
+    a gap longer than the timeout is a lost source."""
     if controller not in CONTROLLERS:
         raise ConfigError(f"unknown controller {controller!r} (choose from "
                           f"{', '.join(CONTROLLERS)})")
@@ -227,6 +233,10 @@ def simulate(cfg: GatewayConfig, controller: str, plant: SimulatedPlant, duratio
                           f"{period * 1e3:g} ms period (the run's trace is kept in memory: "
                           f"{MAX_SAMPLES:.0e} samples), got {duration_s:g}")
     cycle = ControlCycle(cfg, controller, reference=reference)  # each sample's rule
+    if len(setpoints) and cycle.stream is None:
+        raise ConfigError("setpoints need a reference from the bus (a StreamSpec)")
+    heard = iter(setpoints)
+    news = next(heard, None)
     ctrl = cycle.controller
     n = int(round(duration_s / period))
     t = np.arange(n) * period
@@ -238,6 +248,9 @@ def simulate(cfg: GatewayConfig, controller: str, plant: SimulatedPlant, duratio
     first_step: float | None = None
     start = time.perf_counter()
     for k in range(n):
+        while news is not None and news[0] <= t[k] + 1e-9:
+            cycle.setpoint(float(t[k]), float(news[1]))
+            news = next(heard, None)
         r = plant.read()
         out = cycle.step(Measurement(t[k], r.angle_rad, r.velocity_rad_s, r.pressure_a_pa,
                                      r.pressure_b_pa))  # no supply transmitter: nominal

@@ -107,9 +107,10 @@ class FrameMonitor:
         self.tracks[frame_id].discarded += 1
 
     def excuse(self, t_s: float) -> None:
-        """This process did not run until ``t_s`` (a lockstep run: the plant waited with
-        it): silence is counted from ``t_s`` on, for every message heard before."""
-        self._quiet_from = t_s
+        """This process did not run until ``t_s``, or (lockstep) sent the command the
+        plant steps on at ``t_s``: the plant waited with it, and silence is counted from
+        ``t_s`` on, for every message heard before."""
+        self._quiet_from = max(self._quiet_from, t_s)
 
     def check(self, t_s: float) -> set[int]:
         """The messages stale at ``t_s``; a fresh-to-stale change counts one stale event."""

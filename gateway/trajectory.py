@@ -1,6 +1,6 @@
 """Reference trajectories with derivatives up to jerk (C3, as the backstepping law needs).
 
-Three kinds (:class:`ReferenceKind`), each an object with ``at(t_s)``:
+Four kinds (:class:`ReferenceKind`), each an object with ``at(t_s)``:
 
 - :class:`PointToPoint` (the config's ``[trajectory]``): dwell at ``low``, move up,
   dwell at ``high``, move down (engineering notes, section 2). Each move follows the
@@ -10,6 +10,8 @@ Three kinds (:class:`ReferenceKind`), each an object with ``at(t_s)``:
 - :class:`Recorded`: a file of ``(t, angle)`` points (an operator's or a planner's
   setpoints, steps allowed), shaped into a C3 reference by a speed limit and a
   critically damped fourth-order filter (:func:`shape`).
+- :class:`Streamed`: the same shaping on setpoints (angles, or velocity demands: a
+  joystick) that come over the bus as the loop runs; a silent source holds.
 
 A reference asked faster than the valve can drive the joint is slowed to what it can
 (``speed_max_rad_s``: a move stretched, a sine's frequency lowered, a recorded
@@ -23,9 +25,10 @@ from __future__ import annotations
 
 import csv
 import math
+from dataclasses import dataclass
 from enum import IntEnum
 from pathlib import Path
-from typing import NamedTuple
+from typing import Callable, NamedTuple
 
 import numpy as np
 from numba import njit
@@ -66,6 +69,7 @@ class ReferenceKind(IntEnum):
     POINT_TO_POINT = 0
     SINE = 1
     RECORDED = 2  # a table: the Python path only
+    STREAMED = 3  # setpoints from the bus: the Python path only
 
 
 class PointToPoint:
@@ -340,18 +344,184 @@ class Recorded:
         return Reference(float(row[0]), float(row[1]), float(row[2]), float(row[3]))
 
 
+@dataclass(frozen=True)
+class StreamSpec:
+    """``--reference bus``: the setpoint comes over the bus, in the message the device
+    profile maps as ``setpoint_angle`` or ``setpoint_velocity``.
+
+    The node fills in what its codec knows (:func:`gateway.node.bus_setpoint`): whether
+    the setpoint is an angle or a velocity demand, how long a silence makes it lost, and
+    what carries it."""
+
+    velocity: bool = False  # a velocity demand (rad/s: a joystick), else an angle (rad)
+    timeout_s: float = 0.0  # silent this long: lost (0: not known yet)
+    source: str = "the bus"  # MESSAGE.SIGNAL, for reports
+
+
+class Streamed:
+    """A reference from setpoints that come over the bus as the loop runs (an operator's
+    joystick, a planner), shaped as :func:`shape` shapes a file's: limited in speed to
+    ``speed_max_rad_s``, then through ``(w / (s + w))^4`` (:data:`SHAPING_RAD_S`).
+
+    The filter runs as four first-order lags in a row, ``z1' = w (y - z1)``,
+    ``z(i+1)' = w (z(i) - z(i+1))``, the reference ``q = z4`` (rad) and its derivatives
+    from the differences of the ``z``; ``y`` (rad) is the speed-limited setpoint. Each
+    lag is monotone, so a reference that is told to hold (``y = z1``: only the fourth
+    derivative changes, the reference stays C3) comes to rest without turning back, at
+    most ``3 v / w`` on from where it was at a steady speed ``v``.
+
+    - An angle setpoint (rad) is the target ``y`` moves toward at ``speed_max_rad_s``;
+      a velocity demand (rad/s, within ``+-speed_max_rad_s``) moves ``y`` itself. Both
+      are kept within ``angle_min_rad .. angle_max_rad`` (an angle outside is clipped
+      and counted).
+    - The reference starts where the boom stands (:meth:`begin`) and holds there until
+      a setpoint comes.
+    - A setpoint source silent for ``timeout_s`` of sample time is lost (:meth:`check`):
+      the reference holds (``y = z1``, a velocity demand of 0) until the next setpoint,
+      from where it came to rest: it never jumps.
+
+    Time: :meth:`at` advances the filter to reference time ``tau`` (s), one period at a
+    time, and never goes back; :meth:`on_setpoint` and :meth:`check` take sample time
+    (s), as the loss is measured in.
+    """
+
+    kind = ReferenceKind.STREAMED
+
+    def __init__(self, spec: StreamSpec, period_s: float, speed_max_rad_s: float,
+                 angle_min_rad: float, angle_max_rad: float) -> None:
+        from scipy.linalg import expm
+
+        if not spec.timeout_s > 0.0:
+            raise ConfigError("a setpoint from the bus needs its timeout (the setpoint "
+                              "message's cycle time)")
+        self.spec = spec
+        self.period = period_s
+        self.speed_max = speed_max_rad_s
+        self.lo, self.hi = angle_min_rad, angle_max_rad
+        w = self.w = SHAPING_RAD_S
+        a = np.zeros((5, 5))  # states z1 .. z4, the held setpoint y
+        for i in range(4):
+            a[i, i], a[i, i - 1 if i else 4] = -w, w
+        phi = expm(a * period_s)
+        self._phi, self._gamma = phi[:4, :4].copy(), phi[:4, 4].copy()
+        self._z: np.ndarray | None = None  # the lags (rad), from begin()
+        self._y = 0.0  # the speed-limited setpoint (rad)
+        self._tau = 0.0  # the reference time the filter has reached (s)
+        self._target: float | None = None  # the last setpoint (rad or rad/s), held
+        self._heard_t: float | None = None  # sample time of the last setpoint (s)
+        self._since_t: float | None = None  # sample time of the first check (s)
+        #: Whether the setpoint source is lost now (silent for the timeout).
+        self.lost = False
+        self._losses: list[dict] = []
+        self._lost_at_q = 0.0
+        self.setpoints = 0
+        self.clipped = 0
+        self._asked_max = 0.0  # the fastest the setpoints asked to move (rad/s)
+        self._last: tuple[float, float] | None = None
+
+    def begin(self, angle_rad: float, tau_s: float) -> None:
+        """The reference at rest at ``angle_rad`` (where the boom stands) at reference
+        time ``tau_s``: called until the loop first takes control."""
+        self._z = np.full(4, float(angle_rad))
+        self._y = float(angle_rad)
+        self._tau = tau_s
+
+    def on_setpoint(self, t_s: float, value: float) -> None:
+        """A setpoint heard at sample time ``t_s`` (s): an angle (rad) or a velocity
+        demand (rad/s), as the spec says."""
+        if self.spec.velocity:
+            v = min(max(value, -self.speed_max), self.speed_max)
+            self._asked_max = max(self._asked_max, abs(value))
+            self.clipped += v != value
+            self._target = v
+        else:
+            q = min(max(value, self.lo), self.hi)
+            self.clipped += q != value
+            if self._last is not None and t_s > self._last[0]:
+                self._asked_max = max(self._asked_max,
+                                      abs(q - self._last[1]) / (t_s - self._last[0]))
+            self._last = (t_s, q)
+            self._target = q
+        self.setpoints += 1
+        self._heard_t = t_s
+        if self.lost:
+            self.lost = False
+            loss = self._losses[-1]
+            loss["resumed_at_s"] = t_s
+            loss["moved_rad"] = abs(self.at(self._tau).angle_rad - self._lost_at_q)
+
+    def check(self, t_s: float) -> bool:
+        """Whether the source is lost at sample time ``t_s`` (s), silent for the timeout
+        since its last setpoint (or since the first check, none having come): the
+        reference holds from now on. True only where it is lost now."""
+        if self._since_t is None:
+            self._since_t = t_s
+        heard = self._since_t if self._heard_t is None else self._heard_t
+        if self.lost or t_s - heard <= self.spec.timeout_s:
+            return False
+        self.lost = True
+        self._lost_at_q = self.at(self._tau).angle_rad if self._z is not None else 0.0
+        self._losses.append({"lost_at_s": t_s, "resumed_at_s": None, "moved_rad": None})
+        if self._z is not None:
+            self._y = float(self._z[0])
+        if self.spec.velocity:
+            self._target = 0.0
+        else:
+            self._target = None
+        return True
+
+    def at(self, tau_s: float) -> Reference:
+        """The reference at reference time ``tau_s`` (s): the filter advanced to it (never
+        back) on the setpoint as it stands."""
+        z = self._z
+        if z is None:
+            q = self._y if self._target is None or self.spec.velocity else self._target
+            return Reference(q, 0.0, 0.0, 0.0)
+        step = self.speed_max * self.period
+        while self._tau + 0.5 * self.period <= tau_s:
+            if self.spec.velocity:
+                if self._target is not None and not self.lost:
+                    self._y = min(max(self._y + self._target * self.period, self.lo), self.hi)
+            elif self._target is not None and not self.lost:
+                self._y += min(max(self._target - self._y, -step), step)
+            else:
+                self._y = float(z[0])  # hold: the first lag where it stands
+            z = self._z = self._phi @ z + self._gamma * self._y
+            self._tau += self.period
+        w = self.w
+        z1, z2, z3, z4 = z
+        return Reference(float(z4), w * (z3 - z4), w * w * (z2 - 2.0 * z3 + z4),
+                         w ** 3 * (z1 - 3.0 * z2 + 3.0 * z3 - z4))
+
+    def summary(self) -> dict:
+        """What the reference is: the setpoints heard, clipped, their losses."""
+        asked = self._asked_max
+        return {"kind": "bus", "source": self.spec.source,
+                "demand": "velocity" if self.spec.velocity else "angle",
+                "setpoints": self.setpoints, "clipped": self.clipped,
+                "timeout_s": self.spec.timeout_s, "losses": [dict(x) for x in self._losses],
+                "last_setpoint": self._target if self._last is None else self._last[1],
+                "speed_asked_rad_s": asked, "speed_limit_rad_s": self.speed_max,
+                "slowed": None if asked <= self.speed_max else
+                f"setpoints shaped to what the valve can drive: at most {self.speed_max:.2f} "
+                f"rad/s (asked up to {asked:.3g} rad/s)"}
+
+
 #: ``--reference``'s forms (the default: the config's ``[trajectory]`` cycle).
-REFERENCE_FORMS = ("cycle", "sine:CENTER_RAD,AMPLITUDE_RAD,FREQUENCY_HZ", "FILE.csv")
+REFERENCE_FORMS = ("cycle", "sine:CENTER_RAD,AMPLITUDE_RAD,FREQUENCY_HZ", "FILE.csv", "bus")
 #: A reference as ``--reference`` names it (:func:`parse_reference`): None (the config's
-#: cycle), a sine's ``(center_rad, amplitude_rad, frequency_hz)`` or a setpoint file.
-ReferenceSpec = tuple[float, float, float] | Path | None
+#: cycle), a sine's ``(center_rad, amplitude_rad, frequency_hz)``, a setpoint file or
+#: setpoints from the bus.
+ReferenceSpec = tuple[float, float, float] | Path | StreamSpec | None
 
 
 def parse_reference(text: str | None) -> ReferenceSpec:
     """``--reference``: None or ``cycle`` (the config's cycle), ``sine:c,a,f`` (rad, rad,
-    Hz: a tuple) or a CSV file's path; :class:`ConfigError` naming the form if none."""
+    Hz: a tuple), ``bus`` (a :class:`StreamSpec`) or a CSV file's path; :class:`ConfigError` naming the form if none."""
     if text is None or text == "cycle":
         return None
+    if text == "bus":
+        return StreamSpec()
     if text.startswith("sine:"):
         parts = text[5:].split(",")
         try:
@@ -415,14 +585,41 @@ def read_setpoints(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return np.array(t), np.array(q)
 
 
+def setpoint_source(text: str) -> tuple[Callable[[float], float], float | None]:
+    """``gateway setpoint``'s SETPOINT: a number (held), ``sine:c,a,f`` (rad or rad/s, Hz)
+    or a CSV file of rows ``t_s, value`` (linear between rows, a step where two rows
+    share a time, the last value held); the setpoint at a time since the start (s), and
+    the file's length (s; None for the others). As asked, not shaped: the gateway that
+    follows it shapes it. :class:`ConfigError` naming the form where none."""
+    try:
+        value = float(text)
+    except ValueError:
+        pass
+    else:
+        if not math.isfinite(value):
+            raise ConfigError(f"setpoint {text}: not a finite number")
+        return (lambda t_s: value), None
+    if text == "bus" or text == "cycle":
+        raise ConfigError(f"setpoint {text}: a number, sine:CENTER,AMPLITUDE,FREQUENCY_HZ or "
+                          "a CSV file of rows t_s,value")
+    spec = parse_reference(text)
+    if isinstance(spec, tuple):
+        c, a, f = spec
+        return (lambda t_s: c + a * math.sin(2.0 * math.pi * f * t_s)), None
+    t, q = read_setpoints(spec)
+    return (lambda t_s: float(np.interp(t_s, t, q))), float(t[-1])
+
+
 def make_reference(cfg: GatewayConfig, spec: ReferenceSpec,
-                   speed_max_rad_s: float) -> PointToPoint | Sine | Recorded:
+                   speed_max_rad_s: float) -> PointToPoint | Sine | Recorded | Streamed:
     """The reference the loop follows: ``spec`` from :func:`parse_reference` (None: the
     config's ``[trajectory]`` cycle), slowed to ``speed_max_rad_s`` (rad/s). A sine or
     setpoints outside ``[safety] angle_min_rad .. angle_max_rad`` are refused."""
     if spec is None:
         return PointToPoint(cfg.trajectory, speed_max_rad_s)
     lo, hi = cfg.safety.angle_min_rad, cfg.safety.angle_max_rad
+    if isinstance(spec, StreamSpec):
+        return Streamed(spec, cfg.loop.period_s, speed_max_rad_s, lo, hi)
     if isinstance(spec, tuple):
         c, a, f = spec
         if not lo <= c - a < c + a <= hi:

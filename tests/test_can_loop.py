@@ -201,10 +201,13 @@ class LockstepStepper:
     else the read's timeout passes. The plant sends its first sample once the gateway
     is on the bus (its status), as the emulator's lockstep mode does. ``stall_at`` (sample index) is where the whole
     machine stops for ``stall_s``, as a virtual machine under emulation does now and
-    then: the clock jumps as the plant sends that sample."""
+    then: the clock jumps as the plant sends that sample. ``slow_at`` is a sample the
+    plant takes ``slow_s`` to step on from the command (the gateway's reads time out
+    meanwhile, one at a time)."""
 
-    def __init__(self, clock, channel, stall_at=None, stall_s=0.0):
+    def __init__(self, clock, channel, stall_at=None, stall_s=0.0, slow_at=None, slow_s=0.0):
         self.clock, self.stall_at, self.stall_s = clock, stall_at, stall_s
+        self.slow_at, self.slow_s, self._slow_until = slow_at, slow_s, None
         self.gateway_bus = can.Bus(interface="virtual", channel=channel)
         self.plant_bus = can.Bus(interface="virtual", channel=channel)
         self.emulator = Emulator(self.plant_bus, PlantCodec(load_plant_dbc()),
@@ -220,7 +223,10 @@ class LockstepStepper:
                 if not self.started and cmd.arbitration_id == 0x202:  # GatewayStatus
                     self.started = True
                     self.emulator.send_samples()
-            if self.emulator._got_command_for_k:
+            slow = self.emulator._got_command_for_k and self.emulator._k == self.slow_at
+            if slow and self._slow_until is None:
+                self._slow_until = self.clock.t + self.slow_s
+            if self.emulator._got_command_for_k and not (slow and self.clock.t < self._slow_until):
                 self.emulator.advance()
                 if self.emulator._k == self.stall_at:
                     self.clock.t += self.stall_s
@@ -258,6 +264,31 @@ def test_lockstep_stall_of_the_machine_is_not_the_plants_silence(stall_s):
     assert loop["lockstep_stall_max_s"] == pytest.approx(stall_s, abs=2e-3)  # less a read's wait
     sim = simulate(load_config(), "diarc", make_plant("dbc", 0), 0.6, "dbc")
     assert np.max(np.abs(node.result(0.0).trace.angle_rad - sim.trace.angle_rad)) <= 1e-6
+
+
+def test_lockstep_silence_counts_from_the_command():
+    """A lockstep plant steps on the gateway's command: its silence counts from the
+    command, not from its last frames. A gateway cycle of 80 ms (too short to be a
+    stall) and then 450 ms of the plant's are 530 ms since the frames, beyond the
+    0.5 s lockstep timeout, but 450 ms since the command: no stale frame, no safe
+    state (a first cycle that loaded the compiled code did this under TCG in CI)."""
+    clock = Clock()
+    rig = LockstepStepper(clock, "slow-cycle", slow_at=100, slow_s=0.45)
+    node = GatewayNode(rig, GatewayCodec(load_dbc()), load_config(),
+                       GatewayOptions(duration_s=0.3), clock=clock)
+    cycle = node._cycle
+
+    def slow_cycle(sample):
+        if sample.k == 100:
+            clock.t += 0.08
+        cycle(sample)
+
+    node._cycle = slow_cycle
+    loop = node.run(threading.Event())["loop"]
+    rig.close()
+    assert loop["cycles"] == 300 and loop["lockstep_stalls"] == 0
+    assert loop["safe_state_entries"] == loop["stale_events"] == loop["sample_timeouts"] == 0
+    assert loop["period_us"]["max"] >= 0.5e6  # (the 80 ms and the 450 ms did pass)
 
 
 def test_lockstep_plant_that_goes_silent_is_still_stale():

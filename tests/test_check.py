@@ -58,7 +58,7 @@ def test_healthy_traffic_passes_with_cycle_times_and_load():
     bits = sum(frame_bits(f.arbitration_id, bytes(f.data)) for f in traffic)
     assert 2100 * 111 + 56 < bits < 2100 * 135 + 65
     assert result.bus_load_percent == pytest.approx(100 * bits / 500_000)
-    assert result.planned.fits and result.planned.load == pytest.approx(446_850 / 500_000)
+    assert result.planned.fits and result.planned.load == pytest.approx(453_600 / 500_000)
     assert "PASS" in table(result)
 
 

@@ -29,6 +29,7 @@ def test_dbc_loads_strict_with_cycle_times_and_resolutions():
     cycles = {m.name: m.cycle_time for m in db.messages}
     assert cycles == {"ValveCommand": 1, "Encoder": 1, "Pressures": 1, "ValveStatus": 10,
                       "GatewayStatus": 10, "ParameterEstimate": 10, "PlantTruth": 100,
+                      "Setpoint": 20,  # an operator's, for run --reference bus
                       "StopRequest": None}  # an event: sent when an operator asks
     assert db.get_message_by_name("StopRequest").send_type == "event"
     sig = {(m.name, s.name): s for m in db.messages for s in m.signals}
@@ -325,7 +326,7 @@ def test_no_frame_passes_under_another_messages_data_id(dbc):
     db = load_dbc(DEFAULT_DBC.with_name(dbc))
     cfg = e2e.E2EConfig.from_dbc(db)
     ids = [m.frame_id for m in _protected(db)]
-    assert len(ids) == 8 and len(set(cfg.data_ids.values())) == 8
+    assert len(ids) == 9 and len(set(cfg.data_ids.values())) == 9
     rng = np.random.default_rng(7)
     accepted = tried = 0
     for a in ids:
@@ -336,7 +337,7 @@ def test_no_frame_passes_under_another_messages_data_id(dbc):
             if b != a:
                 accepted += sum(cfg.ok(b, f) for f in frames)
                 tried += len(frames)
-    assert tried == 8 * 7 * 128 and accepted == 0
+    assert tried == 9 * 8 * 128 and accepted == 0
 
 
 def test_an_encoder_frame_presented_as_valve_status_fails_its_crc():

@@ -83,7 +83,7 @@ def test_filters_refuse_what_the_kernel_would():
 
 def test_the_gateway_filters_on_what_its_codec_reads():
     codec = GatewayCodec(load_dbc())
-    assert codec.received_ids == {0x010, 0x101, 0x102, 0x201, 0x302}
+    assert codec.received_ids == {0x010, 0x101, 0x102, 0x180, 0x201, 0x302}
     assert not codec.received_ids & {0x080, 0x202, 0x301}  # its own frames
 
 

@@ -223,6 +223,76 @@ def test_stopping_the_gateway_returns_the_valve_to_null(tmp_path):
     assert stats["final_state"] == "null" and stats["missed_periods"] >= 10
 
 
+def wait_for_decoded(path, frame_id, want, after=0, timeout=600, alive=()):
+    """Wait until a frame of ``frame_id`` in candump's log ``path``, past line ``after``,
+    decodes (the project's DBC) to signals for which ``want(signals)`` holds; its
+    line's index. A process of ``alive`` that ended fails the wait with its output."""
+    end, key = time.monotonic() + timeout, f"{frame_id:03X}"
+    while time.monotonic() < end:
+        lines = open(path).read().splitlines() if path.exists() else []
+        for i in range(after, len(lines)):
+            fid, _, data = lines[i].split()[2].partition("#")
+            if fid == key and len(data) == 16 and want(
+                    DB.decode_message(frame_id, bytes.fromhex(data), decode_choices=False)):
+                return i
+        for proc in alive:
+            if proc.poll() is not None:
+                raise AssertionError(f"{' '.join(proc.args[2:4])} ended (exit "
+                                     f"{proc.returncode}): {proc.communicate()[1][-2000:]}")
+        time.sleep(0.5)
+    raise AssertionError(f"no such frame 0x{frame_id:03X} in {path} within {timeout} s")
+
+
+def test_a_setpoint_stream_from_a_third_process_is_followed_held_and_resumed(tmp_path):
+    """issue 31: an operator's setpoints from a third process (``gateway setpoint``) to a
+    lockstep ``gateway run --reference bus`` on vcan0: the boom goes to 0.3 rad. The
+    sender stopped (SIGTERM): the gateway's GatewayStatus says the setpoint is lost, the
+    boom holds and the loop stays in control. Another sender: resumed, to 0.25 rad."""
+    from hydraulic_hil_dbc.values import FaultFlag, GatewayMode
+
+    lost = int(FaultFlag.SETPOINT_LOST)
+    capture = tmp_path / "candump.log"
+    dump = subprocess.Popen(["candump", "-L", "vcan0"], stdout=open(capture, "w"))
+    panel = _start("gateway", "setpoint", "-i", "socketcan", "-c", "vcan0", "0.3")
+    wait_for_frames(capture, 5, pattern=" 180#", alive=(panel,))  # the operator first
+    plant = emulator("--duration", "600")
+    report = tmp_path / "report.json"
+    gw = gateway("--reference", "bus", "--duration", "600", "--report", str(report))
+    procs = (plant, panel, gw)
+    there = wait_for_decoded(capture, 0x101, lambda s: s["Angle"] > 0.299, alive=procs)
+    status = lambda want: lambda s: want(s["GatewayMode"], s["FaultFlags"])  # noqa: E731
+    wait_for_decoded(capture, 0x202, status(lambda m, f: m == GatewayMode.RUN and not f & lost),
+                     there, alive=procs)
+    rc, out, err = stop(panel, signal.SIGTERM)
+    assert rc == 0 and "sent" in out, err
+    held = wait_for_decoded(capture, 0x202, status(lambda m, f: f & lost), there,
+                            alive=(plant, gw))
+    panel = _start("gateway", "setpoint", "-i", "socketcan", "-c", "vcan0", "0.25")
+    back = wait_for_decoded(capture, 0x202, status(lambda m, f: not f & lost), held,
+                            alive=(plant, panel, gw))
+    wait_for_decoded(capture, 0x101, lambda s: s["Angle"] < 0.2505, back, alive=(plant, gw))
+    rc, out, err = stop(gw)
+    assert rc == 0, err
+    stop(panel, signal.SIGTERM)
+    stop(plant)
+    dump.send_signal(signal.SIGINT)
+    dump.wait(timeout=30)
+    rep = json.loads(report.read_text())
+    loop, ref = rep["loop"], rep["reference"]
+    print({k: ref[k] for k in ("setpoints", "losses", "last_setpoint")},
+          rep["tracking"]["max_abs_error_rad"])
+    assert rep["interrupted"] and loop["safe_state_entries"] == 0
+    assert loop["setpoint_lost_events"] == 1 and ref["kind"] == "bus" and ref["setpoints"] > 50
+    (loss,) = ref["losses"]
+    assert loss["resumed_at_s"] > loss["lost_at_s"] > 0.5  # (after the move to 0.3)
+    assert loss["moved_rad"] <= 1e-3  # the boom had arrived: it held where it was
+    assert ref["last_setpoint"] == pytest.approx(0.25, abs=1e-6)
+    assert rep["tracking"]["max_abs_error_rad"] <= 1e-3
+    angles = [DB.decode_message(0x101, bytes(m.data))["Angle"]
+              for m in can.LogReader(str(capture)) if m.arbitration_id == 0x101]
+    assert max(angles) <= 0.3 + 2e-3  # no overshoot past the operator's setpoint
+
+
 def test_demo_uses_vcan0_when_it_is_up(tmp_path):
     r = subprocess.run([sys.executable, "-m", "gateway", "demo", "--duration", "1",
                         "--mode", "lockstep", "--out", str(tmp_path)],

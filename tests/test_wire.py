@@ -82,8 +82,8 @@ def test_the_1khz_loop_does_not_fit_250_kbit_and_fits_1_mbit():
     assert not slow.fits and fast.fits
     assert slow.load == pytest.approx(4 * fast.load)
     # 135 bits each: 3 frames at 1 kHz, ValveStatus, GatewayStatus, ParameterEstimate at
-    # 100 Hz, PlantTruth at 10 Hz
-    assert fast.bits_per_s == pytest.approx(135 * (3 * 1000 + 3 * 100 + 10))
+    # 100 Hz, an operator's Setpoint at 50 Hz, PlantTruth at 10 Hz
+    assert fast.bits_per_s == pytest.approx(135 * (3 * 1000 + 3 * 100 + 50 + 10))
     # a loop at 10 ms (cycles overridden as a profile does) fits 250 kbit/s
     slower = planned_messages(db, {"Encoder": 10.0, "Pressures": 10.0, "ValveCommand": 10.0})
     assert planned_load(slower, 250_000).fits
@@ -116,7 +116,7 @@ def test_check_cli_takes_the_bitrate_and_refuses_a_bad_one(tmp_path):
                           str(tmp_path / "c.json")], capture_output=True, text=True,
                          cwd=tmp_path)
     assert run.returncode == 1, run.stderr
-    assert "179 % of 250 kbit/s: the loop does not fit" in run.stdout
+    assert "181 % of 250 kbit/s: the loop does not fit" in run.stdout
     doc = json.loads((tmp_path / "c.json").read_text())
     assert doc["planned_load"]["bitrate_bps"] == 250_000
     bad = subprocess.run([sys.executable, "-m", "gateway", "check", "-i", "virtual", "-c",
@@ -216,7 +216,7 @@ def test_arbitration_key_orders_as_the_bus_does():
 
 def test_emulator_and_demo_with_a_bitrate(tmp_path):
     """plant-emulator run -b puts the wire model in front of its bus and reports what it
-    carried; a demo at 250 kbit/s, where the 1 kHz loop needs 179 %, is named a bus
+    carried; a demo at 250 kbit/s, where the 1 kHz loop needs 181 %, is named a bus
     overload, not CPU starvation or a valve fault."""
     run = subprocess.run([sys.executable, "-m", "plant_emulator", "run", "-i", "virtual",
                           "-c", "wire-emu", "-b", "500000", "--duration", "0.3"],
