@@ -70,6 +70,10 @@ NULL_ADDRESS = 254
 PGN_ADDRESS_CLAIMED = 0xEE00
 #: Request (J1939-21), PDU1; 3 bytes, the requested PGN, least significant byte first.
 PGN_REQUEST = 0xEA00
+#: Acknowledgement (J1939-21), PDU1, sent to the global address; 8 bytes: the control
+#: byte (:class:`AckControl`), the group function, two reserved, the address
+#: acknowledged, the PGN.
+PGN_ACKNOWLEDGEMENT = 0xE800
 #: Auxiliary Valve Command of valve 0; valve n is ``PGN_AVC + n`` (n = 0..15).
 PGN_AVC = 0xFE30
 #: Auxiliary Valve Estimated Flow of valve 0; valve n is ``PGN_AVEF + n``.
@@ -286,6 +290,24 @@ def request(pgn: int, source_address: int,
                  pgn.to_bytes(3, "little"))
 
 
+class AckControl(IntEnum):
+    """The Acknowledgement's control byte (J1939-21)."""
+
+    ACK = 0
+    NACK = 1
+    ACCESS_DENIED = 2
+    CANNOT_RESPOND = 3
+
+
+def acknowledgement(control: AckControl, pgn: int, source_address: int,
+                    requester: int) -> Frame:
+    """The Acknowledgement (PGN 59392, priority 6) of ``requester``'s request for ``pgn``,
+    from ``source_address`` to the global address (as J1939-21 sends it: the requester
+    is named in byte 5)."""
+    return Frame(frame_id(PGN_ACKNOWLEDGEMENT, source_address, GLOBAL_ADDRESS),
+                 bytes([control, 0xFF, 0xFF, 0xFF, requester]) + pgn.to_bytes(3, "little"))
+
+
 @dataclass
 class AddressClaimer:
     """A node's address claim after J1939-81: claim, defend, give up, answer requests.
@@ -326,17 +348,27 @@ class AddressClaimer:
                 and t - self.claimed_at >= CLAIM_WAIT_S - 1e-9)
 
     def on_frame(self, frame_id_: int, data: bytes, t: float) -> Step:
-        """React to a received frame at ``t`` (s): an Address Claimed or a Request for
-        it; other frames give nothing."""
+        """React to a received frame at ``t`` (s): an Address Claimed, or a Request.
+
+        A Request for Address Claimed, to everyone or to this address, is answered with
+        the claim (Cannot Claim where none is held); a Request to this address for any
+        other PGN with a NACK once the address may be used (the node answers no other
+        request on demand), a global one with nothing (J1939-21: no NACK to a global
+        request). Other frames give nothing."""
         if self.state is ClaimState.IDLE:
             return Step([], [])
         i = parse_id(frame_id_)
         if i.pgn == PGN_ADDRESS_CLAIMED and len(data) == 8:
             return self._on_claim(i.source_address, Name.from_bytes(bytes(data)), t)
-        if (i.pgn == PGN_REQUEST and len(data) >= 3
-                and int.from_bytes(bytes(data[:3]), "little") == PGN_ADDRESS_CLAIMED
-                and i.destination_address in (GLOBAL_ADDRESS, self.address)):
+        if i.pgn != PGN_REQUEST or len(data) < 3:
+            return Step([], [])
+        asked = int.from_bytes(bytes(data[:3]), "little")
+        to_us = i.destination_address == self.address and self.state is ClaimState.CLAIMED
+        if asked == PGN_ADDRESS_CLAIMED and (to_us or i.destination_address == GLOBAL_ADDRESS):
             return Step([address_claimed(self.name, self.address)], [])
+        if to_us and i.source_address != self.address and self.address_usable(t):
+            return Step([acknowledgement(AckControl.NACK, asked, self.address,
+                                         i.source_address)], [])
         return Step([], [])
 
     def _on_claim(self, source: int, other: Name, t: float) -> Step:

@@ -219,6 +219,24 @@ def test_request_for_address_claimed(fid, data, answers):
     assert j.request(j.PGN_ADDRESS_CLAIMED, 0x31) == j.Frame(0x18EAFF31, b"\x00\xee\x00")
 
 
+def test_a_request_to_us_for_a_pgn_we_do_not_serve_is_nacked():
+    """J1939-21: a request to this address for a PGN the node does not answer on demand
+    (65242, software identification) gets an Acknowledgement with control byte 1 (NACK),
+    sent to the global address with the requester in byte 5 and the PGN in bytes 6-8;
+    a global request gets nothing, nor one during the claim's 250 ms or to another."""
+    c = j.AddressClaimer(OURS, GATEWAY)
+    c.start(0.0)
+    asked = (0x18EA8031, b"\xda\xfe\x00")  # from 0x31 to 0x80: PGN 0xFEDA
+    assert c.on_frame(*asked, 0.1) == ([], [])  # the claim's wait: nothing but claims
+    step = c.on_frame(*asked, 0.5)
+    assert step.frames == [j.Frame(0x18E8FF80, bytes.fromhex("01ffffff31dafe00"))]
+    assert step.frames[0] == j.acknowledgement(j.AckControl.NACK, 0xFEDA, 0x80, 0x31)
+    assert j.parse_id(0x18E8FF80).pgn == j.PGN_ACKNOWLEDGEMENT == 59392
+    assert c.on_frame(0x18EAFF31, b"\xda\xfe\x00", 0.5) == ([], [])  # global: no NACK
+    assert c.on_frame(0x18EA8131, b"\xda\xfe\x00", 0.5) == ([], [])  # to another node
+    assert c.on_frame(0x18EA8080, b"\xda\xfe\x00", 0.5) == ([], [])  # our own echo
+
+
 # --- Auxiliary Valve Command -----------------------------------------------------------
 
 @pytest.mark.parametrize("command, kw, hexbytes", [

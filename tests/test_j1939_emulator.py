@@ -146,6 +146,21 @@ def test_claims_at_boot_before_any_sample_and_a_request_answered(machine):
     assert e.stats.as_dict()["j1939"]["address_lost"] == 0
 
 
+def test_a_device_nacks_a_request_to_it_for_a_pgn_it_does_not_serve():
+    """The emulator's devices are J1939-21 nodes as the gateway is (one claimer rule):
+    the valve NACKs a request to it for software identification (65242); the sensors,
+    not asked, say nothing; a global request for it gets no answer at all."""
+    from plant_emulator.j1939_devices import J1939Devices
+
+    devices = J1939Devices({"valve": ("VALVE", 0x30), "angle": ("ANGLE_SENSOR", 0x40)})
+    devices.boot(0.0)
+    asked = j1939.request(0xFEDA, GATEWAY, 0x30)
+    frames, _ = devices.on_frame(asked.frame_id, asked.data, 1.0)
+    assert frames == [j1939.Frame(0x18E8FF30, bytes.fromhex("01ffffff80dafe00"))]
+    glob = j1939.request(0xFEDA, GATEWAY)
+    assert devices.on_frame(glob.frame_id, glob.data, 1.0) == ([], [])
+
+
 def test_lockstep_run_claims_before_it_waits_for_the_gateway(machine):
     make, sniffer = machine
     e = make()

@@ -598,7 +598,8 @@ def test_j1939_machine_and_an_address_conflict_with_j1939acd(tmp_path):
     can-utils' j1939acd, the address claim daemon of the kernel's J1939 stack, claiming
     the gateway's address 0x80 mid-run with a NAME of higher priority (1). J1939-81:
     the lower NAME keeps the address; the gateway moves to 0x81 and says so in its log
-    and report. candump's log decoded by PGN and source address."""
+    and report. Before it, a request to the gateway for a PGN it does not serve: NACKed.
+    candump's log decoded by PGN and source address."""
     from hydraulic_hil_dbc import j1939 as j
 
     capture = tmp_path / "candump.log"
@@ -613,6 +614,10 @@ def test_j1939_machine_and_an_address_conflict_with_j1939acd(tmp_path):
     gw = _start("gateway", "run", "-i", "socketcan", "-c", "vcan0", *ARMED, "--profile",
                 str(J1939_PROFILE), "--duration", "4", "--report", str(report))
     wait_for_frames(capture, 50, pattern=" 0CFE3080#", alive=(gw, plant))  # AVC from 0x80
+    # A service tool (0xF9) asks the gateway for its software identification (65242),
+    # which it does not serve: J1939-21's NACK, to everyone, naming the tool and the PGN.
+    subprocess.run(["cansend", "vcan0", "18EA80F9#DAFE00"], check=True, timeout=60)
+    wait_for_frames(capture, 1, pattern=" 18E8FF80#01FFFFFFF9DAFE00", alive=(gw, plant))
     acd = subprocess.Popen(["j1939acd", "-r", "128", "0000000000000001", "vcan0"],
                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     STARTED.append(acd)
@@ -652,7 +657,7 @@ def test_j1939_machine_and_an_address_conflict_with_j1939acd(tmp_path):
     for m in can.LogReader(str(capture)):
         assert m.is_extended_id, m
         key = j.message_key(m.arbitration_id)
-        if key[0] in (j.PGN_ADDRESS_CLAIMED, j.PGN_REQUEST):
+        if key[0] in (j.PGN_ADDRESS_CLAIMED, j.PGN_REQUEST, j.PGN_ACKNOWLEDGEMENT):
             continue
         msg = canonical.get(key) or canonical[(key[0], j.parse_id(
             J1939_DBC.get_message_by_name("AVC0").frame_id).source_address)]
