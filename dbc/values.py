@@ -68,11 +68,12 @@ class FaultFlag(IntFlag):
     CPU_STARVED = 1 << 12  # a sample read more than half a period after it arrived
     PRESSURE_OFFSET = 1 << 13  # a chamber pressure reading stepped: its offset taken out
     SETPOINT_LOST = 1 << 14  # the bus setpoint silent for its timeout: the reference holds
+    PARAMETER_CHANGE = 1 << 15  # the estimator saw a payload or load change: re-learning
 
 
 #: The flags that report events since the last status frame.
 EVENT_FLAGS = (FaultFlag.CRC_ERROR | FaultFlag.COUNTER_ANOMALY | FaultFlag.DEADLINE_MISS
-               | FaultFlag.BUS_ERROR | FaultFlag.CPU_STARVED)
+               | FaultFlag.BUS_ERROR | FaultFlag.CPU_STARVED | FaultFlag.PARAMETER_CHANGE)
 #: Each flag's value as a plain int, by the flag's name (``FAULT_BITS.CRC_ERROR``).
 FAULT_BITS = SimpleNamespace(**{f.name: int(f) for f in FaultFlag})
 #: Each flag in words, as the DBC's comment on FaultFlags says it.
@@ -92,6 +93,7 @@ FAULT_WORDS = {
     FaultFlag.CPU_STARVED: "CPU starved",
     FaultFlag.PRESSURE_OFFSET: "pressure offset taken out",
     FaultFlag.SETPOINT_LOST: "setpoint lost",
+    FaultFlag.PARAMETER_CHANGE: "parameter change",
 }
 
 

@@ -242,7 +242,9 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
                     cells.append(f"{n} {100 * (e - t) / t:+.2f}%")
             print("       final estimate error: " + ", ".join(cells))
         if par.get("changes_detected"):
-            print(f"       parameter changes seen by the estimator: {par['changes_detected']}")
+            at = ", ".join(f"{t:.2f}" for t in par.get("changes_at_s") or ())
+            print(f"       parameter changes (a payload, a load) seen by the estimator: "
+                  f"{par['changes_detected']}" + (f", at {at} s" if at else ""))
         ref = s.get("reference") or {}
         if ref.get("slowed"):
             print(f"       {ref['slowed']}")
@@ -573,14 +575,11 @@ def _cmd_setpoint(args: argparse.Namespace) -> int:
     from .trajectory import setpoint_source
 
     codec = _codec(args)
-    if codec.setpoint is None:
-        raise GatewayError(f"{codec.profile.source} maps no setpoint (an [inputs] "
-                           "setpoint_angle or setpoint_velocity)")
+    sm = codec.setpoint_input()
     value_at, length = setpoint_source(args.setpoint)
     duration = args.duration if args.duration is not None else length
     if duration is not None:
         _check_seconds("--duration", duration, zero=True, most=math.inf)
-    sm = codec.setpoint_map
     unit = "rad/s" if sm.quantity == "setpoint_velocity" else "rad"
     stop = _stop_on_signals()
     bus = open_bus(args)

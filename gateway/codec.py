@@ -30,7 +30,7 @@ from hydraulic_hil_dbc.values import CommandMode, PARAMETER_NAMES, ValveState
 from .config import ConfigError, GatewayError
 
 if TYPE_CHECKING:
-    from .profile import DeviceProfile
+    from .profile import DeviceProfile, SignalMap
 
 #: The project's DBC; ``HIL_DBC`` in the environment or ``--dbc`` overrides it.
 DEFAULT_DBC = DBC_DIR / "hydraulic_hil.dbc"
@@ -745,14 +745,20 @@ class GatewayCodec:
 
         return run
 
+    def setpoint_input(self) -> SignalMap:
+        """The setpoint the profile maps (an angle or a velocity demand);
+        :class:`ConfigError` naming the profile where it maps none."""
+        if self.setpoint_map is None:
+            raise ConfigError(f"{self.profile.source} maps no setpoint (an [inputs] "
+                              "setpoint_angle or setpoint_velocity)")
+        return self.setpoint_map
+
     def encode_setpoint(self, counter: int, value: float) -> bytes:
         """The setpoint message carrying ``value`` (rad or rad/s, as the profile maps it),
         within the signal's DBC range, with its integrity (``gateway setpoint``, for an
         operator's panel or a planner)."""
-        msg, sm = self.setpoint, self.setpoint_map
-        if msg is None:
-            raise ConfigError("the profile maps no setpoint (inputs setpoint_angle or "
-                              "setpoint_velocity)")
+        sm = self.setpoint_input()
+        msg = self.setpoint
         sig = msg.get_signal_by_name(sm.signal)
         x = sm.from_si(value)
         lo = -math.inf if sig.minimum is None else sig.minimum

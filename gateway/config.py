@@ -178,7 +178,11 @@ class EstimatorConfig:
     """Filtered-regressor estimator (paper section III-B) and the parameter bounds."""
 
     filter_time_constant_s: float = _key()
-    forgetting_1_s: float = _key()
+    forgetting_1_s: float = _key()  # l (1/s): the flow block's forgetting; P's scale
+    #: The force block's forgetting rates (1/s) of ``[I - (a/g) G0, f, Bf, d1n, G0]``,
+    #: ``a`` = ``payload_arm_m`` (gateway.estimator: forgetting per parameter).
+    force_forgetting_1_s: tuple[float, ...] = _key(">= 0", N_MECH)
+    payload_arm_m: float = _key(">= 0")  # joint to where a payload hangs (m); 0: I, G0 apart
     change_window_s: float = _key()  # the change detector's short window (s)
     change_ratio: float = _key(">= 0")  # residual RMS / tau1 RMS above this: reset; 0: off
     gamma1: tuple[float, ...] = _key(">= 0", N_MECH)

@@ -52,7 +52,7 @@ from .cycle import RECOVER_CYCLES, ControlCycle, with_period
 from .j1939 import J1939Link
 from .kernel import LIMITS, REFUSED, SampleKernel, unavailable
 from .measurement import Measurement
-from .simulate import RunResult, Trace, changes_detected
+from .simulate import ChangeLog, RunResult, Trace, changes_detected
 from .socketcan import ForeignFrames, kernel_drops, loop_filters
 from .timing import (FRAME_OK, FRAME_OLD, FRAME_REPEAT, TIMEOUT_CYCLES, FrameMonitor,
                      LoopStats, percentiles_us)
@@ -171,10 +171,10 @@ def bus_setpoint(codec: GatewayCodec, timeout_cycles: float) -> StreamSpec:
     """``--reference bus`` on ``codec``'s profile: the setpoint it maps, lost after
     ``timeout_cycles`` of its message's cycle time; :class:`ConfigError` where it maps
     none."""
-    sm = codec.setpoint_map
-    if sm is None:
-        raise ConfigError(f"--reference bus: {codec.profile.source} maps no setpoint (an "
-                          "[inputs] setpoint_angle or setpoint_velocity)")
+    try:
+        sm = codec.setpoint_input()
+    except ConfigError as exc:
+        raise ConfigError(f"--reference bus: {exc}") from None
     return StreamSpec(sm.quantity == "setpoint_velocity",
                       timeout_cycles * codec.cycle_s(codec.setpoint.frame_id),
                       f"{sm.message}.{sm.signal}")
@@ -278,6 +278,7 @@ class GatewayNode:
         self._sample_timeout_s = options.timeout_cycles * self.period_s
         self._events = 0  # fault flags since the last status frame
         self._conditions = 0  # fault flags that hold now
+        self._changes = ChangeLog(self.controller)  # the estimator's payload/load changes
         self._tx_counter = Counter()
         self._last_status_t = 0.0
         self._compute_max_s = 0.0  # the longest cycle since the last status frame
@@ -761,6 +762,11 @@ class GatewayNode:
             if self.stats.on_cycle(t_s, tx_t, compute, check_deadline=not self.lockstep):
                 self._events |= FAULT_BITS.DEADLINE_MISS
                 self._note("deadline_miss")
+        if self._changes.new(k * self.period_s):
+            self._events |= FAULT_BITS.PARAMETER_CHANGE
+            self._note("parameter_change")
+            log.info("a parameter change (payload or load) at %.3f s: d1n and G0 learnt "
+                     "again", k * self.period_s)
         tr = self._trace
         tr["t"].append(k * self.period_s)
         tr["ref"].append(ref_rad)
@@ -1058,7 +1064,7 @@ class GatewayNode:
         return RunResult(self.opt.controller, "can", self.opt.duration_s, wall_s, truth,
                          Trace(np.array(tr["t"]), np.array(tr["ref"]), np.array(tr["q"]),
                                np.array(tr["u"]), theta), self.cfg.safety.command_limit_v,
-                         changes_detected(self.controller))
+                         changes_detected(self.controller), tuple(self._changes.times_s))
 
     def report(self, wall_s: float) -> dict[str, Any]:
         res = self.result(wall_s)
@@ -1093,6 +1099,7 @@ class GatewayNode:
                 "true": self.truth if all(v is not None for v in self.truth) else None,
                 "estimate_final": [float(v) for v in self.controller.theta],
                 "changes_detected": res.changes_detected,
+                "changes_at_s": list(res.changes_at_s),
             },
             "loop": {
                 "cycles": self.stats.cycles,

@@ -135,6 +135,7 @@ class RunResult:
     trace: Trace
     command_limit_v: float = 10.0  # |u| at which the command counts as at its limit
     changes_detected: int | None = None  # parameter changes the estimator saw (DIARC)
+    changes_at_s: tuple[float, ...] = ()  # the samples' times (s) at which it saw them
     #: Pressure readings found stepping, by sensor (their offsets taken out), and the
     #: first such sample's time (s; None: none).
     sensor_steps: dict[str, int] | None = None
@@ -195,6 +196,7 @@ class RunResult:
                 "estimate_at_15s": self.estimate_at(15.0) if self.duration_s >= 15.0 else None,
                 "estimate_final": [float(v) for v in self.trace.theta[-1]],
                 "changes_detected": self.changes_detected,
+                "changes_at_s": list(self.changes_at_s),
             },
             "reference": self.reference,
             "sensor_steps": self.sensor_steps,
@@ -207,6 +209,25 @@ def changes_detected(ctrl: Any) -> int | None:
     """How many parameter changes a controller's estimator saw (None without one)."""
     est = getattr(ctrl, "estimator", None)
     return None if est is None else est.changes
+
+
+class ChangeLog:
+    """When a controller's estimator saw parameter changes (a payload, a load): the
+    closed loop and the bus node ask after each sample, the report lists the times."""
+
+    def __init__(self, ctrl: Any) -> None:
+        self._ctrl = ctrl
+        self._seen = 0
+        self.times_s: list[float] = []
+
+    def new(self, t_s: float) -> bool:
+        """Whether the estimator saw a change at the sample of time ``t_s`` (s)."""
+        n = changes_detected(self._ctrl)
+        if n is None or n <= self._seen:
+            return False
+        self._seen = n
+        self.times_s.append(round(float(t_s), 6))
+        return True
 
 
 def simulate(cfg: GatewayConfig, controller: str, plant: SimulatedPlant, duration_s: float,
@@ -238,6 +259,7 @@ def simulate(cfg: GatewayConfig, controller: str, plant: SimulatedPlant, duratio
     heard = iter(setpoints)
     news = next(heard, None)
     ctrl = cycle.controller
+    changes = ChangeLog(ctrl)
     n = int(round(duration_s / period))
     t = np.arange(n) * period
     ref = np.empty(n)
@@ -259,6 +281,7 @@ def simulate(cfg: GatewayConfig, controller: str, plant: SimulatedPlant, duratio
         ref[k] = out.reference.angle_rad
         angle[k] = plant.true_angle_rad
         theta[k] = ctrl.theta
+        changes.new(t[k])
         u = out.command_v
         cycle.sent(u)
         applied = plant.advance(u, period)
@@ -273,5 +296,5 @@ def simulate(cfg: GatewayConfig, controller: str, plant: SimulatedPlant, duratio
         truth = None
     return RunResult(controller, sensing, duration_s, wall, truth,
                      Trace(t, ref, angle, command, theta), cfg.safety.command_limit_v,
-                     changes_detected(ctrl), cycle.pressure.steps, first_step,
-                     cycle.trajectory.summary())
+                     changes_detected(ctrl), tuple(changes.times_s), cycle.pressure.steps,
+                     first_step, cycle.trajectory.summary())

@@ -192,8 +192,8 @@ def test_compiled_estimator_step_equals_the_numpy_statement():
     plain = Estimator(cfg.estimator, act, cfg.loop.period_s, compiled=False)
     params = load_params()
     plant = Plant.at_rest(params)
-    for k in range(2000):
-        if k == 1200:  # a 10 N m load step: the change detector's path runs in both
+    for k in range(3500):
+        if k == 2700:  # a 10 N m load step (after the detector's 2 s warm-up): its path runs in both
             plant.set_params(replace(params, disturbance=replace(params.disturbance,
                                                                  torque_nm=15.0)))
         u = 3.0 * np.sin(2 * np.pi * 0.7 * k * 1e-3)
@@ -264,6 +264,48 @@ def test_an_unknown_payload_is_estimated():
     for name in ("I", "G0"):
         i = PARAMETER_NAMES.index(name)
         assert res.trace.theta[-1, i] == pytest.approx(res.true_theta[name], rel=0.05)
+
+
+@pytest.mark.slow
+def test_a_payload_set_down_at_the_top_is_learnt_again_without_chatter():
+    """The realistic machine carrying 1.58 kg from the start, set down at 14 s near the
+    top (where its gravity torque is about nil, so nothing shows it until the boom moves
+    down): max |e| <= 1.5e-4 rad, no command at +-10 V after start-up, the change seen
+    on the way down, G0 and I within 10 % of the truth without the payload at 20 s.
+    (Before per-parameter forgetting: I fell to a fifth of its truth, 1.4e-2 rad, a
+    limit cycle at +-10 V.)"""
+    res = _simulate("realistic", "realistic", "realistic", scenario=["payload@0-14,value=1.58"])
+    tr = res.tracking()
+    assert tr["max_abs_error_rad"] <= 1.5e-4
+    assert tr["command_at_limit_share_after_startup"] == 0.0
+    assert any(t > 14.0 for t in res.changes_at_s)
+    for name in ("I", "G0"):
+        i = PARAMETER_NAMES.index(name)
+        assert res.trace.theta[-1, i] == pytest.approx(res.true_theta[name], rel=0.10)
+
+
+def test_per_parameter_forgetting_keeps_the_payload_one_parameter():
+    """One rate for all is the plain forgetting ``exp(-l T)``; with rates per parameter,
+    a payload at the arm (``delta theta1 = m [a^2, 0, 0, 0, g a]``) is forgotten at
+    ``G0``'s rate and dropped by a change, and the information on the boom's own
+    ``I - (a/g) G0`` at its own rate and kept by a change."""
+    from gateway.estimator import STANDARD_GRAVITY_M_S2 as G, forgetting_matrices
+
+    t = 1e-3
+    b, change, c_w = forgetting_matrices([2.0] * 5, 0.8, t)
+    np.testing.assert_allclose(b, np.exp(-t) * np.eye(5), rtol=1e-12)  # B = sqrt(e^-lT)
+    np.testing.assert_allclose(c_w, np.exp(-2.0 * t) * np.eye(5), rtol=1e-12)
+    rates = [0.3, 0.1, 0.1, 1.0, 4.0]
+    b, change, c_w = forgetting_matrices(rates, 0.8, t)
+    payload = np.array([0.8 ** 2, 0.0, 0.0, 0.0, G * 0.8])
+    np.testing.assert_allclose(b @ payload, np.exp(-4.0 * t / 2) * payload, rtol=1e-12)
+    np.testing.assert_allclose(change @ payload, 0.0, atol=1e-15)
+    boom = np.array([1.0, 0.0, 0.0, 0.0, -0.8 / G])  # the functional I - (a/g) G0
+    np.testing.assert_allclose(b.T @ boom, np.exp(-0.3 * t / 2) * boom, rtol=1e-12)
+    np.testing.assert_allclose(change.T @ boom, np.exp(-0.3 * t / 2) * boom, rtol=1e-12)
+    np.testing.assert_allclose(c_w, (b @ b).T)
+    b0, _, _ = forgetting_matrices(rates, 0.0, t)  # no arm: diagonal
+    np.testing.assert_allclose(b0, np.diag(np.exp(-np.array(rates) * t / 2)), rtol=1e-12)
 
 
 @pytest.mark.slow

@@ -332,3 +332,17 @@ def test_address_claim_needs_a_node_as_target():
     assert parse_fault("address_claim:GATEWAY@2").target == "GATEWAY"
     with pytest.raises(ConfigError, match="address_claim needs target = a node"):
         parse_fault("address_claim@2")
+
+
+def test_a_load_change_is_named_on_gateway_status_and_in_the_report():
+    """A 10 N m load step at 3 s: the estimator's change is GatewayStatus' parameter-change
+    bit (an event: in the status frames that follow it, not in every one after) and the
+    report's ``changes_at_s``; none before it."""
+    rig = SimRig(faults=(Fault("load_torque", "", 3.0, value=15.0),)).run(4.0)
+    bit = FaultFlag.PARAMETER_CHANGE
+    flagged = [p.k * rig.period_s for p in rig.periods if p.status and p.status[1] & bit]
+    statuses = [p.k * rig.period_s for p in rig.periods if p.status]
+    changes = rig.report()["parameters"]["changes_at_s"]
+    assert changes and 3.0 <= changes[0] < 3.2 and len(changes) <= 2
+    assert flagged and 3.0 <= flagged[0] < changes[0] + 0.2
+    assert len(flagged) < len([t for t in statuses if t >= 3.0])  # reported once per change

@@ -203,7 +203,9 @@ def test_the_kernel_calls_see_its_arrays_where_they_are():
     kernel.take(0)
     st, ring = cycle.controller.estimator._st, cycle.checks._commands
     before = st.copy()
-    assert kernel.step(0.3, 0.1705, None, 3.1e6, 1.5e6, 7.0e6, 12) != REFUSED
+    # (no pressure step: 0.1 MPa in a period at rest is judged by the pressure step check
+    # on which side of zero a 1e-13 V spool lies, a coin toss between builds)
+    assert kernel.step(0.3, 0.1705, None, 3.0e6, 1.5e6, 7.0e6, 12) != REFUSED
     assert not np.array_equal(st, before)  # the estimator's own array, updated
     assert kernel.out[O_U] in ring  # the command sent, in the valve check's own ring
     args = list(kernel._args)

@@ -95,7 +95,8 @@ def test_every_fault_flag_has_a_name_and_events_and_conditions_are_named():
     assert set(FAULT_WORDS) == set(FaultFlag)
     assert fault_words(FaultFlag.SUPPLY_LOW | FaultFlag.DEADLINE_MISS) == \
         ("deadline miss", "supply low")
-    assert fault_words(1 << 15) == ("bit 15",)
+    assert fault_words(FaultFlag.PARAMETER_CHANGE) == ("parameter change",)
+    assert len(FAULT_WORDS) == 16  # every bit of the 16-bit signal has its name
     assert fault_words(0) == ()
     msgs = traffic(0.5, flags=FaultFlag.SUPPLY_LOW | FaultFlag.DEADLINE_MISS)
     snap = state_of(msgs).snapshot(msgs[-1].timestamp)
