@@ -150,6 +150,34 @@ class Actuator:
         flow = self.kq * command_v * math.sqrt(0.5 * self.cfg.supply_pressure_pa)
         return flow / (self.s1 * jx)
 
+    def response_limits(self, theta: np.ndarray, command_v: float, angle_min_rad: float,
+                        angle_max_rad: float) -> tuple[float, float]:
+        """The joint's largest acceleration (rad/s^2) and jerk (rad/s^3) from rest, the
+        lower of up and down at the worst angle of ``[angle_min_rad, angle_max_rad]``,
+        under the parameters ``theta = [I, f, Bf, d1n, G0, 1/beta, ...]``.
+
+        Acceleration: the force balance of paper eq. (1) with the full supply on one side
+        and the tank on the other: up ``I a = Jx FL - f + d1n - G0 cos q`` with ``FL = Ps
+        S1 - Pt S2``, down ``I a = G0 cos q - d1n - f - Jx FL`` with ``FL = Pt S1 - Ps
+        S2``; 0 where the cylinder cannot hold the load. Jerk: the force's fastest rise
+        at rest, the flow of ``command_v`` (V) with half the supply across each edge into
+        both chambers, ``dFL/dt = beta Q (S1/V1 + S2/V2)``, ``j = Jx (dFL/dt) / I``. The
+        valve map's model: no valve dynamics, no leakage.
+        """
+        inertia, f, d1n, g0, inv_beta = theta[0], theta[1], theta[3], theta[4], theta[5]
+        ps, pt = self.cfg.supply_pressure_pa, self.cfg.tank_pressure_pa
+        flow = self.kq * command_v * math.sqrt(0.5 * ps)
+        accel = jerk = math.inf
+        for q in np.linspace(angle_min_rad, angle_max_rad, 33):
+            kin = self.kinematics(float(q))
+            gravity = g0 * math.cos(q) - d1n  # N m, held up by the cylinder
+            up = kin.jx * (ps * self.s1 - pt * self.s2) - f - gravity
+            down = gravity - f - kin.jx * (pt * self.s1 - ps * self.s2)
+            accel = min(accel, up / inertia, down / inertia)
+            rate = flow / inv_beta * (self.s1 / kin.v1 + self.s2 / kin.v2)  # N/s
+            jerk = min(jerk, kin.jx * rate / inertia)
+        return max(accel, 0.0), jerk
+
     def kinematics(self, q: float) -> Kinematics:
         """:func:`kinematics` at angle ``q`` (rad); the last result is kept."""
         if q != self._kin_q:

@@ -38,8 +38,8 @@ from .controller import CONTROLLERS, StateEstimate
 from .measurement import Measurement, SampleFeed, StateObserver
 from .supervision import CommandLimits, PressureSteps, SampleChecks, Supervisor, suspect_free
 from .timing import MAX_DELTA_COUNTER
-from .trajectory import (SEPTIC_PEAK_SLOPE, Reference, ReferenceSpec, Streamed, make_reference,
-                         resume)
+from .trajectory import (SEPTIC_PEAK_SLOPE, Limits, Reference, ReferenceSpec, Streamed,
+                         make_reference, resume)
 
 #: Healthy samples in a row before the loop leaves a safe state (``gateway run
 #: --recover-cycles``).
@@ -57,6 +57,25 @@ MOVE_SPEED_SHARE = 0.75
 #: (rad): it joins the reference along a ramp, as after a safe state, instead of the
 #: law pulling it there at once (0.63 rad off: DARC never recovered).
 START_RAMP_MIN_OFFSET_RAD = 0.01
+
+
+#: A move or a sine asks at most this share of the acceleration and of the jerk the
+#: cylinder can give (:meth:`~gateway.actuator.Actuator.response_limits`, under the
+#: configured initial estimates: the default boom 74 rad/s^2 and 3e4 rad/s^3 at the worst
+#: angle, where the benchmark's 4 s move asks 0.66 rad/s^2): the rest is the law's.
+MOVE_RESPONSE_SHARE = 0.5
+
+
+def reference_limits(cfg: GatewayConfig) -> Limits:
+    """What the reference's moves may ask (:class:`~gateway.trajectory.Limits`): the
+    shares :data:`MOVE_SPEED_SHARE` of the flow-limited speed and
+    :data:`MOVE_RESPONSE_SHARE` of the acceleration and jerk the model gives at the full
+    command, under ``[estimator] theta_initial``, over ``[safety]``'s range."""
+    s = cfg.safety
+    accel, jerk = Actuator(cfg.actuator).response_limits(
+        cfg.estimator.theta_initial, s.command_limit_v, s.angle_min_rad, s.angle_max_rad)
+    return Limits(MOVE_SPEED_SHARE * flow_limited_speed_rad_s(cfg),
+                  MOVE_RESPONSE_SHARE * accel, MOVE_RESPONSE_SHARE * jerk)
 
 
 def flow_limited_speed_rad_s(cfg: GatewayConfig) -> float:
@@ -132,8 +151,7 @@ class ControlCycle:
         self.observer = StateObserver(tuning(cfg).observer_hz, self.period_s)
         self.feed = SampleFeed(self.observer, self.controller, MAX_DELTA_COUNTER)
         #: The reference followed (:func:`~gateway.trajectory.make_reference`).
-        self.trajectory = make_reference(cfg, reference,
-                                         MOVE_SPEED_SHARE * flow_limited_speed_rad_s(cfg))
+        self.trajectory = make_reference(cfg, reference, reference_limits(cfg))
         #: The reference where it comes from the bus (:meth:`setpoint`), else None.
         self.stream = self.trajectory if isinstance(self.trajectory, Streamed) else None
         self.supervisor = Supervisor(recover_cycles)

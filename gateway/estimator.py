@@ -58,13 +58,14 @@ and the boom do not change) while ``d1n`` and ``G0`` (a load, a payload) are for
 fast, and the inertia follows the gravity estimate. (With one rate for all, a payload set
 down at the top, where ``G0 cos q`` is zero, is seen only on the way down, and the
 fresh data were explained by ``I`` and ``Bf`` against the older data's ``G0``: ``I``
-fell to a fifth of its truth and the pressure loop chattered at +-10 V; Vahidi et al.
-(2005) meet the same in a vehicle's mass and the road's grade, which vary at
-different rates.) The quadratic cost that ``P1``, ``Q1`` hold,
-``theta^T P theta - 2 Q^T theta``, is forgotten about the current estimate, ``D``
-(``sqrt exp(-l_i T)``) acting in ``theta'``::
+fell to a fifth of its truth and the pressure loop chattered at +-10 V. Vahidi,
+Stefanopoulou and Peng, Vehicle System Dynamics 43(1), 2005, meet the same in a
+vehicle's mass and the road's grade, which vary at different rates.) The quadratic
+cost that ``P1``, ``Q1`` hold, ``theta^T P theta - 2 Q^T theta``, is forgotten about the
+current estimate, ``D`` (``sqrt exp(-l_i T)``) acting in ``theta'``::
 
-    B = M^-1 D M,   P1 <- B^T P1 B + phi phi^T T,   Q1 <- B^T P1 B theta_hat + (B^2)^T W + phi tau T
+    B = M^-1 D M,   P1 <- B^T P1 B + phi phi^T T,
+    Q1 <- B^T P1 B theta_hat + (B^2)^T W + phi tau T
 
 with ``W = Q1 - P1 theta_hat`` (the data the estimate has not yet followed, forgotten
 as ``D^2``). With all rates equal, ``B = exp(-l T / 2)``, and this is the plain

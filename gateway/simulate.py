@@ -216,16 +216,15 @@ class ChangeLog:
     closed loop and the bus node ask after each sample, the report lists the times."""
 
     def __init__(self, ctrl: Any) -> None:
-        self._ctrl = ctrl
+        self._est = getattr(ctrl, "estimator", None)
         self._seen = 0
         self.times_s: list[float] = []
 
     def new(self, t_s: float) -> bool:
         """Whether the estimator saw a change at the sample of time ``t_s`` (s)."""
-        n = changes_detected(self._ctrl)
-        if n is None or n <= self._seen:
+        if self._est is None or self._est.changes <= self._seen:
             return False
-        self._seen = n
+        self._seen = self._est.changes
         self.times_s.append(round(float(t_s), 6))
         return True
 

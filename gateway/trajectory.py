@@ -14,7 +14,8 @@ Four kinds (:class:`ReferenceKind`), each an object with ``at(t_s)``:
   joystick) that come over the bus as the loop runs; a silent source holds.
 
 A reference asked faster than the valve can drive the joint is slowed to what it can
-(``speed_max_rad_s``: a move stretched, a sine's frequency lowered, a recorded
+(:class:`Limits`: a move stretched, a sine's frequency lowered to the speed, the
+acceleration and the jerk the valve's flow and the cylinder's force allow; a recorded
 setpoint's speed limited), not asked of a saturated valve; ``summary()`` says by how
 much. Where the loop takes control, the reference starts where the boom stands and from
 rest (:func:`resume`, :class:`gateway.cycle.ControlCycle`). :func:`parse_reference`
@@ -61,6 +62,46 @@ def septic(tau: float) -> tuple[float, float, float, float]:  # pragma: no cover
 #: The septic's largest slope, ``max s'(tau) = 35/16`` (at ``tau = 1/2``): a move of
 #: ``x`` rad in ``T`` s peaks at ``35/16 x / T`` rad/s.
 SEPTIC_PEAK_SLOPE = 35.0 / 16.0
+#: Its largest second and third derivatives, ``84 sqrt(5) / 25`` (at ``tau = 1/2 -+
+#: sqrt(5)/10``) and ``105/2`` (at ``tau = 1/2``): ``x / T^2`` and ``x / T^3`` times these
+#: are the move's peak acceleration and jerk.
+SEPTIC_PEAK_ACCEL = 84.0 * math.sqrt(5.0) / 25.0
+SEPTIC_PEAK_JERK = 105.0 / 2.0
+
+
+#: What slowed a reference, in its summary's words.
+_SLOWED_TO = {"speed": "what the valve can drive", "acceleration": "the acceleration the "
+              "cylinder can give", "jerk": "the jerk the valve's flow can give"}
+
+
+class Limits(NamedTuple):
+    """What a reference may ask of the joint: speed (rad/s), acceleration (rad/s^2) and
+    jerk (rad/s^3); ``inf`` where nothing limits it (see
+    :func:`gateway.cycle.reference_limits`)."""
+
+    speed_rad_s: float = math.inf
+    accel_rad_s2: float = math.inf
+    jerk_rad_s3: float = math.inf
+
+
+def _limits(limits: Limits | float | None) -> Limits:
+    """``limits`` as :class:`Limits` (a float: the speed alone; None: none); a value
+    that is not positive limits nothing (a cylinder that cannot hold its load at some
+    angle: no move is feasible there, and the law does what it can)."""
+    if limits is None:
+        return Limits()
+    if not isinstance(limits, Limits):
+        limits = Limits(float(limits))
+    return Limits(*(v if v > 0.0 else math.inf for v in limits))
+
+
+def _slowest(candidates: dict[str, float], asked: float) -> tuple[float, str | None]:
+    """The largest of ``asked`` and the ``candidates`` (name: value), and the name of the
+    one that set it (None: as asked)."""
+    name = max(candidates, key=candidates.__getitem__, default=None)
+    if name is None or not candidates[name] > asked:
+        return asked, None
+    return candidates[name], name
 
 
 class ReferenceKind(IntEnum):
@@ -79,23 +120,29 @@ class PointToPoint:
     ----------
     cfg : TrajectoryConfig
         The cycle asked: ``low_rad``, ``high_rad`` (rad), ``dwell_s``, ``move_s`` (s).
-    speed_max_rad_s : float, optional
-        The fastest the joint may be asked to move (rad/s): a move asked faster is
-        slowed to it, its time stretched to ``35/16 |high - low| / speed_max_rad_s``
-        (:attr:`move_asked_s` keeps what was asked). None: as asked.
+    limits : Limits or float, optional
+        What the joint may be asked (a float: the speed alone, rad/s): a move asked
+        faster, or with more acceleration or jerk, is slowed to the first of them it
+        meets, its time stretched to ``35/16 x / v``, ``sqrt(7.51 x / a)`` or ``(52.5 x /
+        j)^(1/3)`` for ``x = |high - low|`` (:attr:`move_asked_s` keeps what was asked;
+        :attr:`limited_by` names which). None: as asked.
     """
 
     kind = ReferenceKind.POINT_TO_POINT
 
-    def __init__(self, cfg: TrajectoryConfig, speed_max_rad_s: float | None = None) -> None:
+    def __init__(self, cfg: TrajectoryConfig, limits: Limits | float | None = None) -> None:
         self.low = cfg.low_rad
         self.span = cfg.high_rad - cfg.low_rad
         self.dwell = cfg.dwell_s
         #: The move time asked (s); :attr:`move` is the one run.
         self.move_asked_s = cfg.move_s
-        self.move = cfg.move_s
-        if speed_max_rad_s is not None and speed_max_rad_s > 0.0:
-            self.move = max(cfg.move_s, SEPTIC_PEAK_SLOPE * abs(self.span) / speed_max_rad_s)
+        lim = _limits(limits)
+        x = abs(self.span)
+        #: The move time run (s), and what set it ("speed", "acceleration", "jerk").
+        self.move, self.limited_by = _slowest(
+            {"speed": SEPTIC_PEAK_SLOPE * x / lim.speed_rad_s,
+             "acceleration": math.sqrt(SEPTIC_PEAK_ACCEL * x / lim.accel_rad_s2),
+             "jerk": (SEPTIC_PEAK_JERK * x / lim.jerk_rad_s3) ** (1.0 / 3.0)}, cfg.move_s)
         self.period = 2.0 * (cfg.dwell_s + self.move)
 
     @property
@@ -107,11 +154,15 @@ class PointToPoint:
         """What the reference is, asked against run: for reports (``slowed``: one line,
         None where it runs as asked)."""
         extra = self.move - self.move_asked_s
-        peak = SEPTIC_PEAK_SLOPE * abs(self.span) / self.move
+        x, m = abs(self.span), self.move
+        peak = SEPTIC_PEAK_SLOPE * x / m
         return {"kind": "point_to_point", "move_asked_s": self.move_asked_s,
                 "move_s": self.move, "extra_s_per_move": extra, "speed_peak_rad_s": peak,
-                "slowed": None if extra <= 0.0 else
-                f"moves slowed to what the valve can drive: {self.move:.2f} s each, not "
+                "accel_peak_rad_s2": SEPTIC_PEAK_ACCEL * x / m ** 2,
+                "jerk_peak_rad_s3": SEPTIC_PEAK_JERK * x / m ** 3,
+                "limited_by": self.limited_by,
+                "slowed": None if self.limited_by is None else
+                f"moves slowed to {_SLOWED_TO[self.limited_by]}: {self.move:.2f} s each, not "
                 f"{self.move_asked_s:.2f} (+{extra:.2f} s, peak {peak:.2f} rad/s)"}
 
     def params(self) -> tuple[float, ...]:
@@ -155,34 +206,38 @@ class Sine:
         Its middle and half its swing (rad, amplitude > 0).
     frequency_hz : float
         The frequency asked (Hz, > 0).
-    speed_max_rad_s : float, optional
-        The fastest the joint may be asked to move (rad/s): a sine whose peak speed
-        ``2 pi f amplitude`` is above it runs at the frequency that peaks at it
-        (:attr:`frequency_asked_hz` keeps what was asked).
+    limits : Limits or float, optional
+        What the joint may be asked (a float: the speed alone, rad/s): a sine whose peak
+        speed ``w A``, acceleration ``w^2 A`` or jerk ``w^3 A`` (``w = 2 pi f``, ``A`` the
+        amplitude) is above it runs at the frequency that peaks at it
+        (:attr:`frequency_asked_hz` keeps what was asked, :attr:`limited_by` names which).
     """
 
     kind = ReferenceKind.SINE
 
     def __init__(self, center_rad: float, amplitude_rad: float, frequency_hz: float,
-                 speed_max_rad_s: float | None = None) -> None:
+                 limits: Limits | float | None = None) -> None:
         self.center, self.amplitude = center_rad, amplitude_rad
         self.frequency_asked_hz = frequency_hz
-        f = frequency_hz
-        if speed_max_rad_s is not None and speed_max_rad_s > 0.0:
-            f = min(f, speed_max_rad_s / (2.0 * math.pi * amplitude_rad))
-        self.frequency_hz = f
-        self.omega = 2.0 * math.pi * f
+        lim, a = _limits(limits), amplitude_rad
+        # The slowest period (s) that each limit allows: 2 pi / w at its peak.
+        period, self.limited_by = _slowest(
+            {"speed": 2.0 * math.pi * a / lim.speed_rad_s,
+             "acceleration": 2.0 * math.pi * math.sqrt(a / lim.accel_rad_s2),
+             "jerk": 2.0 * math.pi * (a / lim.jerk_rad_s3) ** (1.0 / 3.0)}, 1.0 / frequency_hz)
+        self.frequency_hz = 1.0 / period if self.limited_by else frequency_hz
+        self.omega = 2.0 * math.pi * self.frequency_hz
 
     def summary(self) -> dict:
         """What the reference is, asked against run (``slowed``: one line, or None)."""
         peak = self.omega * self.amplitude
-        slowed = self.frequency_hz < self.frequency_asked_hz
         return {"kind": "sine", "center_rad": self.center, "amplitude_rad": self.amplitude,
                 "frequency_asked_hz": self.frequency_asked_hz,
                 "frequency_hz": self.frequency_hz, "speed_peak_rad_s": peak,
-                "slowed": None if not slowed else
-                f"sine slowed to what the valve can drive: {self.frequency_hz:.3g} Hz, not "
-                f"{self.frequency_asked_hz:.3g} (peak {peak:.2f} rad/s)"}
+                "accel_peak_rad_s2": self.omega * peak, "limited_by": self.limited_by,
+                "slowed": None if self.limited_by is None else
+                f"sine slowed to {_SLOWED_TO[self.limited_by]}: {self.frequency_hz:.3g} Hz, "
+                f"not {self.frequency_asked_hz:.3g} (peak {peak:.2f} rad/s)"}
 
     def params(self) -> tuple[float, ...]:
         """``(kind, center, amplitude, omega, 0, 0)``: :func:`reference_at`'s."""
@@ -611,12 +666,15 @@ def setpoint_source(text: str) -> tuple[Callable[[float], float], float | None]:
 
 
 def make_reference(cfg: GatewayConfig, spec: ReferenceSpec,
-                   speed_max_rad_s: float) -> PointToPoint | Sine | Recorded | Streamed:
+                   limits: Limits | float) -> PointToPoint | Sine | Recorded | Streamed:
     """The reference the loop follows: ``spec`` from :func:`parse_reference` (None: the
-    config's ``[trajectory]`` cycle), slowed to ``speed_max_rad_s`` (rad/s). A sine or
-    setpoints outside ``[safety] angle_min_rad .. angle_max_rad`` are refused."""
+    config's ``[trajectory]`` cycle), slowed to ``limits`` (a float: the speed alone,
+    rad/s; setpoints, shaped as they come, take the speed). A sine or setpoints outside
+    ``[safety] angle_min_rad .. angle_max_rad`` are refused."""
+    lim = _limits(limits)
+    speed_max_rad_s = lim.speed_rad_s
     if spec is None:
-        return PointToPoint(cfg.trajectory, speed_max_rad_s)
+        return PointToPoint(cfg.trajectory, lim)
     lo, hi = cfg.safety.angle_min_rad, cfg.safety.angle_max_rad
     if isinstance(spec, StreamSpec):
         return Streamed(spec, cfg.loop.period_s, speed_max_rad_s, lo, hi)
@@ -625,7 +683,7 @@ def make_reference(cfg: GatewayConfig, spec: ReferenceSpec,
         if not lo <= c - a < c + a <= hi:
             raise ConfigError(f"--reference sine: {c - a:g} .. {c + a:g} rad leaves [safety] "
                               f"angle_min_rad .. angle_max_rad ({lo:g} .. {hi:g})")
-        return Sine(c, a, f, speed_max_rad_s)
+        return Sine(c, a, f, lim)
     t, q = read_setpoints(spec)
     bad = np.flatnonzero((q < lo) | (q > hi))
     if bad.size:

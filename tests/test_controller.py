@@ -193,7 +193,8 @@ def test_compiled_estimator_step_equals_the_numpy_statement():
     params = load_params()
     plant = Plant.at_rest(params)
     for k in range(3500):
-        if k == 2700:  # a 10 N m load step (after the detector's 2 s warm-up): its path runs in both
+        if k == 2700:  # a 10 N m load step, after the detector's 2 s warm-up: the
+            # change detector's path runs in both
             plant.set_params(replace(params, disturbance=replace(params.disturbance,
                                                                  torque_nm=15.0)))
         u = 3.0 * np.sin(2 * np.pi * 0.7 * k * 1e-3)

@@ -96,6 +96,57 @@ def _derivatives_agree(at, t0, t1, dt=1e-4, rtol=2e-3):
             assert fd == pytest.approx(mid[j + 1], rel=rtol, abs=1e-6 * (1 + abs(mid[j + 1]))), (t, j)
 
 
+def test_moves_and_sines_are_slowed_to_the_acceleration_and_jerk_the_cylinder_gives():
+    """Issue 31 item 2: the cylinder's force and the valve's flow bound a reference's
+    acceleration and jerk as the flow bounds its speed; a move or a sine asking more is
+    slowed to the first bound it meets, and says which."""
+    from gateway.actuator import Actuator
+    from gateway.cycle import MOVE_RESPONSE_SHARE, reference_limits
+    from gateway.trajectory import SEPTIC_PEAK_ACCEL, SEPTIC_PEAK_JERK, Limits
+
+    cfg = load_config()
+    act, theta = Actuator(cfg.actuator), np.array(cfg.estimator.theta_initial)
+    q = 0.9  # at one angle, by hand: the force balance with supply and tank on the sides
+    kin = act.kinematics(q)
+    ps, pt, s1, s2 = 7.0e6, 0.3e6, act.s1, act.s2
+    grav = theta[4] * np.cos(q) - theta[3]
+    up = (kin.jx * (ps * s1 - pt * s2) - theta[1] - grav) / theta[0]
+    down = (grav - theta[1] - kin.jx * (pt * s1 - ps * s2)) / theta[0]
+    accel, jerk = act.response_limits(theta, 10.0, q, q)
+    assert accel == pytest.approx(min(up, down))
+    assert jerk == pytest.approx(kin.jx * act.kq * 10.0 * np.sqrt(0.5 * ps) / theta[5]
+                                 * (s1 / kin.v1 + s2 / kin.v2) / theta[0])
+    heavy = theta.copy()
+    heavy[4] = 5 * theta[4]  # a heavier load: less acceleration up
+    assert 0.0 < act.response_limits(heavy, 10.0, 0.0, 1.9)[0] < \
+        act.response_limits(theta, 10.0, 0.0, 1.9)[0]
+    heavy[4] = 10 * theta[4]  # one it cannot hold at 0 rad: none feasible, none limited
+    assert act.response_limits(heavy, 10.0, 0.0, 1.9)[0] == 0.0
+    lim = reference_limits(cfg)
+    whole = act.response_limits(theta, cfg.safety.command_limit_v, cfg.safety.angle_min_rad,
+                                cfg.safety.angle_max_rad)
+    assert (lim.accel_rad_s2, lim.jerk_rad_s3) == pytest.approx(
+        tuple(MOVE_RESPONSE_SHARE * v for v in whole))
+
+    asked = replace(cfg.trajectory, low_rad=0.5, high_rad=0.55, move_s=0.05)  # 150 rad/s^2
+    for limits, which, move in (
+            (Limits(10.0, 20.0), "acceleration", np.sqrt(SEPTIC_PEAK_ACCEL * 0.05 / 20.0)),
+            (Limits(10.0, 1e6, 300.0), "jerk", (SEPTIC_PEAK_JERK * 0.05 / 300.0) ** (1 / 3)),
+            (Limits(0.5, 20.0, 300.0), "speed", SEPTIC_PEAK_SLOPE * 0.05 / 0.5)):
+        traj = PointToPoint(asked, limits)
+        assert traj.limited_by == which and traj.move == pytest.approx(move)
+        ref = [traj.at(t) for t in np.arange(asked.dwell_s, asked.dwell_s + traj.move, 1e-4)]
+        assert max(abs(r.accel_rad_s2) for r in ref) <= limits.accel_rad_s2 * (1 + 1e-3)
+        assert max(abs(r.jerk_rad_s3) for r in ref) <= limits.jerk_rad_s3 * (1 + 1e-3)
+    assert "acceleration the cylinder can give" in \
+        PointToPoint(asked, Limits(10.0, 20.0)).summary()["slowed"]
+    assert PointToPoint(asked, Limits(10.0, 0.0)).limited_by is None  # 0: no bound
+    sine = Sine(0.8, 0.1, 5.0, Limits(10.0, 20.0))  # asks 99 rad/s^2
+    assert sine.limited_by == "acceleration"
+    assert sine.omega ** 2 * 0.1 == pytest.approx(20.0)
+    assert "sine slowed to the acceleration the cylinder can give" in sine.summary()["slowed"]
+
+
 def test_a_sine_and_its_derivatives_and_the_compiled_rule():
     sine = Sine(0.8, 0.3, 0.5)
     _derivatives_agree(sine.at, 0.01, 3.0)
@@ -109,7 +160,7 @@ def test_a_sine_and_its_derivatives_and_the_compiled_rule():
 
 
 def test_a_sine_asked_too_fast_runs_slower_and_says_by_how_much():
-    sine = Sine(0.8, 0.5, 1.0, speed_max_rad_s=1.0)  # asks 3.14 rad/s
+    sine = Sine(0.8, 0.5, 1.0, 1.0)  # asks 3.14 rad/s
     assert sine.frequency_hz == pytest.approx(1.0 / (2 * np.pi * 0.5))
     peak = max(abs(sine.at(t).velocity_rad_s) for t in np.arange(0, 4, 1e-3))
     assert peak == pytest.approx(1.0, rel=1e-4)

@@ -92,7 +92,18 @@ def wait_for_frames(path, n, timeout=300, pattern="", alive=()):
         tail = "".join(open(path).readlines()[-15:])
     except OSError:
         tail = ""
-    raise AssertionError(f"{path} did not reach {n} frames; it ends with:\n{tail}")
+    # What the processes still running said, for the cause (they are stopped for it).
+    said = ""
+    for proc in alive:
+        if proc.poll() is None:
+            proc.send_signal(signal.SIGINT)
+            try:
+                err = proc.communicate(timeout=60)[1]
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                err = proc.communicate()[1]
+            said += f"\n{' '.join(proc.args[2:4])} (stopped) said:\n{(err or '')[-3000:]}"
+    raise AssertionError(f"{path} did not reach {n} frames; it ends with:\n{tail}{said}")
 
 
 def lockstep_pair(tmp_path, duration, gateway_args=(), emulator_args=(), wait_for=None):
