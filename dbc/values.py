@@ -66,7 +66,7 @@ class FaultFlag(IntFlag):
     BUS_ERROR = 1 << 10  # send or receive errors on the bus
     VALVE_LOST = 1 << 11  # a CANopen valve's heartbeat late, or not OPERATIONAL
     CPU_STARVED = 1 << 12  # a sample read more than half a period after it arrived
-    PRESSURE_OFFSET = 1 << 13  # a chamber pressure reading stepped: its offset taken out
+    PRESSURE_OFFSET = 1 << 13  # a chamber pressure reading stepped or drifted: its offset out
     SETPOINT_LOST = 1 << 14  # the bus setpoint silent for its timeout: the reference holds
     PARAMETER_CHANGE = 1 << 15  # the estimator saw a payload or load change: re-learning
 

@@ -252,6 +252,10 @@ def _cmd_simulate(args: argparse.Namespace) -> int:
             print("       pressure readings stepping (offsets taken out, learning held): "
                   + ", ".join(f"{k} {n}" for k, n in s["sensor_steps"].items() if n)
                   + f", first at {s['first_sensor_step_s']:.3f} s")
+        if any((s.get("sensor_drifts") or {}).values()):
+            print("       pressure readings drifting (taken out as they drift, learning "
+                  "held): " + ", ".join(f"{k} {n}" for k, n in s["sensor_drifts"].items() if n)
+                  + f", first at {s['first_sensor_drift_s']:.3f} s")
         if "faults_injected" in s:
             print("       faults injected (samples in force): " + (", ".join(
                 f"{label} {n}" for label, n in s["faults_injected"].items()) or "none"))
@@ -746,7 +750,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--faults", "--scenario", dest="faults", default=None, metavar="FILE",
                    help="fault scenario TOML, the file plant-emulator run --faults takes, "
                         "passed to the plant factory; the project's plant applies at its "
-                        "sample time the sensor faults (stuck, offset, noise, out_of_range), "
+                        "sample time the sensor faults (stuck, offset, drift, noise, out_of_range), "
                         "stuck_spool, ignore_commands, supply_drop and the scheduled plant "
                         "changes (payload, load_torque), and refuses the faults about frames, "
                         "which need a bus (--scenario: the same option)")

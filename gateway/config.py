@@ -213,6 +213,8 @@ class SupervisionConfig:
     pressure_step_min_pa: float = _key(">= 0")  # a reading stepping at least this much ...
     pressure_step_sigmas: float = _key()  # ... this many sigmas against the flow model:
     #                                        an offset, taken out (0 Pa: no such check)
+    pressure_drift_min_pa: float = _key(">= 0")  # a reading drifting this far against the
+    #                                               flow model: taken out (0 Pa: no check)
     supply_low_fraction: float = _key()  # below this x nominal: degraded (flag, model uses it)
     supply_min_fraction: float = _key()  # below this x nominal: safe state
     valve_response_s: float = _key()  # the spool lies among the commands of this long ...

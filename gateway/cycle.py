@@ -158,7 +158,8 @@ class ControlCycle:
         self.limits = CommandLimits(cfg.safety)
         self.checks = SampleChecks(cfg.supervision, cfg.actuator.supply_pressure_pa,
                                    cfg.actuator.tank_pressure_pa, self.period_s)
-        self.pressure = PressureSteps(cfg.supervision, self.period_s)
+        self.pressure = PressureSteps(cfg.supervision, self.period_s,
+                                      cfg.safety.command_limit_v)
         self._as_sent = as_sent
         #: The last command that went out to the valve (V): the stuck-angle check's.
         self.last_command_v = 0.0
@@ -206,8 +207,8 @@ class ControlCycle:
         stepped, p1c, p2c = self.pressure.check(
             self.actuator.constants, p1, p2, x.angle_rad,
             self.controller.spool.start_v(self.controller._u_held),
-            float(self.controller.theta[5]),
-            self.actuator.supply_pressure_pa, steps)
+            float(self.controller.theta[5]), self.actuator.supply_pressure_pa, steps,
+            angle_unchanged=self.checks.angle_unchanged)
         if stepped is not None:
             x = self.feed.corrected(p1c, p2c)
         estimator = getattr(self.controller, "estimator", None)

@@ -177,7 +177,7 @@ def sample_step(f, i, k, ring, est_st, est_c, act, law_act, gains, psi, spec, pa
     if stepped != 0:
         return REFUSED
     # -- taken: the checks' state, the observer's, the pressure check's
-    pressure_book(pc, 0, p1, p2, p1c, p2c, d, 0.0, v1, v2, k[K_SUPPLY])
+    pressure_book(pc, 0, p1, p2, p1c, p2c, d, 0.0, v1, v2, k[K_SUPPLY], angle_same)
     f[F_LAST_ANGLE], f[F_RAW_Q], f[F_RAW_P1], f[F_RAW_P2] = q, q, p1, p2
     f[F_MOVED_P1], f[F_MOVED_P2] = moved1, moved2
     i[I_ANGLE_SAME] = angle_same

@@ -702,7 +702,6 @@ class GatewayNode:
             log.warning("%s stepped at %.3f s against the flow model: offsets now A %.0f Pa, "
                         "B %.0f Pa", out.sensed.stepped, sample.t_s,
                         *self.cycle.pressure.offsets_pa)
-        self._set(FAULT_BITS.PRESSURE_OFFSET, any(self.cycle.pressure.offsets_pa))
         stream = self.cycle.stream
         if stream is not None:
             if stream.lost and not self._conditions & FAULT_BITS.SETPOINT_LOST:
@@ -762,6 +761,13 @@ class GatewayNode:
             if self.stats.on_cycle(t_s, tx_t, compute, check_deadline=not self.lockstep):
                 self._events |= FAULT_BITS.DEADLINE_MISS
                 self._note("deadline_miss")
+        pressure = self.cycle.pressure
+        drifted = pressure.new_drift()
+        if drifted is not None:
+            self._note("sensor_drift")
+            log.warning("%s drifted by %.3f s against the flow model: offsets now A %.0f Pa, "
+                        "B %.0f Pa", drifted, k * self.period_s, *pressure.offsets_pa)
+        self._set(FAULT_BITS.PRESSURE_OFFSET, any(pressure.offsets_pa))
         if self._changes.new(k * self.period_s):
             self._events |= FAULT_BITS.PARAMETER_CHANGE
             self._note("parameter_change")
@@ -1144,6 +1150,7 @@ class GatewayNode:
                 # Chamber pressure readings found stepping (their offsets taken out),
                 # and the offsets in force at the end (Pa).
                 "sensor_steps": self.cycle.pressure.steps,
+                "sensor_drifts": self.cycle.pressure.drifts,  # slow ones, also taken out
                 "pressure_offsets_pa": dict(zip(self.cycle.pressure.steps,
                                                 self.cycle.pressure.offsets_pa)),
                 "supply_low_events": c["supply_low_events"],

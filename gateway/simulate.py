@@ -140,6 +140,9 @@ class RunResult:
     #: first such sample's time (s; None: none).
     sensor_steps: dict[str, int] | None = None
     first_sensor_step_s: float | None = None
+    #: Readings found drifting (taken out as they drift on), and the first one's time.
+    sensor_drifts: dict[str, int] | None = None
+    first_sensor_drift_s: float | None = None
     #: The reference's moves, asked and run (:meth:`gateway.trajectory.PointToPoint.summary`).
     reference: dict[str, float] | None = None
 
@@ -201,6 +204,8 @@ class RunResult:
             "reference": self.reference,
             "sensor_steps": self.sensor_steps,
             "first_sensor_step_s": self.first_sensor_step_s,
+            "sensor_drifts": self.sensor_drifts,
+            "first_sensor_drift_s": self.first_sensor_drift_s,
             "wall_time_s": self.wall_time_s,
         }
 
@@ -267,6 +272,7 @@ def simulate(cfg: GatewayConfig, controller: str, plant: SimulatedPlant, duratio
     theta = np.empty((n, len(PARAMETER_NAMES)))
     step_every = max(1, n // 100)
     first_step: float | None = None
+    first_drift: float | None = None
     start = time.perf_counter()
     for k in range(n):
         while news is not None and news[0] <= t[k] + 1e-9:
@@ -277,6 +283,8 @@ def simulate(cfg: GatewayConfig, controller: str, plant: SimulatedPlant, duratio
                                      r.pressure_b_pa))  # no supply transmitter: nominal
         if out.sensed.stepped is not None and first_step is None:
             first_step = float(t[k])
+        if cycle.pressure.new_drift() is not None and first_drift is None:
+            first_drift = float(t[k])
         ref[k] = out.reference.angle_rad
         angle[k] = plant.true_angle_rad
         theta[k] = ctrl.theta
@@ -296,4 +304,5 @@ def simulate(cfg: GatewayConfig, controller: str, plant: SimulatedPlant, duratio
     return RunResult(controller, sensing, duration_s, wall, truth,
                      Trace(t, ref, angle, command, theta), cfg.safety.command_limit_v,
                      changes_detected(ctrl), tuple(changes.times_s), cycle.pressure.steps,
-                     first_step, cycle.trajectory.summary())
+                     first_step, reference=cycle.trajectory.summary(),
+                     sensor_drifts=cycle.pressure.drifts, first_sensor_drift_s=first_drift)

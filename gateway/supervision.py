@@ -214,10 +214,22 @@ class SampleChecks:
 # disagreement, in its standard deviations, above which a sample is a step; the
 # smallest step taken (Pa; 0: the check off); the mean square's weight per sample; the
 # samples it must have seen first; the share of the supply pressure at either rail in
-# which no step is looked for.
+# which no step is looked for. Then the drift check's (pressure_drift): the last judged
+# sample's openings xv_A, xv_B (V), edge pressure drops r1^2, r2^2 (Pa) and modelled
+# spool (V); for each direction of the spool (+, -) the moving samples seen and the
+# running means of each side's ratio xv/spool and of its edge's pressure drop (Pa); the
+# running means of the disagreement not yet taken out (V) and of the sensitivities hA,
+# hB (V/Pa); the moving samples seen; the drift the means say before one is taken out
+# (Pa); the side whose drift is being taken out (0 none, 1 A, 2 B) and the drifts found
+# on A and on B.
+# Its constants: the smallest drift taken (Pa; 0: off), the running means' weight per
+# moving sample, the smallest spool opening judged (V).
 (PC_OFF_A, PC_OFF_B, PC_OFF_VAR_A, PC_OFF_VAR_B, PC_P1, PC_P2, PC_V1, PC_V2, PC_PS,
  PC_HAS_LAST, PC_VAR, PC_SEEN, PC_STEPS_A, PC_STEPS_B, PC_T, PC_SIGMAS, PC_MIN_STEP,
- PC_WEIGHT, PC_WARMUP, PC_MARGIN, N_PC) = range(21)
+ PC_WEIGHT, PC_WARMUP, PC_MARGIN,
+ PC_X1, PC_X2, PC_R1SQ, PC_R2SQ, PC_SPOOL, PC_DR_N, _, PC_DR_RA, _, PC_DR_RB, _, PC_DR_Q1, _,
+ PC_DR_Q2, _, PC_DR_D, PC_DR_HA, PC_DR_HB, PC_DR_SEEN, PC_DR_EST, PC_DR_SIDE, PC_DRIFTS_A,
+ PC_DRIFTS_B, PC_DR_MIN, PC_DR_WEIGHT, PC_DR_SPOOL_MIN, N_PC) = range(47)
 #: The time over which the disagreement's mean square is taken (s).
 PRESSURE_NOISE_WINDOW_S = 0.5
 #: Samples of the disagreement seen before a step is looked for.
@@ -231,6 +243,23 @@ PRESSURE_RAIL_MARGIN = 0.05
 #: went away otherwise left 9 to 69 kPa, the noise of two steps' estimates, for the rest
 #: of the run).
 PRESSURE_ZERO_SIGMAS = 3.0
+#: The drift check judges only samples whose modelled spool opens at least this share
+#: of the command limit: near null and at a reversal the spool's lag and the roots'
+#: regularisation make the openings disagree more than a drift does (-0.018 V at 1.3 V
+#: against +-0.002 V mid-move on the realistic boom).
+PRESSURE_DRIFT_SPOOL_SHARE = 0.2
+#: The time constant of the drift check's running means, over the moving samples (s).
+PRESSURE_DRIFT_WINDOW_S = 0.5
+#: Which side drifted is taken only where the two directions say so clearly: the
+#: drifting side's ratio of opening to modelled spool must differ between the spool's
+#: directions by at least this share of what its drift makes, the other side's by less.
+PRESSURE_DRIFT_SIDE_SHARE = 0.5
+#: A drift found is taken out at most ``pressure_drift_min_pa`` per this long (s).
+PRESSURE_DRIFT_RAMP_S = 0.25
+#: A drift of this share of ``pressure_drift_min_pa`` makes the readings suspect: the
+#: estimator holds before the drift is large enough to be taken out (the pressure
+#: block's ``1/beta`` learns a drift's rate of 20 kPa/s as -50 %).
+PRESSURE_DRIFT_SUSPECT_SHARE = 0.5
 #: The sensors a step is found on (:meth:`PressureSteps.check`'s ``which``).
 STEPPED = (None, "pressure_a", "pressure_b")
 
@@ -241,8 +270,9 @@ def pressure_step(pc, act, p1, p2, q, spool_v, inv_beta, supply_pa,
     """``(which, p1, p2, d, var, v1, v2)``: whether a chamber pressure reading stepped
     (0: no, 1: A, 2: B), the readings with the offsets taken out (and this sample's
     step), the disagreement ``d`` (V; NaN: not judged), the stepped sensor's offset's
-    variance after the step (Pa^2) and the chamber volumes (m^3). Changes nothing:
-    :func:`pressure_book` books the sample.
+    variance after the step (Pa^2) and the chamber volumes (m^3). Changes nothing but
+    the judged sample's openings, which :func:`pressure_book` books with the sample
+    (for :func:`pressure_drift`).
 
     Each chamber's continuity equation over the period ending says what volume its
     metering edge passed, and hence the mean spool opening (V, as the valve map takes
@@ -288,6 +318,8 @@ def pressure_step(pc, act, p1, p2, q, spool_v, inv_beta, supply_pa,
     xv1 = (v1 * inv_beta * (p1 - pc[PC_P1]) + (v1 - pc[PC_V1])) / (t * kq * r1)
     xv2 = (-v2 * inv_beta * (p2 - pc[PC_P2]) - (v2 - pc[PC_V2])) / (t * kq * r2)
     d = xv1 - xv2
+    pc[PC_X1], pc[PC_X2], pc[PC_R1SQ], pc[PC_R2SQ], pc[PC_SPOOL] = xv1, xv2, r1 * r1, \
+        r2 * r2, spool_v
     if pc[PC_SEEN] < pc[PC_WARMUP] or d * d <= pc[PC_SIGMAS] ** 2 * pc[PC_VAR]:
         return 0, p1, p2, d, 0.0, v1, v2
     a = abs(xv1 - spool_v) >= abs(xv2 - spool_v)
@@ -308,11 +340,110 @@ def pressure_step(pc, act, p1, p2, q, spool_v, inv_beta, supply_pa,
 
 
 @njit(cache=True)
-def pressure_book(pc, which, p1_raw, p2_raw, p1, p2, d, var, v1, v2,
-                  supply_pa):  # pragma: no cover - compiled
+def pressure_drift(pc, d):  # pragma: no cover - compiled
+    """Book a judged sample's disagreement ``d`` (V) in the drift check and take out a
+    drift found: a transmitter whose reading wanders slowly off (temperature, ageing)
+    or was off from the start, which no step shows. Called by :func:`pressure_book`,
+    with the openings :func:`pressure_step` left in ``pc``.
+
+    A reading off by ``delta`` bends its own side's opening through the metering edge's
+    root, not through the difference of readings: ``xv = Q / (kq sqrt(dp))`` with
+    ``dp`` the edge's pressure drop (``r1^2``, ``r2^2``), so ``d`` moves by ``h delta``
+    with ``h = |xv| / (2 dp)``, of the same sign for either side and either direction
+    of the spool (a reading too high on A or on B makes ``d`` positive). On a sample
+    whose modelled spool opens at least ``PC_DR_SPOOL_MIN`` the running means (time
+    constant :data:`PRESSURE_DRIFT_WINDOW_S` of moving samples) of ``d`` and of ``hA``,
+    ``hB`` say the drift, ``mean d / mean h`` of the side (the 0.5 MPa that the
+    difference of readings cannot see is 0.27 V of ``d`` on the realistic boom
+    mid-move, against +-0.002 V with the transmitters right).
+
+    ``d`` cannot tell the side; the directions can. The drifting side's opening over
+    the modelled spool is ``(1 + delta / (2 dp+))`` of the true ratio with the spool
+    positive and ``(1 - delta / (2 dp-))`` with it negative on A (the other way round
+    on B), while the other side's ratio is the valve's, the same both ways (one ``kq``:
+    a flow gain or bandwidth told wrong moves both sides alike). So the side is the one
+    whose ratio differs between the directions, with the sign and at least
+    :data:`PRESSURE_DRIFT_SIDE_SHARE` of what its drift makes, the other's by less;
+    until both directions say so, the drift is not taken out (the estimator holds from
+    half of ``PC_DR_MIN``: :func:`suspect_free`). A drift at least ``PC_DR_MIN`` (Pa)
+    on a side is taken out, at most ``PC_DR_MIN`` per :data:`PRESSURE_DRIFT_RAMP_S`,
+    and from then on the offset follows the running mean; it returns to none when the
+    reading's offset falls under half of ``PC_DR_MIN``. Like the step check it takes the
+    edges as matched.
+    """
+    sp = pc[PC_SPOOL]
+    if pc[PC_DR_MIN] <= 0.0 or abs(sp) < pc[PC_DR_SPOOL_MIN]:
+        return
+    x1, x2 = pc[PC_X1], pc[PC_X2]
+    j = 0 if sp > 0.0 else 1
+    w = pc[PC_DR_WEIGHT]
+    pc[PC_DR_N + j] += 1.0
+    wj = max(w, 1.0 / pc[PC_DR_N + j])  # (the plain mean until a window is full)
+    pc[PC_DR_RA + j] += wj * (x1 / sp - pc[PC_DR_RA + j])
+    pc[PC_DR_RB + j] += wj * (x2 / sp - pc[PC_DR_RB + j])
+    pc[PC_DR_Q1 + j] += wj * (pc[PC_R1SQ] - pc[PC_DR_Q1 + j])
+    pc[PC_DR_Q2 + j] += wj * (pc[PC_R2SQ] - pc[PC_DR_Q2 + j])
+    pc[PC_DR_SEEN] += 1.0
+    wd = max(w, 1.0 / pc[PC_DR_SEEN])
+    pc[PC_DR_D] += wd * (d - pc[PC_DR_D])
+    pc[PC_DR_HA] += wd * (abs(x1) / (2.0 * pc[PC_R1SQ]) - pc[PC_DR_HA])
+    pc[PC_DR_HB] += wd * (abs(x2) / (2.0 * pc[PC_R2SQ]) - pc[PC_DR_HB])
+    if pc[PC_DR_SEEN] * w < 1.0:  # the means span a window first
+        return
+    side = pc[PC_DR_SIDE]
+    if side == 0.0:
+        ha, hb = pc[PC_DR_HA], pc[PC_DR_HB]
+        if not (ha > 0.0 and hb > 0.0):
+            return
+        da, db = pc[PC_DR_D] / ha, pc[PC_DR_D] / hb  # the drift, were it A's or B's
+        pc[PC_DR_EST] = max(abs(da), abs(db))
+        if not pc[PC_DR_EST] >= pc[PC_DR_MIN] or pc[PC_DR_N] * w < 1.0 or \
+                pc[PC_DR_N + 1] * w < 1.0:
+            return
+        # Each side's ratio, spool + less spool -, against what a drift of it makes.
+        gain = 0.25 * (pc[PC_DR_RA] + pc[PC_DR_RA + 1] + pc[PC_DR_RB] + pc[PC_DR_RB + 1])
+        if not gain > 0.0:  # openings against the spool: nothing to judge the side by
+            return
+        make_a = gain * da * (0.5 / pc[PC_DR_Q1] + 0.5 / pc[PC_DR_Q1 + 1])
+        make_b = -gain * db * (0.5 / pc[PC_DR_Q2] + 0.5 / pc[PC_DR_Q2 + 1])
+        score_a = (pc[PC_DR_RA] - pc[PC_DR_RA + 1]) / make_a
+        score_b = (pc[PC_DR_RB] - pc[PC_DR_RB + 1]) / make_b
+        share = PRESSURE_DRIFT_SIDE_SHARE
+        if score_a >= share > score_b:
+            side = 1.0
+        elif score_b >= share > score_a:
+            side = 2.0
+        else:
+            return  # not clear yet: held, not taken out
+        pc[PC_DR_SIDE] = side
+        pc[PC_DRIFTS_A if side == 1.0 else PC_DRIFTS_B] += 1.0
+    h = pc[PC_DR_HA] if side == 1.0 else pc[PC_DR_HB]
+    if not h > 0.0:
+        return
+    off = PC_OFF_A if side == 1.0 else PC_OFF_B
+    # The drift so far is taken out, at most PC_DR_MIN per PRESSURE_DRIFT_RAMP_S (a
+    # sudden 60 kPa is a step of the force the law sees); the means' past is re-read
+    # as corrected.
+    most = pc[PC_DR_MIN] * pc[PC_T] / PRESSURE_DRIFT_RAMP_S
+    change = min(max(pc[PC_DR_D] / h, -most), most)
+    pc[off] += change
+    pc[PC_DR_D] -= change * h
+    pc[PC_DR_EST] = 0.0
+    if abs(pc[off] + pc[PC_DR_D] / h) < 0.5 * pc[PC_DR_MIN]:  # back: the reading is right
+        pc[off] = 0.0
+        pc[PC_DR_SIDE] = 0.0
+        pc[PC_DR_D] = 0.0
+
+
+@njit(cache=True)
+def pressure_book(pc, which, p1_raw, p2_raw, p1, p2, d, var, v1, v2, supply_pa,
+                  angle_unchanged):  # pragma: no cover - compiled
     """Book a sample :func:`pressure_step` judged: a step's offset and its variance,
-    else the noise of ``d``; the corrected readings ``p1``, ``p2`` (Pa), the volumes
-    ``v1``, ``v2`` (m^3) and the supply (Pa) are the next sample's last ones."""
+    else the noise of ``d`` and the drift check's means (:func:`pressure_drift`; not on a
+    sample whose angle did not change with the valve open, ``angle_unchanged`` > 0:
+    :attr:`SampleChecks.angle_unchanged`); the corrected readings ``p1``, ``p2`` (Pa),
+    the volumes ``v1``, ``v2`` (m^3) and the supply (Pa) are the next sample's last
+    ones."""
     if which == 1:
         pc[PC_OFF_A] = p1_raw - p1
         pc[PC_OFF_VAR_A] = var
@@ -324,6 +455,9 @@ def pressure_book(pc, which, p1_raw, p2_raw, p1, p2, d, var, v1, v2,
     elif math.isfinite(d):
         pc[PC_SEEN] += 1.0
         pc[PC_VAR] += max(pc[PC_WEIGHT], 1.0 / pc[PC_SEEN]) * (d * d - pc[PC_VAR])
+        if angle_unchanged == 0:  # (a stuck encoder's volumes stand: d is its, 84 kPa)
+            pressure_drift(pc, d)
+            p1, p2 = p1_raw - pc[PC_OFF_A], p2_raw - pc[PC_OFF_B]  # a drift's correction
     pc[PC_P1], pc[PC_P2], pc[PC_V1], pc[PC_V2], pc[PC_PS] = p1, p2, v1, v2, supply_pa
     pc[PC_HAS_LAST] = 1.0
 
@@ -336,8 +470,15 @@ def suspect_free(pc, angle_unchanged) -> bool:  # pragma: no cover - compiled
     ten), and the angle changed since the last sample or the valve was not open
     (``angle_unchanged``: :attr:`SampleChecks.angle_unchanged`; a stuck encoder is
     flagged after ``stuck_samples``, and the estimator learnt from those samples:
-    1/beta +124 %)."""
-    return pc[PC_OFF_A] == 0.0 and pc[PC_OFF_B] == 0.0 and angle_unchanged == 0
+    1/beta +124 %), and no drift half-way to being taken out (:func:`pressure_drift`).
+    A drift's offset holds it as a step's does: learning from the readings less an
+    offset that lags the drift took 1/beta 40 to 50 % off in 20 s, and less one that
+    stood (an offset from the start, found within 1 %) drove the loop into a limit
+    cycle (1e-2 rad) in two cases of three."""
+    drifting = pc[PC_DR_MIN] > 0.0 and \
+        abs(pc[PC_DR_EST]) >= PRESSURE_DRIFT_SUSPECT_SHARE * pc[PC_DR_MIN]
+    return pc[PC_OFF_A] == 0.0 and pc[PC_OFF_B] == 0.0 and angle_unchanged == 0 and \
+        not drifting
 
 
 class PressureSteps:
@@ -353,12 +494,17 @@ class PressureSteps:
     ----------
     sup : SupervisionConfig
         ``pressure_step_min_pa`` (Pa; 0 switches the check off) and
-        ``pressure_step_sigmas``.
+        ``pressure_step_sigmas``; ``pressure_drift_min_pa`` (Pa; 0: no drift check,
+        :func:`pressure_drift`).
     period_s : float
         The loop's period (s).
+    command_limit_v : float
+        The valve command's limit (V): the drift check judges openings of at least
+        :data:`PRESSURE_DRIFT_SPOOL_SHARE` of it.
     """
 
-    def __init__(self, sup: SupervisionConfig, period_s: float) -> None:
+    def __init__(self, sup: SupervisionConfig, period_s: float,
+                 command_limit_v: float) -> None:
         self.pc = np.zeros(N_PC)
         self.pc[PC_T] = period_s
         self.pc[PC_SIGMAS] = sup.pressure_step_sigmas
@@ -366,16 +512,22 @@ class PressureSteps:
         self.pc[PC_WEIGHT] = 1.0 - math.exp(-period_s / PRESSURE_NOISE_WINDOW_S)
         self.pc[PC_WARMUP] = PRESSURE_WARMUP_SAMPLES
         self.pc[PC_MARGIN] = PRESSURE_RAIL_MARGIN
+        self.pc[PC_DR_MIN] = sup.pressure_drift_min_pa
+        self.pc[PC_DR_WEIGHT] = 1.0 - math.exp(-period_s / PRESSURE_DRIFT_WINDOW_S)
+        self.pc[PC_DR_SPOOL_MIN] = PRESSURE_DRIFT_SPOOL_SHARE * command_limit_v
+        self._drifts_told = 0.0
 
     def check(self, act: np.ndarray, p1_pa: float, p2_pa: float, angle_rad: float,
-              spool_v: float, inv_beta: float, supply_pa: float,
-              steps: int) -> tuple[str | None, float, float]:
+              spool_v: float, inv_beta: float, supply_pa: float, steps: int, *,
+              angle_unchanged: int = 0) -> tuple[str | None, float, float]:
         """``(which, p1, p2)``: the sensor whose reading stepped at this sample
         (``pressure_a``, ``pressure_b``) or None, and the chamber pressures (Pa) with
-        the offsets taken out. ``act``: :attr:`gateway.actuator.Actuator.constants`."""
+        the offsets taken out. ``act``: :attr:`gateway.actuator.Actuator.constants`;
+        ``angle_unchanged``: :attr:`SampleChecks.angle_unchanged`."""
         which, p1, p2, d, var, v1, v2 = pressure_step(
             self.pc, act, p1_pa, p2_pa, angle_rad, spool_v, inv_beta, supply_pa, steps)
-        pressure_book(self.pc, which, p1_pa, p2_pa, p1, p2, d, var, v1, v2, supply_pa)
+        pressure_book(self.pc, which, p1_pa, p2_pa, p1, p2, d, var, v1, v2, supply_pa,
+                      angle_unchanged)
         return STEPPED[which], p1, p2
 
     def gap(self) -> None:
@@ -391,3 +543,24 @@ class PressureSteps:
     def steps(self) -> dict[str, int]:
         """Steps found so far, by sensor."""
         return {"pressure_a": int(self.pc[PC_STEPS_A]), "pressure_b": int(self.pc[PC_STEPS_B])}
+
+    @property
+    def drifts(self) -> dict[str, int]:
+        """Drifts found so far, by sensor (:func:`pressure_drift`)."""
+        return {"pressure_a": int(self.pc[PC_DRIFTS_A]),
+                "pressure_b": int(self.pc[PC_DRIFTS_B])}
+
+    @property
+    def drifting(self) -> str | None:
+        """The sensor whose drift is being taken out now, or None."""
+        return STEPPED[int(self.pc[PC_DR_SIDE])]
+
+    def new_drift(self) -> str | None:
+        """The sensor whose drift was found since the last call, else None: the bus node
+        and the closed loop ask after each sample (the compiled kernel finds drifts
+        too)."""
+        n = self.pc[PC_DRIFTS_A] + self.pc[PC_DRIFTS_B]
+        if n == self._drifts_told:
+            return None
+        self._drifts_told = n
+        return self.drifting

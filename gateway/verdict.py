@@ -13,7 +13,7 @@ It is computed from what happened, in this order:
 3. *faults*, named by the report's counters (``implausible_samples.range``,
    ``crc_errors``, ...), or the timing that preceded them (below);
 4. *timing* without a fault;
-5. *sensor corrected*: in control, but a pressure reading stepped and its offset was
+5. *sensor corrected*: in control, but a pressure reading stepped or drifted and its offset was
    taken out (:class:`gateway.supervision.PressureSteps`): the transmitter needs a look;
 6. *healthy*: only where the loop was in control for the whole run (a report without
    the in-control counts, an older one, is judged on the rest).
@@ -59,6 +59,7 @@ FAULT_EVENTS = {"valve_fault": "the valve fault", "safe_state": "the safe state"
 #: in the order a verdict names them (``a.b``: ``loop["a"]["b"]``). Timing's own counts
 #: (stale frames, late and lost samples) are :func:`_timing`'s.
 FAULT_COUNTERS = ("sensor_steps.pressure_a", "sensor_steps.pressure_b",
+                  "sensor_drifts.pressure_a", "sensor_drifts.pressure_b",
                   "implausible_samples.range", "implausible_samples.jump",
                   "implausible_samples.stuck", "supply_low_events", "valve_faults",
                   "valve_lost_events", "valve_dtc_events", "address_lost_events",
@@ -295,18 +296,19 @@ def _judge(report: Mapping[str, Any], error: str | None) -> Verdict:
     tr = report.get("tracking") or {}
     e = tr.get("max_abs_error_rad")
     err = f"max |e| {e:.2e} rad, " if e is not None else ""
-    stepped = [n for n in named if n.startswith("sensor_steps.")]
+    stepped = [n for n in named if n.startswith(("sensor_steps.", "sensor_drifts."))]
     if stepped:
         offsets = loop.get("pressure_offsets_pa") or {}
         left = ", ".join(f"{k} {v / 1e3:+.0f} kPa" for k, v in offsets.items() if v)
-        at = first.get("sensor_step")
+        found = [first[k] for k in ("sensor_step", "sensor_drift") if first.get(k) is not None]
+        at = min(found) if found else None
         return Verdict(Cause.SENSOR_CORRECTED,
                        f"sensor corrected: {', '.join(stepped)}"
                        + ("" if at is None else f", first at {at:.2f} s")
                        + f" (offsets at the end: {left or 'none'}); in control, {err}"
                        f"{int(loop.get('deadline_misses') or 0)} deadline misses",
-                       "a pressure reading stepped against the flow model and its step was "
-                       "taken out: check that transmitter's zero")
+                       "a pressure reading stepped or drifted against the flow model and "
+                       "its offset was taken out: check that transmitter's zero")
     rode = f"; in control through {', '.join(named)}" if named else ""
     return Verdict(Cause.HEALTHY, f"healthy: {err}{int(loop.get('deadline_misses') or 0)} "
                                   f"deadline misses, no safe state{rode}")

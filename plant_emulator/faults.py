@@ -33,6 +33,8 @@ skip_counter            message        alive counter jumps one extra step per fr
 unknown_frame           --             one extra frame at ``frame_id`` per period
 stuck                   signal         sensor value frozen at its value when it starts
 offset                  signal         ``value`` added (rad, rad/s or Pa)
+drift                   signal         ``value`` per second added from its start (rad/s,
+                                       rad/s^2 or Pa/s): a transmitter drifting
 noise                   signal         white noise of rms ``value`` added
 out_of_range            signal         sensor reports ``value``
 stuck_spool             --             spool held at ``value`` V whatever the command
@@ -92,7 +94,7 @@ from .params import ConfigError
 
 FRAME_KINDS = ("drop", "silence", "delay", "duplicate", "reorder", "corrupt", "bad_crc",
                "freeze_counter", "skip_counter")
-SENSOR_KINDS = ("stuck", "offset", "noise", "out_of_range")
+SENSOR_KINDS = ("stuck", "offset", "drift", "noise", "out_of_range")
 OTHER_KINDS = ("unknown_frame", "stuck_spool", "ignore_commands", "supply_drop",
                "address_claim")
 #: Scheduled plant parameter changes: kind -> the dotted plant parameter it sets.
@@ -101,7 +103,7 @@ KINDS = FRAME_KINDS + SENSOR_KINDS + OTHER_KINDS + tuple(PARAMETER_KINDS)
 MESSAGES = ("Encoder", "Pressures", "ValveStatus", "PlantTruth")
 TARGET_GROUPS = {"sensors": ("Encoder", "Pressures"), "all": MESSAGES}
 SIGNALS = ("angle", "velocity", "pressure_a", "pressure_b", "supply")
-_NEEDS_VALUE = ("delay", "offset", "noise", "out_of_range", "stuck_spool", "supply_drop",
+_NEEDS_VALUE = ("delay", "offset", "drift", "noise", "out_of_range", "stuck_spool", "supply_drop",
                 *PARAMETER_KINDS)
 #: Slack on the start and end of a fault's window (s), for sample times that are sums.
 TIME_SLACK_S = 1e-12
@@ -388,6 +390,7 @@ class FaultInjector:
         self._counter_offset: Counter = Counter()  # per frame id, skip_counter
         self._frozen: dict[int, int] = {}  # per frame id, freeze_counter
         self._k = 0
+        self._t_s = 0.0
         self._started: list[Fault] = []  # the faults that started this period
         #: Alive counter each message got this period (after counter faults, before any
         #: frame was dropped, delayed or reordered): what a current answer echoes.
@@ -397,6 +400,7 @@ class FaultInjector:
     def begin_period(self, k: int, t_s: float) -> list[FaultEvent]:
         """Switch faults on and off for sample ``k`` at ``t_s``; return what changed."""
         self._k = k
+        self._t_s = t_s
         changed = []
         on = []
         self._started = []
@@ -456,6 +460,8 @@ class FaultInjector:
                 value = a.held_value
             elif f.kind == "offset":
                 value = value + f.value
+            elif f.kind == "drift":
+                value = value + f.value * (self._t_s - f.start_s)
             elif f.kind == "noise":
                 value = value + float(self._rng.normal(0.0, f.value))
             elif f.kind == "out_of_range":

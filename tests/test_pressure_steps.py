@@ -90,7 +90,7 @@ def test_the_estimates_do_not_learn_the_offset():
 def test_the_check_off_takes_nothing_out():
     cfg = load_config("realistic")
     off = replace(cfg, supervision=replace(cfg.supervision, pressure_step_min_pa=0.0))
-    steps = PressureSteps(off.supervision, off.loop.period_s)
+    steps = PressureSteps(off.supervision, off.loop.period_s, off.safety.command_limit_v)
     cycle = ControlCycle(off, "diarc")
     act = cycle.actuator.constants
     for k in range(300):
