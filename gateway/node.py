@@ -601,10 +601,12 @@ class GatewayNode:
             log.warning("valve does not follow: state %d, spool %.3f V, command %.3f V%s",
                         frame.state, frame.spool_position_v, self.cycle.last_command_v,
                         " (this process was starved of CPU just before)" if starved else "")
-            if self.counts["valve_faults"] >= self.cfg.supervision.valve_fault_limit:
-                self._fail(self._starvation_message() if starved else
-                           f"the valve did not follow its commands "
-                           f"{self.counts['valve_faults']} times: stopped")
+            # A valve short of commands from a starved CPU (this machine frozen: a
+            # virtual machine's host takes its CPUs for 100 ms at a time when they run
+            # flat out) is not a failing valve: safe, back when healthy, never a stop.
+            real = self.counts["valve_faults"] - self.counts["valve_faults_starved"]
+            if not starved and real >= self.cfg.supervision.valve_fault_limit:
+                self._fail(f"the valve did not follow its commands {real} times: stopped")
         self._set(FAULT_BITS.VALVE_NOT_FOLLOWING, fault)
 
     def _on_read(self, delay_s: float, now: float) -> None:
@@ -636,14 +638,6 @@ class GatewayNode:
         if entered_safe:
             self._note("safe_state")
         return mode
-
-    def _starvation_message(self) -> str:
-        n, worst = self.counts["valve_faults"], max(self.stats.read_delay_s, default=0.0)
-        return (f"CPU starvation, not a valve fault: this process read "
-                f"{self.stats.reads_late} samples more than half a period late (up to "
-                f"{worst * 1e3:.1f} ms), its commands came late or not at all, and the "
-                f"valve, short of them, stopped following {n} times: stopped (give the "
-                f"loop a CPU of its own: --realtime, --cpu)")
 
     def _note(self, kind: str) -> None:
         """Book the first time ``kind`` of trouble happened (see ``first_events_s``)."""

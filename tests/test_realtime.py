@@ -177,20 +177,22 @@ def test_a_read_is_late_by_its_excess_over_the_quickest_whatever_the_stamp_clock
     assert not any(st.on_read(drift * k, float(k)) for k in range(0, 10000, 7))
 
 
-def test_a_gateway_without_a_cpu_stops_naming_the_cpu_not_the_valve():
+def test_a_gateway_without_a_cpu_names_the_cpu_not_the_valve_and_goes_on():
     """Three 60 ms spans in which the gateway gets no CPU (SimRig's stalls): the valve,
     short of commands, goes to null; the gateway, reading its backlog, sees that its
-    samples waited and says CPU starvation, in the error, the report, the status frame
-    and the verdict."""
+    samples waited and says CPU starvation, in the report, the status frame and the
+    verdict. A valve fault the CPU explains is a safe state, not a stop: the loop is
+    back in control after each, and in control at the end (a virtual machine's host
+    freezing it for 100 ms at a time stopped two-process runs beside CPU hogs)."""
     rig = SimRig(stalls=((3.0, 3.06), (3.5, 3.56), (4.0, 4.06)))
     try:
         report = rig.run(5.0).report()
     finally:
         rig.close()
     loop = report["loop"]
-    assert report["error"].startswith("CPU starvation, not a valve fault: this process read")
-    assert "up to 60.0 ms" in report["error"] and "--realtime" in report["error"]
+    assert report["error"] is None
     assert loop["valve_faults"] == loop["valve_faults_starved"] == 3
+    assert loop["safe_state_entries"] == 3 and loop["in_control_at_end"]
     assert loop["samples_read_late"] >= 150 and loop["read_delay_us"]["max"] >= 59000
     assert loop["first_events_s"]["read_late"] == pytest.approx(3.06, abs=1e-3)
     flagged = [p.k for p in rig.periods if p.status and p.status[1] & FaultFlag.CPU_STARVED]

@@ -120,12 +120,13 @@ def test_the_node_books_when_trouble_first_came_and_the_verdict_reads_it():
     first = report["loop"]["first_events_s"]
     assert report["loop"]["deadline_misses"] >= 90
     assert first["deadline_miss"] == pytest.approx(2.9, abs=2e-3)
-    assert first["deadline_miss"] < first["valve_fault"] <= first["error"]
+    assert first["deadline_miss"] < first["valve_fault"] and "error" not in first
     v = verdict(report)
     assert v.cause is Cause.CPU_STARVATION and "samples read late" in v.line
-    # The node's own error names the CPU too: the valve only lacked commands.
-    assert report["error"].startswith("CPU starvation, not a valve fault: this process read")
-    assert report["loop"]["valve_faults_starved"] == report["loop"]["valve_faults"] == 3
+    # The node books the valve faults as the CPU's: the valve only lacked commands, so
+    # the run goes on (no stop on them).
+    assert report["error"] is None
+    assert report["loop"]["valve_faults_starved"] == report["loop"]["valve_faults"] >= 1
     # The same valve fault on a loop that kept its deadlines: the valve.
     rig = SimRig(faults=(Fault("ignore_commands", "", 3.0, 3.5),))
     try:
