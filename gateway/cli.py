@@ -750,10 +750,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--faults", "--scenario", dest="faults", default=None, metavar="FILE",
                    help="fault scenario TOML, the file plant-emulator run --faults takes, "
                         "passed to the plant factory; the project's plant applies at its "
-                        "sample time the sensor faults (stuck, offset, drift, noise, out_of_range), "
-                        "stuck_spool, ignore_commands, supply_drop and the scheduled plant "
-                        "changes (payload, load_torque), and refuses the faults about frames, "
-                        "which need a bus (--scenario: the same option)")
+                        "sample time the sensor faults (stuck, offset, drift, noise, "
+                        "out_of_range), stuck_spool, ignore_commands, supply_drop and the "
+                        "scheduled plant changes (payload, load_torque), and refuses the "
+                        "faults about frames, which need a bus (--scenario: the same option)")
     _add_reference_argument(p)
     p.add_argument("--plant", default=DEFAULT_PLANT,
                    help=f"plant factory as module:callable (default: {DEFAULT_PLANT})")

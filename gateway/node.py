@@ -759,8 +759,9 @@ class GatewayNode:
         drifted = pressure.new_drift()
         if drifted is not None:
             self._note("sensor_drift")
-            log.warning("%s drifted by %.3f s against the flow model: offsets now A %.0f Pa, "
-                        "B %.0f Pa", drifted, k * self.period_s, *pressure.offsets_pa)
+            log.warning("%s found drifting at %.3f s against the flow model: offsets now "
+                        "A %.0f Pa, B %.0f Pa", drifted, k * self.period_s,
+                        *pressure.offsets_pa)
         self._set(FAULT_BITS.PRESSURE_OFFSET, any(pressure.offsets_pa))
         if self._changes.new(k * self.period_s):
             self._events |= FAULT_BITS.PARAMETER_CHANGE
