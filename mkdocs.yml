@@ -91,6 +91,7 @@ nav:
           - gateway.cycle: reference/api/gateway.cycle.md
           - gateway.kernel: reference/api/gateway.kernel.md
           - gateway.controller: reference/api/gateway.controller.md
+          - gateway.pid: reference/api/gateway.pid.md
           - gateway.estimator: reference/api/gateway.estimator.md
           - gateway.actuator: reference/api/gateway.actuator.md
           - gateway.measurement: reference/api/gateway.measurement.md

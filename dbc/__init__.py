@@ -53,6 +53,56 @@ def ensure_numba_cache() -> None:
 ensure_numba_cache()
 
 
+_announcing = False  # announce_compiles' listener is registered
+
+
+def announce_compiles(say) -> None:
+    """Say it, once, when numba compiles (not when it loads from its cache): the first
+    run after an install compiles the control code, about a minute on two cores, before
+    anything else shows. ``say(line)`` gets one line at the first compile and one when
+    the compiling has stopped for a second; the command lines call this before their
+    work (never for ``--help``: it imports numba); once per process, the first ``say``
+    kept."""
+    global _announcing
+    if _announcing:
+        return
+    _announcing = True
+    import threading
+    import time
+
+    from numba.core import event
+
+    state = {"depth": 0, "start": None, "end": 0.0}
+    lock = threading.Lock()
+
+    def watch() -> None:
+        while True:
+            time.sleep(0.25)
+            with lock:
+                if state["depth"] == 0 and time.monotonic() - state["end"] > 1.0:
+                    say(f"compiled in {state['end'] - state['start']:.0f} s (numba: later "
+                        "runs load it from the cache)")
+                    return
+
+    class Listener(event.Listener):
+        def on_start(self, ev: event.Event) -> None:
+            with lock:
+                state["depth"] += 1
+                if state["start"] is not None:
+                    return
+                state["start"] = time.monotonic()
+            say("compiling the control code with numba, once (about a minute on two "
+                "cores; cached for later runs)...")
+            threading.Thread(target=watch, name="compile-watch", daemon=True).start()
+
+        def on_end(self, ev: event.Event) -> None:
+            with lock:
+                state["depth"] -= 1
+                state["end"] = time.monotonic()
+
+    event.register("numba:compile", Listener())
+
+
 #: The DBC attribute of a cycle time in microseconds, for messages faster than 1 ms
 #: (``GenMsgCycleTime`` is an INT in milliseconds, as DBC tools expect).
 CYCLE_US_ATTRIBUTE = "GenMsgCycleTimeUs"
@@ -64,6 +114,30 @@ MAX_CYCLE_S = 3600.0
 #: The largest DBC file read (bytes): a whole vehicle's is a few MB; beyond this it is
 #: not a DBC (cantools' parser would take minutes to say so).
 MAX_DBC_BYTES = 32 * 2**20
+
+
+def one_line(text: str) -> str:
+    """An error message as one line of printable text (both command lines' ``error:
+    ...``): whatever a parser quoted from a bad file cannot spread over lines or reach
+    the terminal as control codes."""
+    text = " ".join(part.strip() for part in text.splitlines() if part.strip())
+    return "".join(c if c.isprintable() else f"\\x{ord(c):02x}" if ord(c) < 256
+                   else f"\\u{ord(c):04x}" for c in text)
+
+
+def binary_dbc_problem(path: str | Path) -> str | None:
+    """``path: not a DBC file (binary data at byte N)`` where the file holds control
+    codes, not text (cantools reads any byte, cp1252, and its parser would quote them);
+    None otherwise, also when it cannot be read or is too large (the DBC loader names
+    those)."""
+    try:
+        if Path(path).stat().st_size > MAX_DBC_BYTES:
+            return None
+        data = Path(path).read_bytes()
+    except OSError:
+        return None
+    bad = re.search(rb"[\x00-\x08\x0e-\x1f\x7f]", data)
+    return None if bad is None else f"{path}: not a DBC file (binary data at byte {bad.start()})"
 
 
 class CycleTimeError(ValueError):

@@ -40,4 +40,8 @@ def open_bus(args: argparse.Namespace, error: type[Exception], **kwargs) -> can.
         cause = exc.__cause__ if isinstance(exc, argparse.ArgumentError) and exc.__cause__ \
             else exc
         where = " ".join(str(v) for v in (interface, channel) if v)
-        raise error(f"cannot open CAN bus {where or '(none configured)'}: {cause}") from exc
+        if not where:  # python-can's own message names neither the options nor the files
+            raise error("cannot open CAN bus: none configured (give -i INTERFACE -c CHANNEL, "
+                        "e.g. -i socketcan -c vcan0, or set CAN_INTERFACE and CAN_CHANNEL, "
+                        f"or write them in ~/.canrc's [default]): {cause}") from exc
+        raise error(f"cannot open CAN bus {where}: {cause}") from exc

@@ -240,6 +240,60 @@ def choose_cpu(cpu: int | None, allowed: Iterable[int]) -> int:
     return cpu
 
 
+#: ``gateway demo --mode auto``: a probe's share of late cycles above which the machine
+#: does not hold the period and the demo's plant runs in lockstep (with half the period
+#: of CPU a cycle, a quiet 2-core VM here: 0-0.8 %; beside two CPU hogs: 66-96 %).
+PROBE_LATE_SHARE = 0.02
+
+
+@dataclass(frozen=True)
+class DeadlineProbe:
+    """What :func:`probe_deadlines` found: cycles run, those that started more than one
+    period late, the latest start (s)."""
+
+    cycles: int
+    late: int
+    latest_s: float
+
+    @property
+    def late_share(self) -> float:
+        return self.late / self.cycles if self.cycles else 0.0
+
+    @property
+    def holds(self) -> bool:
+        """Whether the machine holds the period (at most :data:`PROBE_LATE_SHARE`)."""
+        return self.late_share <= PROBE_LATE_SHARE
+
+
+def probe_deadlines(period_s: float, duration_s: float, work_s: float,
+                    clock=None, sleep=None) -> DeadlineProbe:
+    """Run ``duration_s`` of a loop's pattern on this thread: sleep to each period's
+    absolute deadline, then spin ``work_s`` of CPU (a cycle's compute); count the
+    cycles that start more than one period after their deadline, as a loop's deadline
+    misses. What a machine shared with other work gives a loop, before one is run on
+    it (``gateway demo --mode auto``). ``clock`` and ``sleep``: ``time.monotonic`` and
+    ``time.sleep`` unless given."""
+    import time
+
+    clock = clock or time.monotonic
+    sleep = sleep or time.sleep
+    start = clock()
+    n = max(1, int(duration_s / period_s))
+    late, latest = 0, 0.0
+    for k in range(1, n + 1):
+        due = start + k * period_s
+        now = clock()
+        if due > now:
+            sleep(due - now)
+        behind = clock() - due
+        latest = max(latest, behind)
+        late += behind > period_s
+        spin_until = clock() + work_s
+        while clock() < spin_until:
+            pass
+    return DeadlineProbe(n, late, latest)
+
+
 @contextmanager
 def pinned(cpu: int) -> Iterator[int]:
     """Run the calling thread on ``cpu`` alone while inside, so that every thread it

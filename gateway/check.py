@@ -43,15 +43,9 @@ from hydraulic_hil_dbc import cycle_time_s, e2e, j1939
 from hydraulic_hil_dbc.wire import PlannedLoad, PlannedMessage, message_bits, planned_load
 
 from .codec import decode_columns
-from .timing import TIMEOUT_CYCLES
-
-CYCLE_TOLERANCE = 0.10  # a message's mean cycle within 10 % of the DBC's
-#: A needed message's p99 jitter (of ``|period - cycle|``) at most this fraction of its
-#: cycle: the gateway takes a sample whose two frames arrive more than half a period
-#: apart as late, so a bus that jitters more loses samples although its mean holds.
-JITTER_LIMIT = 0.5
-# A needed message's largest gap is at most TIMEOUT_CYCLES (gateway.timing) cycles: the
-# gateway's staleness timeout, past which it would go to its safe state.
+# A needed message's largest gap is at most TIMEOUT_CYCLES cycles: the gateway's
+# staleness timeout, past which it would go to its safe state.
+from .config import CYCLE_TOLERANCE, JITTER_LIMIT, TIMEOUT_CYCLES
 #: The DBC node that is the gateway (every DBC of the project names it so): on a J1939
 #: DBC without a device profile, what it reads is what the check needs
 #: (:func:`j1939_inputs`).

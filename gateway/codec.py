@@ -12,41 +12,26 @@ one is refused when it is loaded. Decoding is pure: bytes in, a frozen record or
 from __future__ import annotations
 
 import math
-import os
 import struct
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Callable
+from typing import Any, Callable
 
 import cantools
 import numpy as np
 from numba import njit, typeof
 
-from hydraulic_hil_dbc import DBC_DIR, cycle_time_s, no_cycle_time, read_dbc, signal_problem
+from hydraulic_hil_dbc import cycle_time_s, signal_problem
 from hydraulic_hil_dbc import e2e, j1939
 from hydraulic_hil_dbc.profile import SETPOINTS
 from hydraulic_hil_dbc.values import CommandMode, PARAMETER_NAMES, ValveState
 
 from .config import ConfigError, GatewayError
+from .profile import (DEFAULT_DBC, PROJECT_MESSAGES, DeviceProfile,  # noqa: F401  (DEFAULT_DBC,
+                      SignalMap, default_profile, load_dbc, load_profile,  # load_dbc: the
+                      raw_range)  # callers' names for them)
 
-if TYPE_CHECKING:
-    from .profile import DeviceProfile, SignalMap
-
-#: The project's DBC; ``HIL_DBC`` in the environment or ``--dbc`` overrides it.
-DEFAULT_DBC = DBC_DIR / "hydraulic_hil.dbc"
-
-_NEEDED = {  # after each message's E2E CRC and counter (dbc/e2e.py names them)
-    "ValveCommand": ("CommandMode", "Command", "SourceCounter"),
-    "Encoder": ("VelocityValid", "Angle", "Velocity"),
-    "Pressures": ("PressureA", "PressureB", "PressureSupply"),
-    "ValveStatus": ("State", "Lockstep", "SpoolPosition", "CommandsMissed",
-                    "CommandsInvalid"),
-    "GatewayStatus": ("GatewayMode", "FaultFlags", "SafeStateEntries", "DeadlineMisses",
-                      "ComputeTimeMax"),
-    "ParameterEstimate": ("EstimateIndex", *(f"Estimate_{n}" for n in PARAMETER_NAMES)),
-    "PlantTruth": ("TruthIndex", *(f"True_{n}" for n in PARAMETER_NAMES)),
-}
-_STATUS_SIGNALS = _NEEDED["GatewayStatus"]
+_STATUS_SIGNALS = PROJECT_MESSAGES["GatewayStatus"]
 _FLOAT32 = struct.Struct("<f")
 
 
@@ -361,49 +346,6 @@ class PackedSignals:
         return self._frame.tobytes()
 
 
-def load_dbc(path: str | Path | None = None, device_messages: bool = True,
-             strict: bool = True) -> cantools.database.can.Database:
-    """Load the DBC and check it has every message and signal we use.
-
-    With ``device_messages`` (the project's own profile) the DBC must have every message
-    of the project's; without (a device profile maps the devices' messages and checks
-    them itself) each of them is optional, and checked when present: the gateway's own
-    diagnostics (GatewayStatus, ParameterEstimate) go out when the DBC has them.
-    ``strict``: cantools' strict mode over the whole file (the project's DBCs); a device
-    profile loads its machine's DBC without and checks the messages it maps
-    (:func:`gateway.profile.profile_from_dict`).
-
-    Raises
-    ------
-    ConfigError
-        Naming the file and the missing message or signal.
-    """
-    path = Path(path or os.environ.get("HIL_DBC") or DEFAULT_DBC)
-    return check_messages(read_dbc(path, ConfigError, strict), path, device_messages)
-
-
-def check_messages(db: cantools.database.can.Database, path: str | Path,
-                   device_messages: bool = False) -> cantools.database.can.Database:
-    """:func:`load_dbc`'s check of the project's messages in ``db`` (read from
-    ``path``): all of them with ``device_messages``, else each where present."""
-    present = {m.name for m in db.messages}
-    for name, signals in _NEEDED.items():
-        if name not in present:
-            if device_messages:
-                raise ConfigError(f"{path}: DBC has no message {name!r}")
-            continue
-        msg = db.get_message_by_name(name)
-        have = {s.name for s in msg.signals}
-        for sig in (e2e.crc_signal(name), e2e.counter_signal(name), *signals):
-            if sig not in have:
-                raise ConfigError(f"{path}: message {name} has no signal {sig!r}")
-        if msg.length != 8:
-            raise ConfigError(f"{path}: message {name} must be 8 bytes long")
-        if not cycle_time_s(msg):
-            raise ConfigError(f"{path}: message {name} {no_cycle_time(msg)}")
-    return db
-
-
 @dataclass(frozen=True)
 class EncoderFrame:
     counter: int
@@ -525,7 +467,6 @@ class GatewayCodec:
         by :func:`read_frame` and :func:`write_frame` where they apply; False keeps
         them on the Python path (:class:`FrameLayout`), which gives the same bytes and
         values (``tests/test_codec.py`` holds them equal on a recorded run)."""
-        from .profile import default_profile, raw_range
 
         self.db = db
         self.compiled = compiled
@@ -1107,7 +1048,6 @@ def open_codec(profile: str | Path | None = None, dbc: str | Path | None = None)
         The profile or the DBC cannot be read or does not check.
     """
     if profile:
-        from .profile import load_profile
 
         p = load_profile(profile, dbc)
         return GatewayCodec(p.db, p)

@@ -17,6 +17,28 @@ from hydraulic_hil_dbc import toml_tables
 from hydraulic_hil_dbc.values import PARAMETER_NAMES
 
 PRESET_DIR = Path(__file__).with_name("presets")
+#: The controllers by name, each as ``module:class`` (the command line names them without
+#: importing them; :func:`gateway.cycle.controller_class` imports one). A controller
+#: takes ``(cfg, actuator)`` and has ``name``, ``theta``, ``spool``,
+#: ``step(ref, x, periods) -> ControlOutput``, ``observe(x)``, ``applied(u)`` and
+#: ``restart()``; DIARC also ``estimator`` and ``replay(x)`` (offline analysis), and
+#: the compiled kernel serves it alone.
+CONTROLLERS = {"diarc": "gateway.controller:Diarc", "darc": "gateway.controller:Darc",
+               "pid": "gateway.pid:Pid"}
+#: The plant ``gateway simulate`` closes the loop on, as ``module:callable``: the
+#: emulator's, loaded by name (the gateway never imports the plant model).
+DEFAULT_PLANT = "plant_emulator.sensors:make_plant"
+#: A message is stale after this many of its cycle times without a frame (``gateway run
+#: --timeout-cycles``; the pre-flight check's largest gap, the log replay's, the
+#: monitor's too).
+TIMEOUT_CYCLES = 10.0
+#: ``gateway check``: a needed message's mean cycle within this fraction of the DBC's.
+CYCLE_TOLERANCE = 0.10
+#: ``gateway check``: a needed message's p99 jitter (of ``|period - cycle|``) at most
+#: this fraction of its cycle: the gateway takes a sample whose two frames arrive more
+#: than half a period apart as late, so a bus that jitters more loses samples although
+#: its mean holds.
+JITTER_LIMIT = 0.5
 
 # The names of the parameter vector (hydraulic_hil_dbc.values.Parameter): the paper's
 # (eq. 8) with the gravity torque amplitude ``G0`` (``G(q) = G0 cos q``, N m) after
@@ -404,7 +426,9 @@ def load_config(path_or_preset: str | Path = "default") -> GatewayConfig:
     if not path.suffix and not path.exists():
         path = PRESET_DIR / f"{path_or_preset}.toml"
         if not path.exists():
-            raise ConfigError(f"unknown configuration preset {str(path_or_preset)!r}")
+            presets = ", ".join(sorted(p.stem for p in PRESET_DIR.glob("*.toml")))
+            raise ConfigError(f"unknown configuration preset {str(path_or_preset)!r} "
+                              f"(presets: {presets}; or a TOML file's path)")
     data = read_toml(path)
     return config_from_dict(data, str(path.name if path.parent == PRESET_DIR else path))
 

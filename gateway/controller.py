@@ -235,7 +235,28 @@ class BacksteppingLaw:
         return ControlOutput(res[0], res[1], res[2], res[3], res[4])
 
 
-class Diarc:
+class SpoolFollower:
+    """The controller protocol's parts that only keep the spool model following the
+    valve (``spool``, ``_u_held``): a controller that learns nothing between its steps
+    (DARC, :class:`gateway.pid.Pid`) takes them as they are."""
+
+    spool: SpoolModel
+    _u_held: float
+
+    def observe(self, x: StateEstimate) -> None:
+        """A sample while not in control (safe state): the spool model follows the valve."""
+        self.spool.advance(self._u_held)
+
+    def applied(self, command_v: float) -> None:
+        """The command actually held on the valve: the spool model's input."""
+        self._u_held = command_v
+
+    def restart(self) -> None:
+        """After a long gap: the spool is taken to have settled at the command held."""
+        self.spool.settle(self._u_held)
+
+
+class Diarc(SpoolFollower):
     """Direct/indirect ARC: indirect ``theta_hat`` plus fast dynamic compensation."""
 
     name = "diarc"
@@ -313,10 +334,6 @@ class Diarc:
         """A sample while not in control (safe state): keep the estimator's filters fed."""
         self._update(x)
 
-    def applied(self, command_v: float) -> None:
-        """The command actually held on the valve (the safe state may override ours)."""
-        self._u_held = command_v
-
     def restart(self) -> None:
         """After a long gap in the samples: the estimator's filters start again, and the
         spool is taken to have settled at the command held."""
@@ -324,7 +341,7 @@ class Diarc:
         self.spool.settle(self._u_held)
 
 
-class Darc:
+class Darc(SpoolFollower):
     """Direct ARC baseline: ``theta_hat`` adapted from the tracking errors z2, z3."""
 
     name = "darc"
@@ -360,18 +377,3 @@ class Darc:
         self._u_held = u
         return out if u == out.command_v else ControlOutput(
             u, out.z1_rad, out.z2_rad_s, out.z3_n, out.model_accel_rad_s2)
-
-    def observe(self, x: StateEstimate) -> None:
-        """DARC learns only from tracking errors; the spool model follows the valve."""
-        self.spool.advance(self._u_held)
-
-    def applied(self, command_v: float) -> None:
-        """The command actually held on the valve: the spool model's input."""
-        self._u_held = command_v
-
-    def restart(self) -> None:
-        """After a long gap: the spool is taken to have settled at the command held."""
-        self.spool.settle(self._u_held)
-
-
-CONTROLLERS = {"diarc": Diarc, "darc": Darc}

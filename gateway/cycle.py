@@ -27,18 +27,20 @@ What went out to the valve is booked by the caller (:meth:`ControlCycle.sent`, a
 
 from __future__ import annotations
 
+import importlib
 from dataclasses import replace
 from typing import Callable, NamedTuple
 
 from hydraulic_hil_dbc.values import CommandMode, GatewayMode
 
 from .actuator import Actuator
-from .config import GatewayConfig, tuning
-from .controller import CONTROLLERS, StateEstimate
+from .config import CONTROLLERS, GatewayConfig, tuning
+from .controller import StateEstimate
 from .measurement import Measurement, SampleFeed, StateObserver
 from .supervision import CommandLimits, PressureSteps, SampleChecks, Supervisor, suspect_free
 from .timing import MAX_DELTA_COUNTER
-from .trajectory import (SEPTIC_PEAK_SLOPE, Limits, Reference, ReferenceSpec, Streamed,
+from .trajectory import (SEPTIC_PEAK_SLOPE, Limits, Reference, ReferenceKind,
+                         ReferenceSpec, Streamed,
                          make_reference, resume)
 
 #: Healthy samples in a row before the loop leaves a safe state (``gateway run
@@ -76,6 +78,12 @@ def reference_limits(cfg: GatewayConfig) -> Limits:
         cfg.estimator.theta_initial, s.command_limit_v, s.angle_min_rad, s.angle_max_rad)
     return Limits(MOVE_SPEED_SHARE * flow_limited_speed_rad_s(cfg),
                   MOVE_RESPONSE_SHARE * accel, MOVE_RESPONSE_SHARE * jerk)
+
+
+def controller_class(name: str) -> type:
+    """The class of the controller ``name`` (:data:`gateway.config.CONTROLLERS`)."""
+    module, cls = CONTROLLERS[name].split(":")
+    return getattr(importlib.import_module(module), cls)
 
 
 def flow_limited_speed_rad_s(cfg: GatewayConfig) -> float:
@@ -129,7 +137,7 @@ class ControlCycle:
     cfg : GatewayConfig
         The configuration; its ``[loop] period_s`` is the sample period ``T`` (s).
     controller : str
-        A name of :data:`gateway.controller.CONTROLLERS` (``diarc``, ``darc``).
+        A name of :data:`gateway.config.CONTROLLERS` (``diarc``, ``darc``, ``pid``).
     recover_cycles : int
         Healthy samples in a row before leaving a safe state.
     as_sent : callable, optional
@@ -147,7 +155,7 @@ class ControlCycle:
         self.cfg = cfg
         self.period_s = cfg.loop.period_s
         self.actuator = Actuator(cfg.actuator)
-        self.controller = CONTROLLERS[controller](cfg, self.actuator)
+        self.controller = controller_class(controller)(cfg, self.actuator)
         self.observer = StateObserver(tuning(cfg).observer_hz, self.period_s)
         self.feed = SampleFeed(self.observer, self.controller, MAX_DELTA_COUNTER)
         #: The reference followed (:func:`~gateway.trajectory.make_reference`).
@@ -161,6 +169,12 @@ class ControlCycle:
         self.pressure = PressureSteps(cfg.supervision, self.period_s,
                                       cfg.safety.command_limit_v)
         self._as_sent = as_sent
+        # The compiled functions a sample's Python path calls, compiled or loaded now,
+        # not in the loop (the estimator's, by the estimator).
+        self.pressure.prepare(self.actuator.constants)
+        if self.trajectory.kind in (ReferenceKind.POINT_TO_POINT, ReferenceKind.SINE):
+            self.trajectory.at(0.0)  # (a pure function of time)
+        resume(lambda tau_s: Reference(0.0, 0.0, 0.0, 0.0), 0.0, 0.0, 1.0, 0.5)
         #: The last command that went out to the valve (V): the stuck-angle check's.
         self.last_command_v = 0.0
         self._accel = 0.0  # the model's acceleration at the last sample (rad/s^2)

@@ -4,7 +4,7 @@ It listens only (it never sends a frame): it decodes every frame through the gat
 codec (:mod:`gateway.codec`, the DBC and the device profile), and shows the gateway's
 mode and fault flags (GatewayStatus), its online estimates against the plant's truth
 (ParameterEstimate vs PlantTruth, by index), its counters and loop timing, each
-message's rate and age (stale after ``STALE_CYCLES`` cycle times, missing when never
+message's rate and age (stale after ``TIMEOUT_CYCLES`` cycle times, missing when never
 heard), and rolling plots of the joint angle and of the valve's following error.
 
 The DBC carries no reference angle (the gateway's trajectory is its own and pauses in
@@ -19,11 +19,7 @@ out); :class:`Feed` reads a bus or replays a log on a background thread into it;
 
 from __future__ import annotations
 
-import argparse
-import json
 import math
-import os
-import sys
 import threading
 import time
 from collections import Counter, deque
@@ -40,16 +36,12 @@ from hydraulic_hil_dbc.values import (EVENT_FLAGS, PARAMETER_NAMES, CommandMode,
 from .codec import (CommandFrame, EncoderFrame, EstimateFrame, FrameError, GatewayCodec,
                     GatewayStatusFrame, PressureFrame, StopRequestFrame, TruthFrame,
                     ValveStatusFrame)
-from .config import GatewayError
+from .config import TIMEOUT_CYCLES, GatewayError
 
-STALE_CYCLES = 10.0  # a message is stale after this many cycle times (gateway run's default)
 RATE_WINDOW_S = 1.0  # rates are frames over the last second
 PLOT_WINDOW_S = 10.0  # the plots show the last 10 s
 PLOT_POINTS = 240  # ... in at most this many points
 LATENCY_WINDOW = 1000  # sample-to-command latencies kept for the percentiles
-NICE = 10  # the monitor's CPU priority below the loop's, when both share a machine
-#: The fastest screen refresh (Hz): a terminal shows no more, and each refresh costs CPU.
-MAX_REFRESH_HZ = 60.0
 REPLAY_MAX_GAP_S = 5.0  # a longer pause in a replayed log is cut to this
 SPARK = "▁▂▃▄▅▆▇█"
 
@@ -65,7 +57,7 @@ def _lower(kind: type, value: int | None) -> str | None:
 @dataclass(frozen=True)
 class MessageView:
     """One DBC message as the monitor hears it. ``state``: ``ok``, ``stale`` (nothing for
-    ``STALE_CYCLES`` cycle times), ``missing`` (never heard) or ``event`` (not cyclic)."""
+    ``TIMEOUT_CYCLES`` cycle times), ``missing`` (never heard) or ``event`` (not cyclic)."""
 
     name: str
     frame_id: int
@@ -203,7 +195,7 @@ class MonitorState:
     frames' time base. Not thread-safe: :class:`Feed` holds a lock around it.
     """
 
-    def __init__(self, codec: GatewayCodec, stale_cycles: float = STALE_CYCLES,
+    def __init__(self, codec: GatewayCodec, stale_cycles: float = TIMEOUT_CYCLES,
                  plot_window_s: float = PLOT_WINDOW_S, plot_points: int = PLOT_POINTS) -> None:
         self.codec = codec
         self.stale_cycles = stale_cycles
@@ -451,7 +443,7 @@ class Feed:
             self._end = last
 
 
-def _check_log(path: str) -> None:
+def check_log(path: str) -> None:
     """A log to replay must exist and be of a format python-can reads."""
     if not Path(path).is_file():
         raise GatewayError(f"no such log file: {path}")
@@ -592,128 +584,3 @@ def format_snapshot(s: Snapshot, source: str = "", plot_width: int = 60) -> str:
         lines.append(plot_label(label, values, unit))
         lines.append("  " + sparkline(values, plot_width))
     return "\n".join(lines)
-
-
-# -- command line ---------------------------------------------------------------------
-def add_parser(subparsers: Any) -> argparse.ArgumentParser:
-    """Add ``gateway monitor`` to the ``gateway`` command's subparsers."""
-    import can.cli
-
-    from .cli import _add_profile_argument
-
-    p = subparsers.add_parser(
-        "monitor", help="live terminal view of a running loop (listens only)",
-        description="Listen to the bus (sending nothing) and show the running loop: the "
-                    "gateway's mode and fault flags, its estimates against the plant's "
-                    "truth, its counters and sample-to-command latency, each message's "
-                    "rate and age, and plots of the angle and the valve's following "
-                    "error. q or Ctrl-C quits. Exit 0; 1 with --once when no frame was "
-                    "heard; 2 on a usage or bus error.")
-    can.cli.add_bus_arguments(p)
-    p.add_argument("--dbc", default=None, help="DBC file (default: the project's)")
-    _add_profile_argument(p)
-    p.add_argument("--replay", metavar="LOG", default=None,
-                   help="drive the view from a python-can log (.blf .asc .log .csv ...) at "
-                        "its recorded pace instead of a bus")
-    p.add_argument("--speed", type=float, default=1.0,
-                   help="replay at this many times the recorded pace (default 1)")
-    p.add_argument("--once", action="store_true",
-                   help="no live view: print one plain-text snapshot after --duration "
-                        "seconds (or at the end of a replay) and exit")
-    p.add_argument("--duration", type=float, default=None, metavar="S",
-                   help="with --once, seconds before the snapshot (default 2); without, "
-                        "the live view ends after S seconds")
-    p.add_argument("--json", metavar="FILE", help="with --once, also write the snapshot as JSON")
-    p.add_argument("--refresh", type=float, default=12.5, metavar="HZ",
-                   help=f"screen refreshes per second (default 12.5, at most "
-                        f"{MAX_REFRESH_HZ:g})")
-    p.add_argument("--stale-cycles", type=float, default=STALE_CYCLES, metavar="N",
-                   help="a message is stale after N of its cycle times without a frame "
-                        f"(default {STALE_CYCLES:g})")
-    p.add_argument("--nice", type=int, default=NICE, metavar="N",
-                   help="lower the monitor's CPU priority by N, 0..19 (default "
-                        "%(default)s; 0 keeps it): on the loop's machine the loop goes first")
-    p.set_defaults(func=main)
-    return p
-
-
-def _check_args(args: argparse.Namespace) -> None:
-    from .cli import _check_seconds
-
-    def positive(name: str, v: float, most: float) -> None:
-        if not (math.isfinite(v) and v > 0):
-            raise GatewayError(f"--{name} must be a positive number, got {v}")
-        if v > most:
-            raise GatewayError(f"--{name} must be at most {most:g}, got {v:g}")
-
-    _check_seconds("--duration", args.duration)
-    positive("speed", args.speed, 1e6)
-    positive("refresh", args.refresh, MAX_REFRESH_HZ)
-    positive("stale-cycles", args.stale_cycles, 1e6)
-    if not 0 <= args.nice <= 19:
-        raise GatewayError(f"--nice must be 0..19 (a lower priority only), got {args.nice}")
-    if args.replay and getattr(args, "interface", None):
-        raise GatewayError("--replay reads a log: give no bus (-i/-c) with it")
-    if args.json and not args.once:
-        raise GatewayError("--json needs --once")
-
-
-def source_label(args: argparse.Namespace, short: bool = False) -> str:
-    if args.replay:
-        name = Path(args.replay).name if short else args.replay
-        return f"replay {name}" + (f" x{args.speed:g}" if args.speed != 1 else "")
-    where = " ".join(str(v) for v in (getattr(args, "interface", None),
-                                      getattr(args, "channel", None)) if v)
-    return f"bus {where}" if where else "bus"
-
-
-def main(args: argparse.Namespace) -> int:
-    """``gateway monitor``."""
-    from .cli import _codec, open_bus
-
-    _check_args(args)
-    if args.nice > 0:
-        try:
-            os.nice(args.nice)
-        except OSError:  # not allowed here: run at the priority given
-            pass
-    codec = _codec(args)
-    state = MonitorState(codec, stale_cycles=args.stale_cycles)
-    run_app = None
-    if not args.once:
-        if not (sys.stdin.isatty() and sys.__stderr__.isatty()):  # Textual draws on stderr
-            raise GatewayError("the live view needs a terminal: use --once for a text snapshot")
-        try:
-            from .monitor_app import run_app
-        except ImportError as exc:
-            raise GatewayError(f"the live view needs Textual ({exc}): pip install "
-                               "'hydraulic-hil[monitor]', or use --once") from exc
-    if args.replay:
-        _check_log(args.replay)
-    bus = None if args.replay else open_bus(args)
-    feed = Feed(state, bus=bus, replay=args.replay, speed=args.speed)
-    try:
-        feed.start()
-        if run_app is not None:
-            run_app(feed, source_label(args, short=True), args.refresh, args.duration)
-            return 0
-        wait_s = 2.0 if args.duration is None else args.duration
-        end = time.monotonic() + wait_s
-        print(f"gateway monitor: listening to the {source_label(args)} for {wait_s:g} s",
-              file=sys.stderr, flush=True)  # started: for a script that starts the loop now
-        while time.monotonic() < end and not feed.done.wait(0.05):
-            pass
-        snap = feed.snapshot()
-    finally:
-        feed.stop()
-        if bus is not None:
-            bus.shutdown()
-    print(format_snapshot(snap, source_label(args)))
-    if feed.error:
-        print(f"error: {feed.error}", file=sys.stderr)
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(snap.as_dict(), indent=2) + "\n")
-    if feed.error and not snap.frames:
-        raise GatewayError(feed.error)
-    return 0 if snap.frames else 1

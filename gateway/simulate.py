@@ -27,13 +27,11 @@ import numpy as np
 
 from hydraulic_hil_dbc.values import PARAMETER_NAMES
 
-from .config import ConfigError, GatewayConfig
-from .controller import CONTROLLERS
+from .config import CONTROLLERS, DEFAULT_PLANT, ConfigError, GatewayConfig
 from .cycle import ControlCycle
 from .trajectory import ReferenceSpec
 from .measurement import Measurement
 
-DEFAULT_PLANT = "plant_emulator.sensors:make_plant"
 #: Where the start-up ends (s): the first move, with the estimates still far off and the
 #: ramp-in of the command; reports give the largest error over the run and after this.
 STARTUP_S = 2.0

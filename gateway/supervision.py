@@ -248,6 +248,12 @@ PRESSURE_ZERO_SIGMAS = 3.0
 #: regularisation make the openings disagree more than a drift does (-0.018 V at 1.3 V
 #: against +-0.002 V mid-move on the realistic boom).
 PRESSURE_DRIFT_SPOOL_SHARE = 0.2
+#: The drift check judges only samples whose chambers' compressibility flow, ``(V/beta)
+#: dp``, is at most this share of their displacement flow, ``dV``, on both sides: where
+#: the pressures swing (a limit cycle, a hard stop) the estimate of ``1/beta`` carries
+#: the openings, and an estimate off by a third (DARC's, at its bound) read as drifts of
+#: 0.1-0.3 MPa on the realistic boom in 3 of 10 seeds of DARC's limit cycle.
+PRESSURE_DRIFT_COMPRESSION_SHARE = 0.5
 #: The time constant of the drift check's running means, over the moving samples (s).
 PRESSURE_DRIFT_WINDOW_S = 0.5
 #: Which side drifted is taken only where the two directions say so clearly: the
@@ -315,11 +321,17 @@ def pressure_step(pc, act, p1, p2, q, spool_v, inv_beta, supply_pa,
     t = pc[PC_T]
     r1, r2 = chamber_roots(act, spool_v >= 0.0, pc[PC_P1], pc[PC_P2], supply_pa)
     kq = act[_KQ]
-    xv1 = (v1 * inv_beta * (p1 - pc[PC_P1]) + (v1 - pc[PC_V1])) / (t * kq * r1)
-    xv2 = (-v2 * inv_beta * (p2 - pc[PC_P2]) - (v2 - pc[PC_V2])) / (t * kq * r2)
+    c1, c2 = v1 * inv_beta * (p1 - pc[PC_P1]), v2 * inv_beta * (p2 - pc[PC_P2])
+    m1, m2 = v1 - pc[PC_V1], v2 - pc[PC_V2]
+    xv1 = (c1 + m1) / (t * kq * r1)
+    xv2 = (-c2 - m2) / (t * kq * r2)
     d = xv1 - xv2
+    # The spool the drift check judges by; 0 (not judged) where compressibility carries
+    # the flows (PRESSURE_DRIFT_COMPRESSION_SHARE).
+    share = PRESSURE_DRIFT_COMPRESSION_SHARE
+    steady = abs(c1) <= share * abs(m1) and abs(c2) <= share * abs(m2)
     pc[PC_X1], pc[PC_X2], pc[PC_R1SQ], pc[PC_R2SQ], pc[PC_SPOOL] = xv1, xv2, r1 * r1, \
-        r2 * r2, spool_v
+        r2 * r2, spool_v if steady else 0.0
     if pc[PC_SEEN] < pc[PC_WARMUP] or d * d <= pc[PC_SIGMAS] ** 2 * pc[PC_VAR]:
         return 0, p1, p2, d, 0.0, v1, v2
     a = abs(xv1 - spool_v) >= abs(xv2 - spool_v)
@@ -351,7 +363,9 @@ def pressure_drift(pc, d):  # pragma: no cover - compiled
     ``dp`` the edge's pressure drop (``r1^2``, ``r2^2``), so ``d`` moves by ``h delta``
     with ``h = |xv| / (2 dp)``, of the same sign for either side and either direction
     of the spool (a reading too high on A or on B makes ``d`` positive). On a sample
-    whose modelled spool opens at least ``PC_DR_SPOOL_MIN`` the running means (time
+    whose modelled spool opens at least ``PC_DR_SPOOL_MIN``, and whose flows are more
+    the cylinder's displacement than the oil's compressibility
+    (:data:`PRESSURE_DRIFT_COMPRESSION_SHARE`), the running means (time
     constant :data:`PRESSURE_DRIFT_WINDOW_S` of moving samples) of ``d`` and of ``hA``,
     ``hB`` say the drift, ``mean d / mean h`` of the side (the 0.5 MPa that the
     difference of readings cannot see is 0.27 V of ``d`` on the realistic boom
@@ -529,6 +543,18 @@ class PressureSteps:
         pressure_book(self.pc, which, p1_pa, p2_pa, p1, p2, d, var, v1, v2, supply_pa,
                       angle_unchanged)
         return STEPPED[which], p1, p2
+
+    def prepare(self, act: np.ndarray) -> None:
+        """Compile (or load from numba's cache) now, not in the loop's first sample, what
+        :meth:`check` and :func:`suspect_free` run, on a scratch copy of the state (a
+        compile in the loop stalled a realtime run's first second by 0.8 s). ``act``:
+        :attr:`gateway.actuator.Actuator.constants`."""
+        pc = self.pc.copy()
+        for _ in range(2):  # the second with a last reading
+            which, p1, p2, d, var, v1, v2 = pressure_step(pc, act, 1e7, 5e6, 0.0, 0.0,
+                                                          1e-9, 2e7, 1)
+            pressure_book(pc, which, 1e7, 5e6, p1, p2, d, var, v1, v2, 2e7, 0)
+        suspect_free(pc, 0)
 
     def gap(self) -> None:
         """A sample not judged (implausible): the next one has no last reading."""

@@ -50,13 +50,10 @@ serves a sweep that needs neither.
 
 from __future__ import annotations
 
-import argparse
 import copy
 import inspect
 import itertools
-import json
 import math
-import sys
 import time
 from dataclasses import dataclass, field, fields, replace
 from pathlib import Path
@@ -64,9 +61,8 @@ from typing import Any, Callable, Iterable, Mapping, Sequence, get_type_hints
 
 import numpy as np
 
-from .config import PRESET_DIR, ConfigError, GatewayConfig, GatewayError, config_for_machine, \
+from .config import CONTROLLERS, PRESET_DIR, ConfigError, GatewayConfig, GatewayError, config_for_machine, \
     config_from_dict, read_toml
-from .controller import CONTROLLERS
 from .parallel import parallel_map
 from .simulate import DEFAULT_PLANT, load_plant_factory, simulate
 
@@ -945,58 +941,3 @@ def _profile(xs: np.ndarray, ys: np.ndarray) -> tuple[np.ndarray, np.ndarray, np
 
 
 # -- command line -------------------------------------------------------------------
-def add_parser(subparsers: Any) -> argparse.ArgumentParser:
-    """Add ``gateway sweep`` to the ``gateway`` command's subparsers."""
-    p = subparsers.add_parser(
-        "sweep", help="robustness study: many closed-loop simulations from a spec",
-        description="Run the closed loop (as `gateway simulate`) on every point of a "
-                    "sweep spec (TOML: a grid and/or random draws over plant and gateway "
-                    "configuration keys, seeds, sensing and controllers; see "
-                    "gateway/sweeps/), and print the median and worst per controller and "
-                    "case. Exit 0 when every point ran, 1 when some failed (rows with "
-                    "their error), 2 on a bad spec.")
-    p.add_argument("spec", metavar="SPEC", help="sweep spec (TOML)")
-    p.add_argument("--jobs", type=int, default=1, metavar="N",
-                   help="points run in parallel in N processes (default 1)")
-    p.add_argument("--scheduler", default=None, metavar="ADDRESS",
-                   help="run on this Dask cluster (e.g. tcp://host:8786); the workers must "
-                        "have this package and see the spec's plant and scenario files")
-    p.add_argument("--json", metavar="FILE", help="write every row and the aggregate as JSON")
-    p.add_argument("--plot", metavar="FILE",
-                   help="write a figure (PNG, SVG, PDF): the error against each swept value")
-    p.add_argument("--duration", type=float, default=None, metavar="S",
-                   help="simulated seconds per point (default: the spec's duration_s)")
-    p.add_argument("--quiet", action="store_true", help="no progress bar and no table")
-    p.set_defaults(func=main)
-    return p
-
-
-def main(args: argparse.Namespace) -> int:
-    """``gateway sweep``: errors the user can fix raise :class:`GatewayError` (for
-    ``gateway``'s one-line ``error: ...`` and exit code 2)."""
-    spec = load_spec(args.spec)
-    if args.duration is not None:
-        spec = with_duration(spec, args.duration)
-    bar = None
-    if not args.quiet:
-        from .cli import _progress
-
-        bar = _progress(f"sweep {len(points(spec))} points")
-    result = run_sweep(spec, args.jobs, args.scheduler, bar)
-    if bar is not None:
-        bar(1.0)
-        sys.stderr.write("\n")
-    if result.rows and len(result.failed) == len(result.rows):
-        raise GatewayError(f"every point failed: {result.rows[0].error}")
-    if not args.quiet:
-        print(table(result))
-    if args.json:
-        Path(args.json).parent.mkdir(parents=True, exist_ok=True)
-        Path(args.json).write_text(json.dumps(to_json(result), indent=2) + "\n")
-    if args.plot:
-        plot(result, args.plot)
-    if result.failed:
-        print(f"error: {len(result.failed)} of {len(result.rows)} points failed",
-              file=sys.stderr)
-        return 1
-    return 0

@@ -21,6 +21,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from .config import TIMEOUT_CYCLES  # noqa: F401  (the node's, the replay's)
+
 
 #: How fast (s per s) the quickest read of a sample may drift up (LoopStats.on_read): a
 #: time stamp clock 1000 ppm off the host's still reads as no delay.
@@ -28,9 +30,6 @@ READ_FLOOR_DRIFT = 1e-3
 
 #: Largest alive-counter step still taken as "frames lost" rather than "out of order".
 MAX_DELTA_COUNTER = 7
-#: A message is stale after this many of its cycle times without a frame (``gateway run
-#: --timeout-cycles``; the pre-flight check's largest gap, the log replay's too).
-TIMEOUT_CYCLES = 10.0
 FRAME_OK, FRAME_LOST, FRAME_REPEAT, FRAME_OLD = "ok", "lost", "repeat", "old"
 
 

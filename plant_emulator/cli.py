@@ -10,7 +10,6 @@ import argparse
 import csv
 import math
 import os
-import re
 import signal
 import sys
 import threading
@@ -21,8 +20,9 @@ from typing import TYPE_CHECKING, Any, Sequence
 # Light imports only up here: python-can, numpy and the plant (numba) take seconds to
 # import and compile on a slow machine, and main() catches SIGINT/SIGTERM before them.
 try:  # Ctrl-C while these import: one line, not a traceback
-    from hydraulic_hil_dbc import realtime
+    from hydraulic_hil_dbc import binary_dbc_problem, one_line, realtime
 
+    from . import __version__
     from .params import PRESET_DIR, PlantEmulatorError, load_params
 except KeyboardInterrupt:
     sys.stderr.write("error: interrupted\n")
@@ -325,29 +325,54 @@ def _cmd_run(args: argparse.Namespace) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
-    import can.cli
-
+def build_parser(only: str | None = None) -> argparse.ArgumentParser:
+    """The ``plant-emulator`` parser: both subcommands with their arguments, or
+    (``only``, the one a command line names, ``""`` for none) that one's only, so that
+    ``--help`` imports no more than it shows (python-can's bus arguments for ``run``)."""
     presets = ", ".join(sorted(p.stem for p in PRESET_DIR.glob("*.toml")))
     parser = argparse.ArgumentParser(
         prog="plant-emulator",
-        description="Valve-controlled hydraulic boom joint: the plant side of the HIL rig.")
+        description="Valve-controlled hydraulic boom joint: the plant side of the HIL rig.",
+        epilog="gateway demo starts it for you; plant-emulator COMMAND --help for each "
+               "command's options and examples")
+    parser.add_argument("--version", action="version", version=f"%(prog)s {__version__}")
     parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
-    sub = parser.add_subparsers(dest="command", required=True)
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    examples = argparse.RawDescriptionHelpFormatter
     p = sub.add_parser("open-loop", help="run the plant alone on a valve command file",
                        description="Integrate the plant on a CSV of valve commands (t,u in "
                                    "s,V; u held until the next row) and write the state at "
-                                   "every row's time.")
-    p.add_argument("--input", required=True, help="CSV with columns t,u")
-    p.add_argument("--output", required=True,
-                   help="CSV with columns t,angle_rad,velocity_rad_s,p1_pa,p2_pa")
-    p.add_argument("--params", default="default",
-                   help=f"plant TOML file or preset name ({presets}; default: default)")
+                                   "every row's time.", formatter_class=examples,
+                       epilog="examples:\n  plant-emulator open-loop --input u.csv --output "
+                              "x.csv\n  plant-emulator open-loop --input u.csv --output x.csv "
+                              "--params realistic")
     p.set_defaults(func=_cmd_open_loop)
-
     r = sub.add_parser("run", help="impersonate the valve and cylinder on a CAN bus",
                        description="Answer valve commands and send sensor frames at their "
-                                   "DBC cycle times until SIGINT/SIGTERM or --duration.")
+                                   "DBC cycle times until SIGINT/SIGTERM or --duration; "
+                                   "where no -i/-c is given, python-can takes the bus from "
+                                   "CAN_INTERFACE and CAN_CHANNEL or ~/.canrc.",
+                       formatter_class=examples,
+                       epilog="examples:\n  plant-emulator run -i socketcan -c vcan0\n"
+                              "  plant-emulator run -i socketcan -c vcan0 --mode lockstep "
+                              "--params realistic --sensing realistic\n"
+                              "  plant-emulator run -i socketcan -c vcan0 --fault "
+                              "drift:pressure_a@5,value=2e4")
+    r.set_defaults(func=_cmd_run)
+    if only in (None, "open-loop"):
+        p.add_argument("--input", required=True, help="CSV with columns t,u")
+        p.add_argument("--output", required=True,
+                       help="CSV with columns t,angle_rad,velocity_rad_s,p1_pa,p2_pa")
+        p.add_argument("--params", default="default",
+                       help=f"plant TOML file or preset name ({presets}; default: default)")
+    if only in (None, "run"):
+        _run_arguments(r, presets)
+    return parser
+
+
+def _run_arguments(r: argparse.ArgumentParser, presets: str) -> None:
+    import can.cli
+
     can.cli.add_bus_arguments(r)
     for action in r._actions:  # python-can's -b/--bitrate: what the emulator makes of it
         if action.dest == "bitrate":
@@ -389,8 +414,6 @@ def build_parser() -> argparse.ArgumentParser:
                    help="one fault, e.g. drop:sensors@2-4,rate=0.2 or payload@2-6,value=1.58 "
                         "(repeatable)")
     realtime.add_arguments(r)
-    r.set_defaults(func=_cmd_run)
-    return parser
 
 
 def _check_inputs(args: argparse.Namespace) -> None:
@@ -405,22 +428,8 @@ def _check_inputs(args: argparse.Namespace) -> None:
                              "(create it first)")
     dbc = getattr(args, "dbc", None) or (os.environ.get("HIL_DBC") if hasattr(args, "dbc")
                                          else None)
-    if dbc:
-        try:
-            data = Path(dbc).read_bytes()
-        except OSError:
-            return  # the DBC loader names the file and the reason
-        bad = re.search(rb"[\x00-\x08\x0e-\x1f\x7f]", data)
-        if bad is not None:
-            raise InputError(f"{dbc}: not a DBC file (binary data at byte {bad.start()})")
-
-
-def _one_line(text: str) -> str:
-    """An error message as one line of printable text: whatever a parser quoted from a
-    bad file cannot spread over lines or reach the terminal as control codes."""
-    text = " ".join(part.strip() for part in text.splitlines() if part.strip())
-    return "".join(c if c.isprintable() else f"\\x{ord(c):02x}" if ord(c) < 256
-                   else f"\\u{ord(c):04x}" for c in text)
+    if dbc and (why := binary_dbc_problem(dbc)):
+        raise InputError(why)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -436,19 +445,23 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def _main(argv: Sequence[str] | None, signals: _Signals) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    argv = sys.argv[1:] if argv is None else list(argv)
+    # The subcommand: the first word that is no option (the top-level ones take no value).
+    args = build_parser(next((a for a in argv if not a.startswith("-")), "")).parse_args(argv)
     args.signals = signals
     if args.func is not _cmd_run:  # only run has a loop that a signal ends cleanly
         signals.restore()
     try:
         _check_inputs(args)
+        from hydraulic_hil_dbc import announce_compiles
+
+        announce_compiles(lambda line: print(line, file=sys.stderr, flush=True))
         signals.check()
         return args.func(args)
     except (PlantEmulatorError, OSError, ValueError) as exc:
         if args.debug:
             raise
-        print(f"error: {_one_line(str(exc))}", file=sys.stderr)
+        print(f"error: {one_line(str(exc))}", file=sys.stderr)
         return 2
     except Interrupted as exc:
         print(f"error: interrupted ({exc}) before the start", file=sys.stderr)

@@ -13,7 +13,8 @@ import pytest
 
 from hydraulic_hil_dbc.profile import ProfileError, load_profile
 from hydraulic_hil_dbc.values import FaultFlag
-from gateway.cli import main, send_setpoints
+from gateway.cli import main
+from gateway.commands import send_setpoints
 from gateway.codec import DEFAULT_DBC, CounterError, CrcError, GatewayCodec, LengthError, load_dbc
 from gateway.config import ConfigError, load_config
 from gateway.node import GatewayNode, GatewayOptions

@@ -207,7 +207,8 @@ def test_compiled_frames_read_and_write_as_the_python_path():
 
     import numpy as np
 
-    from gateway.codec import READ_CRC, READ_LENGTH, READ_OK, DBC_DIR, FrameLayout
+    from gateway.codec import READ_CRC, READ_LENGTH, READ_OK, FrameLayout
+    from hydraulic_hil_dbc import DBC_DIR
     from hydraulic_hil_dbc import e2e
     big = cantools.database.load_string(
         'VERSION ""\nBO_ 100 M: 8 X\n SG_ A : 7|12@0- (0.5,-3) [0|0] "" X\n'

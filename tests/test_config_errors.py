@@ -144,8 +144,8 @@ def test_gateway_bad_config_exits_2(tmp_path):
     bad.write_text(doc)
     r = _run("gateway", "simulate", "--config", str(bad), "--duration", "0.1")
     assert r.returncode == 2 and "kq1 must be > 0" in r.stderr and "Traceback" not in r.stderr
-    r = _run("gateway", "simulate", "--controller", "pid", "--duration", "0.1")
-    assert r.returncode == 2 and "unknown controller 'pid'" in r.stderr
+    r = _run("gateway", "simulate", "--controller", "mpc", "--duration", "0.1")
+    assert r.returncode == 2 and "unknown controller 'mpc'" in r.stderr
     r = _run("gateway", "simulate", "--sensing", "psychic", "--duration", "0.1")
     assert r.returncode == 2 and "unknown sensing model 'psychic'" in r.stderr
 
@@ -187,8 +187,8 @@ def test_gateway_run_rejects_bad_options_before_touching_the_bus(tmp_path):
     assert r.returncode == 2 and "cannot log to" in r.stderr
     r = _run("gateway", "run", "-i", "virtual", "-c", "x", "--duration", "-3")
     assert r.returncode == 2 and "--duration must be a positive" in r.stderr
-    r = _run("gateway", "run", "-i", "virtual", "-c", "x", "--controller", "pid")
-    assert r.returncode == 2 and "unknown controller 'pid'" in r.stderr
+    r = _run("gateway", "run", "-i", "virtual", "-c", "x", "--controller", "mpc")
+    assert r.returncode == 2 and "unknown controller 'mpc'" in r.stderr
     r = _run("gateway", "run", "-i", "virtual", "-c", "x", "--give-up", "-1")
     assert r.returncode == 2 and "--give-up must be >= 0" in r.stderr
 

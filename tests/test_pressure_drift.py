@@ -149,3 +149,20 @@ def test_over_the_bus_the_kernel_finds_it_and_the_node_names_it():
     assert v.cause is Cause.SENSOR_CORRECTED and "sensor_drifts.pressure_b 1" in v.line
     assert loop["safe_state_entries"] == 0
     rig.close()
+
+
+def test_a_limit_cycle_under_a_wrong_compressibility_is_no_drift():
+    """DARC on the realistic machine (seed 9) limit-cycles with 1/beta a third low: with
+    the pressures swinging, that error carries the openings, and read as drifts (0.1-0.3
+    MPa, three of them) it took the run from 0.034 to 0.19 rad. Only samples whose flows
+    are the displacement's are judged now: the run is as without the check."""
+    runs = []
+    for check in (True, False):
+        cfg = load_config("realistic")
+        if not check:
+            cfg = replace(cfg, supervision=replace(cfg.supervision, pressure_drift_min_pa=0.0))
+        runs.append(simulate(cfg, "darc", make_plant("realistic", 9, "realistic"), 20.0,
+                             "realistic"))
+    on, off = (r.tracking()["max_abs_error_rad"] for r in runs)
+    assert runs[1].tracking()["command_at_limit_share"] > 0.3  # the limit cycle, unchecked
+    assert on <= 1.2 * off

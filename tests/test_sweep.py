@@ -3,7 +3,6 @@ results from one process, a process pool and a Dask cluster, error rows, outputs
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 from dataclasses import replace
@@ -15,7 +14,6 @@ from gateway.config import ConfigError, GatewayError
 from gateway.sweep import (AGGREGATED, Point, Range, Row, SweepResult, aggregate, cases,
                            draws, load_spec, plant_kwargs, points, prepare, run_point,
                            run_sweep, spec_from_dict, table, to_json, with_duration)
-from gateway.sweep import add_parser
 from gateway.sweep import plot as plot_sweep
 
 SWEEPS = Path(__file__).resolve().parents[1] / "gateway" / "sweeps"
@@ -110,8 +108,9 @@ def test_spec_from_a_dict():
 
 def test_shipped_specs_parse():
     seeds = load_spec(SWEEPS / "seeds.toml")
-    assert len(points(seeds)) == 40 and seeds.seeds == tuple(range(10))
-    assert seeds.sensing == ("ideal", "realistic") and seeds.controllers == ("diarc", "darc")
+    assert len(points(seeds)) == 60 and seeds.seeds == tuple(range(10))
+    assert seeds.sensing == ("ideal", "realistic")
+    assert seeds.controllers == ("diarc", "darc", "pid")
     realistic = load_spec(SWEEPS / "realistic.toml")
     assert realistic.plant_params == "realistic" and len(points(realistic)) == 54
     from gateway.config import PRESET_DIR  # the gateway preset for that machine, if any
@@ -136,7 +135,7 @@ def test_shipped_specs_parse():
     ("[sweep]\nduration_s = 'long'\ncontrollers = ['diarc']\n", "duration_s must be a positive"),
     ("[sweep]\nduration_s = inf\ncontrollers = ['diarc']\n", "duration_s must be a positive"),
     ("[sweep]\nduration_s = true\ncontrollers = ['diarc']\n", "duration_s must be a positive"),
-    ("[sweep]\nduration_s = 1\ncontrollers = ['pid']\n", "unknown controller 'pid'"),
+    ("[sweep]\nduration_s = 1\ncontrollers = ['mpc']\n", "unknown controller 'mpc'"),
     ("[sweep]\nduration_s = 1\ncontrollers = []\n", "controllers must be a name or a non-empty"),
     ("[sweep]\nduration_s = 1\ncontrollers = ['darc', 'darc']\n", "controllers names one twice"),
     ("[sweep]\nduration_s = 1\ncontrollers = ['diarc']\nsensing = [1]\n",
@@ -439,23 +438,22 @@ sensing = ["ideal"]
 def test_shipped_seed_sweep_short(tmp_path):
     """seeds.toml cut to 2 s: ideal sensing has no noise, so its seeds agree."""
     result = run_sweep(with_duration(load_spec(SWEEPS / "seeds.toml"), 2.0), jobs=2)
-    assert len(result.rows) == 40 and not result.failed
-    for controller in ("diarc", "darc"):
+    assert len(result.rows) == 60 and not result.failed
+    for controller in ("diarc", "darc", "pid"):
         ideal = {r.max_abs_error_rad for r in result.rows
                  if r.sensing == "ideal" and r.controller == controller}
         noisy = {r.max_abs_error_rad for r in result.rows
                  if r.sensing == "realistic" and r.controller == controller}
         assert len(ideal) == 1 and len(noisy) == 10
-    assert [a.n for a in result.aggregates] == [10] * 4
+    assert [a.n for a in result.aggregates] == [10] * 6
 
 
 # -- outputs and the command line ----------------------------------------------------
 def _cli(argv: list[str]) -> int:
-    parser = argparse.ArgumentParser(prog="gateway")
-    parser.add_argument("--debug", action="store_true")
-    add_parser(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(argv)
-    return args.func(args)
+    from gateway.cli import build_parser
+    from gateway.commands import cmd_sweep
+
+    return cmd_sweep(build_parser("sweep").parse_args(argv))
 
 
 def test_cli_writes_table_json_and_plot(small, serial, tmp_path, capsys):
