@@ -7,14 +7,16 @@ adapted)::
 
     e = qd - q
     w_cmd = qd' + kp e + ki integral(e)                       velocity demand (rad/s)
-    F_g = (G0 cos q - d1n) / Jx                               the force that holds the load (N)
-    Q_L = Jx f1 w_cmd - c_F (FL - F_g)                        load flow (the law's units)
+    F_t = (I qd'' + G0 cos q - d1n) / Jx                     the force that holds the load
+                                                              and gives qd'' (N)
+    Q_L = Jx f1 w_cmd - c_F (FL - F_t)                        load flow (the law's units)
     u = the command the valve map gives Q_L (measured pressures), then the spool model
 
 ``Jx f1 w_cmd`` is the flow that moves the cylinder at ``w_cmd`` (velocity feed-forward
 through the valve map inverse, which the measured pressures load-compensate); the force
 term is the classic pressure feedback: it damps the oil column's resonance and, with
-``F_g``, holds gravity without the integrator having to (gravity feed-forward).
+``F_t``, holds gravity without the integrator having to (gravity feed-forward; the
+reference's inertial force with it, so that the feedback does not brake the moves).
 
 The tuning rule (:func:`pid_gains`): the oil column's natural frequency with the told
 inertia and stiffness, ``wh(q) = Jx sqrt(f1 / ((1/beta) I))`` (rad/s), at its lowest over
@@ -124,9 +126,9 @@ class Pid(SpoolFollower):
         k = self.act.kinematics(q)
         f1 = self.act.s1 ** 2 / k.v1 + self.act.s2 ** 2 / k.v2
         fl = x.pressure_a_pa * self.act.s1 - x.pressure_b_pa * self.act.s2
-        f_g = (th[0] * ref.accel_rad_s2 + th[4] * math.cos(q) - th[3]) / k.jx
+        f_t = (th[0] * ref.accel_rad_s2 + th[4] * math.cos(q) - th[3]) / k.jx
         c_f = 2.0 * COLUMN_DAMPING * k.jx * math.sqrt(f1 / (th[5] * th[0])) * th[5]
-        q_l = k.jx * f1 * w_cmd - c_f * (fl - f_g)
+        q_l = k.jx * f1 * w_cmd - c_f * (fl - f_t)
         u = command_for_flow(self.act.constants, q_l, x.pressure_a_pa, x.pressure_b_pa,
                              k.v1, k.v2, self.act.supply_pressure_pa)
         if abs(u) < self._limit_v:  # anti-windup: the integrator holds at the limit
@@ -134,5 +136,5 @@ class Pid(SpoolFollower):
                                      -self._integral_max), self._integral_max)
         u = self.spool.command(u)
         self._u_held = u
-        return ControlOutput(u, -e, w - ref.velocity_rad_s, fl - f_g,
+        return ControlOutput(u, -e, w - ref.velocity_rad_s, fl - f_t,
                              self.law.model_accel(x, th))
