@@ -160,3 +160,16 @@ def test_progress_off_a_terminal_is_lines_for_long_work_only(capsys, monkeypatch
     lines = capsys.readouterr().err.splitlines()
     assert lines[0] == "sweep 40 points: 20 % (10 s)"
     assert lines[-1] == "sweep 40 points: 100 % (50 s)" and len(lines) == 9
+
+
+def test_every_example_parses():
+    import shlex
+
+    from gateway.cli import COMMANDS, build_parser
+
+    for name, command in COMMANDS.items():
+        for example in command.examples:
+            argv = shlex.split(example)
+            assert argv[:2] == ["gateway", name], example
+            args = build_parser(name).parse_args(argv[1:])
+            assert args.handler == command.handler, example
