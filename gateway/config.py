@@ -420,17 +420,71 @@ def config_for_machine(config: str | None, plant_params: str | None) -> str:
     return "default"
 
 
-def load_config(path_or_preset: str | Path = "default") -> GatewayConfig:
-    """Load a gateway configuration file, or a shipped preset by name."""
+#: A configuration file's top-level key naming the configuration it changes: a preset's
+#: name or a file (relative to this one's folder); its tables are that one's with this
+#: file's keys put over them, key by key. Said, never implied: a file without it must
+#: have every key.
+EXTENDS_KEY = "extends"
+#: The most configurations one may extend through (a loop of them is refused).
+MAX_EXTENDS = 8
+
+
+def config_path(path_or_preset: str | Path, base: Path | None = None) -> Path:
+    """The file of a configuration: a TOML file (relative to ``base`` if given and it
+    is there), or a shipped preset by name."""
     path = Path(path_or_preset)
-    if not path.suffix and not path.exists():
-        path = PRESET_DIR / f"{path_or_preset}.toml"
-        if not path.exists():
-            presets = ", ".join(sorted(p.stem for p in PRESET_DIR.glob("*.toml")))
-            raise ConfigError(f"unknown configuration preset {str(path_or_preset)!r} "
-                              f"(presets: {presets}; or a TOML file's path)")
-    data = read_toml(path)
-    return config_from_dict(data, str(path.name if path.parent == PRESET_DIR else path))
+    if base is not None and not path.is_absolute() and (base / path).is_file():
+        return base / path
+    if path.suffix or path.exists():
+        return path
+    preset = PRESET_DIR / f"{path_or_preset}.toml"
+    if not preset.exists():
+        presets = ", ".join(sorted(p.stem for p in PRESET_DIR.glob("*.toml")))
+        raise ConfigError(f"unknown configuration preset {str(path_or_preset)!r} "
+                          f"(presets: {presets}; or a TOML file's path)")
+    return preset
+
+
+def config_source(path: Path) -> str:
+    """How errors name a configuration's file: a preset by its file name."""
+    return str(path.name if path.parent == PRESET_DIR else path)
+
+
+def config_document(path_or_preset: str | Path = "default") -> tuple[dict, str]:
+    """A configuration's tables, with what it extends (:data:`EXTENDS_KEY`) under them,
+    and how errors name its file."""
+    path = config_path(path_or_preset)
+    source = config_source(path)
+    seen: list[Path] = []
+    layers: list[dict] = []
+    while True:
+        data = read_toml(path)
+        seen.append(path.resolve())
+        base = data.pop(EXTENDS_KEY, None)
+        layers.append(data)
+        if base is None:
+            break
+        if not isinstance(base, str) or not base:
+            raise ConfigError(f"{config_source(path)}: {EXTENDS_KEY} must name a preset or "
+                              f"a file, got {base!r}")
+        path = config_path(base, path.parent)
+        if path.resolve() in seen or len(seen) >= MAX_EXTENDS:
+            raise ConfigError(f"{source}: {EXTENDS_KEY} goes round in a loop or deeper than "
+                              f"{MAX_EXTENDS} files (at {config_source(path)})")
+    merged: dict = {}
+    for data in reversed(layers):
+        for name, table in data.items():
+            if isinstance(table, dict) and isinstance(merged.get(name), dict):
+                merged[name] = {**merged[name], **table}
+            else:
+                merged[name] = table
+    return merged, source
+
+
+def load_config(path_or_preset: str | Path = "default") -> GatewayConfig:
+    """Load a gateway configuration file, or a shipped preset by name (either may
+    extend another: :data:`EXTENDS_KEY`)."""
+    return config_from_dict(*config_document(path_or_preset))
 
 
 def read_toml(path: Path, what: str = "") -> dict:

@@ -62,7 +62,7 @@ from typing import Any, Callable, Iterable, Mapping, Sequence, get_type_hints
 import numpy as np
 
 from .config import CONTROLLERS, PRESET_DIR, ConfigError, GatewayConfig, GatewayError, config_for_machine, \
-    config_from_dict, read_toml
+    config_document, config_from_dict, read_toml
 from .parallel import parallel_map
 from .simulate import DEFAULT_PLANT, load_plant_factory, simulate
 
@@ -679,9 +679,8 @@ def prepare(spec: SweepSpec) -> Setup:
     path = Path(spec.config)
     if not path.is_absolute():
         path = PRESET_DIR / f"{spec.config}.toml"
-    source = str(path.name if path.parent == PRESET_DIR else path)  # as load_config names it
     try:
-        doc = read_toml(path, "gateway configuration")
+        doc, source = config_document(path)
         config_from_dict(doc, source)
         factory = load_plant_factory(spec.plant)
     except ConfigError as exc:

@@ -490,3 +490,34 @@ def test_sigint_while_the_emulator_starts_up_is_not_lost(delay_s, ignored):
         return
     assert proc.returncode == 130, err
     assert err == "error: interrupted (SIGINT) before the start\n" and out == ""
+
+
+def test_a_configuration_extends_another_key_by_key(tmp_path):
+    """``extends``: a preset's name or a file beside this one; its tables with this
+    file's keys over them. The shipped presets are written so; a loop of files, a bad
+    value and an unknown key still get one line."""
+    from gateway.config import config_document, load_config
+
+    base = load_config("default")
+    assert load_config("realistic").valve.order == 2.0  # its own [valve] over default's
+    assert load_config("realistic").diarc == base.diarc  # the rest is default's
+    (tmp_path / "mine.toml").write_text('extends = "realistic"\n[loop]\nperiod_s = 0.002\n')
+    (tmp_path / "on_mine.toml").write_text('extends = "mine.toml"\n[valve]\nbandwidth_hz = 60.0\n')
+    cfg = load_config(tmp_path / "on_mine.toml")
+    assert (cfg.loop.period_s, cfg.valve.order, cfg.valve.bandwidth_hz) == (0.002, 2.0, 60.0)
+    assert cfg.loop.tuned_period_s == base.loop.tuned_period_s
+    doc, source = config_document(tmp_path / "on_mine.toml")
+    assert "extends" not in doc and source == str(tmp_path / "on_mine.toml")
+    (tmp_path / "a.toml").write_text('extends = "b.toml"\n')
+    (tmp_path / "b.toml").write_text('extends = "a.toml"\n')
+    with pytest.raises(GatewayConfigError, match="goes round in a loop"):
+        load_config(tmp_path / "a.toml")
+    (tmp_path / "bad.toml").write_text('extends = 3\n')
+    with pytest.raises(GatewayConfigError, match="extends must name a preset or a file, got 3"):
+        load_config(tmp_path / "bad.toml")
+    (tmp_path / "typo.toml").write_text('extends = "default"\n[valve]\nbandwith_hz = 60.0\n')
+    with pytest.raises(GatewayConfigError, match="unknown key 'bandwith_hz'"):
+        load_config(tmp_path / "typo.toml")
+    with pytest.raises(GatewayConfigError, match="unknown configuration preset 'defualt'.*presets: "
+                                          "default, paper, realistic"):
+        load_config("defualt")

@@ -1,19 +1,17 @@
 """The loop's design from its period and its valve (issue 30): the realistic preset at
 the periods a bus needs, with the spool compensation and the gains derived, not hand-set."""
 
-import tomllib
-
 import numpy as np
 import pytest
 
-from gateway.config import (COMPENSATION_RATE_FRACTION, PERIOD_KNEE, PRESET_DIR,
-                            VALVE_LAG_WEIGHT, config_from_dict, load_config, loop_delay_s,
+from gateway.config import (COMPENSATION_RATE_FRACTION, PERIOD_KNEE, VALVE_LAG_WEIGHT,
+                            config_document, config_from_dict, load_config, loop_delay_s,
                             tuning, valve_lag_s)
 from gateway.simulate import load_plant_factory, simulate
 
 
 def realistic(period_s: float, **valve) -> "object":
-    data = tomllib.loads((PRESET_DIR / "realistic.toml").read_text())
+    data, _ = config_document("realistic")
     data["loop"]["period_s"] = period_s
     data["valve"].update(valve)
     return config_from_dict(data)
