@@ -4,7 +4,8 @@ and how they are read (:func:`read_dbc`), its value tables as enums
 the wire (:mod:`hydraulic_hil_dbc.wire`), J1939 (:mod:`hydraulic_hil_dbc.j1939`), the
 bus and TOML plumbing of both command lines (:mod:`hydraulic_hil_dbc.can_bus`,
 :mod:`hydraulic_hil_dbc.toml_tables`), real-time scheduling
-(:mod:`hydraulic_hil_dbc.realtime`), and where compiled code is cached.
+(:mod:`hydraulic_hil_dbc.realtime`), the root of the project's errors
+(:class:`HilError`), and where compiled code is cached.
 
 A package (installed as ``hydraulic_hil_dbc``) so that a wheel carries the DBC files,
 device profiles and EDS, and both sides find them wherever the project is installed.
@@ -21,6 +22,8 @@ import re
 import tempfile
 import warnings
 from pathlib import Path
+
+from .errors import HilError  # noqa: F401  (the root of the project's errors)
 
 #: The folder of the shipped DBC, profile and EDS files.
 DBC_DIR = Path(__file__).resolve().parent
@@ -140,7 +143,7 @@ def binary_dbc_problem(path: str | Path) -> str | None:
     return None if bad is None else f"{path}: not a DBC file (binary data at byte {bad.start()})"
 
 
-class CycleTimeError(ValueError):
+class CycleTimeError(HilError, ValueError):
     """A message's cycle-time attribute is no usable cycle time (negative, not a
     number, beyond :data:`MAX_CYCLE_S`)."""
 

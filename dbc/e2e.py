@@ -33,6 +33,8 @@ from __future__ import annotations
 from typing import Any, Iterable
 
 import numpy as np
+
+from .errors import HilError
 from fastcrc import crc8
 from numba import njit
 
@@ -42,7 +44,7 @@ DATA_ID_ATTRIBUTE = "E2EDataID"
 _BYTES = [bytes((b,)) for b in range(256)]
 
 
-class E2EConfigError(ValueError):
+class E2EConfigError(HilError, ValueError):
     """The DBC's E2E configuration is unusable (a data ID shared, out of range)."""
 
 

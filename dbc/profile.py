@@ -97,13 +97,14 @@ from pathlib import Path
 from typing import Any
 import cantools
 
-from . import DBC_DIR, cycle_time_s, e2e, j1939, no_cycle_time, read_dbc, strict_problem
+from . import (DBC_DIR, HilError, cycle_time_s, e2e, j1939, no_cycle_time, read_dbc,
+               strict_problem)
 from .toml_tables import read_toml
 
 log = logging.getLogger(__name__)
 
 
-class ProfileError(ValueError):
+class ProfileError(HilError, ValueError):
     """A profile that cannot be read or does not check (when the caller names no error
     class of its own)."""
 

@@ -33,6 +33,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from .errors import HilError
+
 #: SCHED_FIFO priority for ``--realtime`` without a value: at the level of a PREEMPT_RT
 #: kernel's interrupt threads (50 by default), so that the CAN interface's interrupt
 #: thread still delivers the frames the loop waits for.
@@ -83,7 +85,7 @@ _ISOLATED = Path("/sys/devices/system/cpu/isolated")
 _PROC_STAT = Path("/proc/stat")
 
 
-class RealtimeError(ValueError):
+class RealtimeError(HilError, ValueError):
     """A ``--realtime`` or ``--cpu`` request that cannot be met (each CLI reports it as
     its own one-line error)."""
 

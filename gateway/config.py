@@ -13,7 +13,7 @@ from pathlib import Path
 from collections.abc import Mapping
 from typing import Any
 
-from hydraulic_hil_dbc import toml_tables
+from hydraulic_hil_dbc import HilError, toml_tables
 from hydraulic_hil_dbc.values import PARAMETER_NAMES
 
 PRESET_DIR = Path(__file__).with_name("presets")
@@ -49,8 +49,9 @@ N_MECH = 5
 N_THETA = len(PARAMETER_NAMES)
 
 
-class GatewayError(Exception):
-    """Base class of every error the gateway raises on purpose."""
+class GatewayError(HilError):
+    """Base class of every error the gateway raises on purpose (under the project's
+    :class:`hydraulic_hil_dbc.HilError`)."""
 
 
 class ConfigError(GatewayError, ValueError):

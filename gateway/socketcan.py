@@ -32,6 +32,8 @@ import socket
 import struct
 from typing import Collection, Iterable
 
+from .config import GatewayError
+
 #: ``linux/can.h``: a filter's ID with this bit set matches the frames it would not.
 CAN_INV_FILTER = 0x20000000
 #: ``asm-generic/socket.h`` and ``linux/sock_diag.h``: the socket's memory counters,
@@ -47,7 +49,7 @@ _EXTENDED_DATA_MASK = socket.CAN_EFF_MASK | socket.CAN_EFF_FLAG
 _CANFD_MTU = 72
 
 
-class FilterError(ValueError):
+class FilterError(GatewayError, ValueError):
     """Too many IDs for the kernel's filter list, or an ID its frame format cannot
     carry (above 0x7FF on 11 bits, above 0x1FFFFFFF on 29)."""
 

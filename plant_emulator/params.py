@@ -12,14 +12,15 @@ from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any
 
-from hydraulic_hil_dbc import toml_tables
+from hydraulic_hil_dbc import HilError, toml_tables
 
 PRESET_DIR = Path(__file__).with_name("presets")
 GRAVITY_M_S2 = 9.80665
 
 
-class PlantEmulatorError(Exception):
-    """Base class of every error the plant emulator raises on purpose."""
+class PlantEmulatorError(HilError):
+    """Base class of every error the plant emulator raises on purpose (under the
+    project's :class:`hydraulic_hil_dbc.HilError`)."""
 
 
 class ConfigError(PlantEmulatorError, ValueError):

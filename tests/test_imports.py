@@ -85,3 +85,33 @@ def test_the_gateway_never_imports_the_plant_model_nor_the_emulator_the_controll
             assert not {i for i in imports if i.startswith("plant_emulator")}, module
         if module.startswith("plant_emulator"):
             assert not {i for i in imports if i.startswith("gateway")}, module
+
+
+def test_every_error_is_under_the_projects_root():
+    """One tree: every exception class the three packages define derives from
+    hydraulic_hil_dbc.HilError (the gateway's from GatewayError, the emulator's from
+    PlantEmulatorError), but the emulator's signal-flow ``Interrupted``."""
+    import importlib
+    import inspect
+
+    from gateway.config import GatewayError
+    from hydraulic_hil_dbc import HilError
+    from plant_emulator.params import PlantEmulatorError
+
+    found = []
+    for module in import_graph():
+        if module.endswith(("monitor_app", "__main__")):
+            continue  # the optional Textual's; a command line's entry
+        mod = importlib.import_module(module)
+        for name, cls in inspect.getmembers(mod, inspect.isclass):
+            if cls.__module__ != module or not issubclass(cls, BaseException):
+                continue
+            found.append(name)
+            if name == "Interrupted":
+                continue
+            assert issubclass(cls, HilError), f"{module}.{name}"
+            side = {"gateway": GatewayError, "plant_emulator": PlantEmulatorError}.get(
+                module.split(".")[0])
+            assert side is None or issubclass(cls, side), f"{module}.{name}"
+    assert {"GatewayError", "ConfigError", "FrameError", "RealtimeError", "FilterError",
+            "PlantEmulatorError", "CommandError", "ProfileError"} <= set(found)
