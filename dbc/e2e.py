@@ -34,9 +34,19 @@ from typing import Any, Iterable
 
 import numpy as np
 
-from .errors import HilError
 from fastcrc import crc8
 from numba import njit
+
+from .errors import HilError
+
+#: The alive counter's width (bits): every counter of the project's frames, the E2E
+#: one (bits 8-11 of a protected message) and the command's source counter alike.
+COUNTER_BITS = 4
+#: Counters run 0 .. ``COUNTER_MODULO - 1`` and wrap: a step is ``(new - old) %
+#: COUNTER_MODULO``.
+COUNTER_MODULO = 1 << COUNTER_BITS
+#: A counter's bits in its nibble: ``value & COUNTER_MASK``.
+COUNTER_MASK = COUNTER_MODULO - 1
 
 #: The DBC attribute that sets a message's 8-bit data ID (the base of its list).
 DATA_ID_ATTRIBUTE = "E2EDataID"
@@ -105,13 +115,13 @@ def data_id_list(data_id: int) -> bytes:
 
 def crc(data_id: int, data: bytes | bytearray) -> int:
     """The CRC of an 8-byte frame under ``data_id``, at the counter in its byte 1."""
-    return crc8.autosar(bytes(data[1:8]) + _BYTES[(data_id + 16 * (data[1] & 0x0F)) & 0xFF])
+    return crc8.autosar(bytes(data[1:8]) + _BYTES[(data_id + 16 * (data[1] & COUNTER_MASK)) & 0xFF])
 
 
 def protect(data_id: int, payload: bytearray, counter: int) -> bytes:
     """Set the alive counter and the CRC of an 8-byte payload, in place; return it as
     bytes."""
-    payload[1] = (payload[1] & 0xF0) | (counter & 0x0F)
+    payload[1] = (payload[1] & 0xF0) | (counter & COUNTER_MASK)
     payload[0] = crc(data_id, payload)
     return bytes(payload)
 
@@ -122,7 +132,7 @@ def ok_columns(data_id: int, data: np.ndarray) -> np.ndarray:
     c = np.full(len(data), 0xFF, dtype=np.uint8)
     for i in range(1, 8):
         c = _CRC8_TABLE[c ^ data[:, i]]
-    ids = np.frombuffer(data_id_list(data_id), dtype=np.uint8)[data[:, 1] & 0x0F]
+    ids = np.frombuffer(data_id_list(data_id), dtype=np.uint8)[data[:, 1] & COUNTER_MASK]
     return (_CRC8_TABLE[c ^ ids] ^ 0xFF) == data[:, 0]
 
 
@@ -225,7 +235,7 @@ def crc_compiled(table: np.ndarray, data_id: int, data) -> int:  # pragma: no co
     c = 0xFF
     for i in range(1, 8):
         c = table[c ^ data[i]]
-    return table[c ^ ((data_id + 16 * (data[1] & 0x0F)) & 0xFF)] ^ 0xFF
+    return table[c ^ ((data_id + 16 * (data[1] & COUNTER_MASK)) & 0xFF)] ^ 0xFF
 
 
 #: The table of CRC-8/AUTOSAR's register update, for :func:`crc_compiled`.

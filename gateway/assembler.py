@@ -24,6 +24,8 @@ from __future__ import annotations
 from collections.abc import Callable, MutableMapping
 from typing import Any, Generic, NamedTuple, Protocol, TypeVar
 
+from hydraulic_hil_dbc.e2e import COUNTER_MODULO
+
 from .timing import MAX_DELTA_COUNTER
 
 #: Periods an Encoder frame waits for its Pressures frame (in real time): they are sent
@@ -169,7 +171,7 @@ class SampleAssembler(Generic[E, P]):
         enc, t_s, ref, _ = self._enc
         self._enc = self.pending_since = None
         held = self.last_pressures
-        age = None if held is None else (enc.counter + self.offset - held.counter) % 16
+        age = None if held is None else (enc.counter + self.offset - held.counter) % COUNTER_MODULO
         if age is not None and 1 <= age <= self.hold_samples:
             self.counts["held_pressures"] += 1
             return self._number(enc, held, t_s, ref, True)
@@ -186,16 +188,16 @@ class SampleAssembler(Generic[E, P]):
         in."""
         self.k += 1
         self.last_counter, self.last_t_s = counter, t_s
-        self.offset, self._shift, self._last_rx_s = offset % 16, None, t_s
-        self._last_c, self._jumped = [counter, (counter + offset) % 16], [0, 0]
+        self.offset, self._shift, self._last_rx_s = offset % COUNTER_MODULO, None, t_s
+        self._last_c, self._jumped = [counter, (counter + offset) % COUNTER_MODULO], [0, 0]
 
     def _arrived(self, which: int, counter: int, t_s: float) -> float | None:
         """A frame of the Encoder (``which`` 0) or the Pressures (1) of ``counter``
         received at ``t_s``: its counter's jump booked; the time since the sensor frame
         before it."""
         last = self._last_c[which]
-        if last is not None and 1 < (counter - last) % 16 <= MAX_DELTA_COUNTER:
-            self._jumped[which] += (counter - last) % 16 - 1
+        if last is not None and 1 < (counter - last) % COUNTER_MODULO <= MAX_DELTA_COUNTER:
+            self._jumped[which] += (counter - last) % COUNTER_MODULO - 1
         self._last_c[which] = counter
         last, self._last_rx_s = self._last_rx_s, t_s
         return None if last is None else t_s - last
@@ -218,7 +220,7 @@ class SampleAssembler(Generic[E, P]):
         difference would pair each Encoder frame with the next period's Pressures
         frame for good (lockstep: no pair is stale) or take that frame from its own
         period's Encoder frame (real time, as a stale pair)."""
-        d = (c_prs - c_enc) % 16
+        d = (c_prs - c_enc) % COUNTER_MODULO
         near = t_s - t_first
         together = gap_before is not None and 0.0 <= near < 0.5 * gap_before and \
             near <= 0.5 * self.period_s
@@ -231,7 +233,7 @@ class SampleAssembler(Generic[E, P]):
                 self.counts["late_samples"] += 1  # stale, as _pair says; its frame kept
                 self.on_event("late_sample")
             return False
-        ahead = (d - self.offset) % 16  # the Pressures' counter this much further on
+        ahead = (d - self.offset) % COUNTER_MODULO  # the Pressures' counter this much further on
         if not together or (self._jumped[1] < ahead and self._jumped[0] < 16 - ahead):
             return False  # (a message late by a period: its counter did not jump)
         n = self._shift[1] + 1 if self._shift is not None and self._shift[0] == d else 1
@@ -257,7 +259,7 @@ class SampleAssembler(Generic[E, P]):
         if self.last_counter is None:
             step, self.k, self.first_t_s = 1, 0, t_s
         else:
-            step = (enc.counter - self.last_counter) % 16
+            step = (enc.counter - self.last_counter) % COUNTER_MODULO
             gap, T = t_s - self.last_t_s, self.period_s
             if not self.lockstep and gap > WRAP_PERIODS * T:
                 step = max(1, round(gap / T))  # the counter has wrapped: the clock says

@@ -40,6 +40,7 @@ import cantools
 import numpy as np
 
 from hydraulic_hil_dbc import cycle_time_s, e2e, j1939
+from hydraulic_hil_dbc.e2e import COUNTER_MASK, COUNTER_MODULO
 from hydraulic_hil_dbc.wire import PlannedLoad, PlannedMessage, message_bits, planned_load
 
 from .codec import decode_columns
@@ -413,7 +414,7 @@ def _check_message(message: cantools.database.can.Message, msgs: list[can.Messag
     counter_errors = crc_errors = 0
     if kind != "none" and len(good) > 1:
         if kind == "e2e":
-            c, modulus = np.array([d[1] & 0x0F for d in good]), 16
+            c, modulus = np.array([d[1] & COUNTER_MASK for d in good]), COUNTER_MODULO
         else:
             rows = np.array([d.ljust(8, b"\0") for d in good], dtype="S8").view(np.uint8)
             c = decode_columns(message, rows.reshape(-1, 8), (counter,))[counter]

@@ -22,6 +22,7 @@ import numpy as np
 from numba import njit, typeof
 
 from hydraulic_hil_dbc import cycle_time_s, signal_problem
+from hydraulic_hil_dbc.e2e import COUNTER_MASK
 from hydraulic_hil_dbc import e2e, j1939
 from hydraulic_hil_dbc.profile import SETPOINTS
 from hydraulic_hil_dbc.values import CommandMode, PARAMETER_NAMES, ValveState
@@ -306,7 +307,7 @@ def write_frame(length: int, data_id: int, counter: int, spec: np.ndarray,
         b = (big >> np.uint64(8 * (length - 1 - i))) & np.uint64(0xFF)
         out[i] = np.uint8(((little >> np.uint64(8 * i)) & np.uint64(0xFF)) | b)
     if data_id >= 0:
-        out[1] = (out[1] & 0xF0) | (counter & 0x0F)
+        out[1] = (out[1] & 0xF0) | (counter & COUNTER_MASK)
         out[0] = e2e.crc_compiled(e2e.CRC8_TABLE, data_id, out)
 
 
@@ -646,7 +647,7 @@ class GatewayCodec:
             if packed is None:
                 raw = decode(data)
             if e2e:
-                c = data[1] & 0x0F
+                c = data[1] & COUNTER_MASK
             elif counter is not None:
                 c = int(raw[-1])
                 if by_sync:
@@ -657,7 +658,7 @@ class GatewayCodec:
             elif by_sync:
                 c = self._sync_count
             else:  # the valve's status without a counter: numbered as received
-                c = own[0] = (own[0] + 1) & 0x0F
+                c = own[0] = (own[0] + 1) & COUNTER_MASK
             return build(c, raw)
 
         return run
@@ -859,7 +860,7 @@ class GatewayCodec:
 
     def _on_sync(self, data: bytes) -> None:
         """A SYNC: the next sample. Its counter byte (CiA 301) numbers it when present."""
-        self._sync_count = (data[0] if data else self._sync_count + 1) & 0x0F
+        self._sync_count = (data[0] if data else self._sync_count + 1) & COUNTER_MASK
         return None
 
     def _checked(self, frame_id: int, data: bytes, length: int = 8, e2e: bool = True) -> None:
@@ -873,14 +874,14 @@ class GatewayCodec:
 
     def _stop(self, data: bytes) -> StopRequestFrame:
         self._checked(self.stop_request.frame_id, data)
-        return StopRequestFrame(data[1] & 0x0F, int(self._dec_stop(data)[0]))
+        return StopRequestFrame(data[1] & COUNTER_MASK, int(self._dec_stop(data)[0]))
 
     def _truth(self, data: bytes) -> TruthFrame:
         self._checked(self.truth.frame_id, data)
         index = int(self._dec_truth(data)[0])
         if not 0 <= index < len(PARAMETER_NAMES):
             raise FrameError(f"PlantTruth index {index} out of range")
-        return TruthFrame(data[1] & 0x0F, index, self._dec_truth_value[index](data)[0])
+        return TruthFrame(data[1] & COUNTER_MASK, index, self._dec_truth_value[index](data)[0])
 
     def decode_own(self, frame_id: int, data: bytes) -> OwnDecoded:
         """Check and decode a frame the gateway sends (:meth:`is_own`), as a listener
@@ -907,7 +908,7 @@ class GatewayCodec:
             def status(data: bytes) -> GatewayStatusFrame:
                 self._checked(fid, data)
                 mode, flags, safe, misses, compute = dec(data)
-                return GatewayStatusFrame(data[1] & 0x0F, int(mode), int(flags), int(safe),
+                return GatewayStatusFrame(data[1] & COUNTER_MASK, int(mode), int(flags), int(safe),
                                           int(misses), compute)
 
             out[fid] = status
@@ -922,7 +923,7 @@ class GatewayCodec:
                 index = int(dec_index(data)[0])
                 if not 0 <= index < len(PARAMETER_NAMES):
                     raise FrameError(f"ParameterEstimate index {index} out of range")
-                return EstimateFrame(data[1] & 0x0F, index, dec_value[index](data)[0])
+                return EstimateFrame(data[1] & COUNTER_MASK, index, dec_value[index](data)[0])
 
             out[efid] = estimate
         msg, cmd = self.command, self._cmd
@@ -948,7 +949,7 @@ class GatewayCodec:
         def command(data: bytes) -> CommandFrame:
             self._checked(cfid, data, msg.length, integrity == "e2e")
             r = dec_cmd(data)
-            c = (data[1] & 0x0F if integrity == "e2e" else
+            c = (data[1] & COUNTER_MASK if integrity == "e2e" else
                  int(r[-1]) if counter is not None else None)
             return CommandFrame(c, modes.get(int(r[1])) if has_mode else None,
                                 cmd.to_si(r[0]), int(r[1 + has_mode]) if has_source else None)
@@ -958,7 +959,7 @@ class GatewayCodec:
 
     # -- frames the gateway sends ------------------------------------------------------
     def _build(self, msg, counter: int, values: dict) -> bytes:
-        values[e2e.counter_signal(msg.name)] = counter & 0x0F
+        values[e2e.counter_signal(msg.name)] = counter & COUNTER_MASK
         return self.e2e.protect(msg.frame_id, self._layouts[msg.frame_id].encode(values), counter)
 
     def command_as_sent(self, command_v: float) -> float:
@@ -992,10 +993,10 @@ class GatewayCodec:
         if self._cmd_mode:
             values[self._cmd_mode] = self._mode_values[mode]
         if self._cmd_source:
-            values[self._cmd_source] = source_counter & 0x0F
+            values[self._cmd_source] = source_counter & COUNTER_MASK
         if self._cmd_counter:
             if self._cmd_e2e:
-                values[self._cmd_counter] = counter & 0x0F
+                values[self._cmd_counter] = counter & COUNTER_MASK
             else:
                 values[self._cmd_counter] = self._cmd_count
                 self._cmd_count = (self._cmd_count + 1) % self._cmd_modulus
@@ -1018,7 +1019,7 @@ class GatewayCodec:
         if self._status_packed is not None:
             v = self._status_values
             v[0], v[1], v[2], v[3], v[4] = values
-            return self._status_packed.write(v, counter & 0x0F)
+            return self._status_packed.write(v, counter & COUNTER_MASK)
         return self._build(self.status, counter, dict(zip(_STATUS_SIGNALS, values)))
 
     def encode_stop_request(self, counter: int, reason: int) -> bytes:
@@ -1032,7 +1033,7 @@ class GatewayCodec:
         if self._estimate_packed is not None:
             v = self._estimate_values
             v[0], v[1] = index, int.from_bytes(_FLOAT32.pack(value), "little")
-            return self._estimate_packed[index].write(v, counter & 0x0F)
+            return self._estimate_packed[index].write(v, counter & COUNTER_MASK)
         return self._build(self.estimate, counter, {
             "EstimateIndex": index, f"Estimate_{PARAMETER_NAMES[index]}": float(value)})
 

@@ -42,6 +42,7 @@ from numba import carray, njit, types
 from numba.extending import intrinsic
 
 from hydraulic_hil_dbc.values import CommandMode, GatewayMode
+from hydraulic_hil_dbc.e2e import COUNTER_MASK, COUNTER_MODULO
 
 from .assembler import WRAP_PERIODS
 from .codec import READ_OK, GatewayCodec, entry_point, read_frame, write_frame
@@ -261,16 +262,16 @@ def sample_step(f, i, k, ring, est_st, est_c, act, law_act, gains, psi, spec, pa
     if k[K_SLOT_MODE] >= 0:
         values[int(k[K_SLOT_MODE])] = k[K_MODE_VALUE]
     if k[K_SLOT_SOURCE] >= 0:
-        values[int(k[K_SLOT_SOURCE])] = counter & 0x0F
+        values[int(k[K_SLOT_SOURCE])] = counter & COUNTER_MASK
     tx = i[I_TX_COUNTER]
     if k[K_SLOT_COUNTER] >= 0:
         if k[K_OWN_MODULUS]:  # a counter of its own width, counting alone
             values[int(k[K_SLOT_COUNTER])] = i[I_CMD_COUNT]
             i[I_CMD_COUNT] = (i[I_CMD_COUNT] + 1) % int(k[K_OWN_MODULUS])
         else:
-            values[int(k[K_SLOT_COUNTER])] = tx & 0x0F
+            values[int(k[K_SLOT_COUNTER])] = tx & COUNTER_MASK
     write_frame(int(k[K_LENGTH]), int(k[K_DATA_ID]), tx, spec, packing, values, frame)
-    i[I_TX_COUNTER] = (tx + 1) & 0x0F
+    i[I_TX_COUNTER] = (tx + 1) & COUNTER_MASK
     out[O_REF], out[O_U] = qd, u
     return why
 
@@ -297,9 +298,9 @@ def pair_step(f, i, k, ring, est_st, est_c, act, law_act, gains, psi, spec, pack
     """
     if read_frame(data_e, int(r[R_E_LEN]), int(r[R_E_ID]), e_spec, e_gains, read) != READ_OK:
         return REFUSED
-    c = data_e[1] & 0x0F
-    if last_ce < 0 or last_cp < 0 or last_c < 0 or (c - last_ce) % 16 != 1 \
-            or (c - last_cp) % 16 != 1 or (c - last_c) % 16 != 1:
+    c = data_e[1] & COUNTER_MASK
+    if last_ce < 0 or last_cp < 0 or last_c < 0 or (c - last_ce) % COUNTER_MODULO != 1 \
+            or (c - last_cp) % COUNTER_MODULO != 1 or (c - last_c) % COUNTER_MODULO != 1:
         return REFUSED
     if t_p - t_e > r[R_HALF_T] or t_e - last_t > r[R_WRAP]:
         return REFUSED
@@ -309,7 +310,7 @@ def pair_step(f, i, k, ring, est_st, est_c, act, law_act, gains, psi, spec, pack
     w = r[R_GV] * read[iv] + r[R_BV] if has_w else 0.0
     if read_frame(data_p, int(r[R_P_LEN]), int(r[R_P_ID]), p_spec, p_gains, read) != READ_OK:
         return REFUSED
-    if data_p[1] & 0x0F != c:
+    if data_p[1] & COUNTER_MASK != c:
         return REFUSED
     p1 = r[R_GPA] * read[0] + r[R_BPA]
     p2 = r[R_GPB] * read[1] + r[R_BPB]

@@ -32,6 +32,7 @@ import numpy as np
 
 from hydraulic_hil_dbc.values import (EVENT_FLAGS, PARAMETER_NAMES, CommandMode, ValveState,
                                       fault_words, mode_name)
+from hydraulic_hil_dbc.e2e import COUNTER_MODULO
 
 from .codec import (CommandFrame, EncoderFrame, EstimateFrame, FrameError, GatewayCodec,
                     GatewayStatusFrame, PressureFrame, StopRequestFrame, TruthFrame,
@@ -158,7 +159,7 @@ class _Track:
     def counter(self, c: int | None) -> None:
         if c is None:
             return
-        if self.last_counter is not None and (c - self.last_counter) % 16 != 1:
+        if self.last_counter is not None and (c - self.last_counter) % COUNTER_MODULO != 1:
             self.anomalies += 1
         self.last_counter = c
 

@@ -39,6 +39,7 @@ from can.interfaces.virtual import VirtualBus
 import numpy as np
 
 from hydraulic_hil_dbc.j1939 import CLAIM_WAIT_S, parse_id
+from hydraulic_hil_dbc.e2e import COUNTER_MASK
 from hydraulic_hil_dbc.realtime import lockstep_stall_s, wake_early_refusal
 from hydraulic_hil_dbc.values import (FAULT_BITS, PARAMETER_NAMES, CommandMode, GatewayMode,
                                       ValveState, mode_name)
@@ -350,7 +351,7 @@ class GatewayNode:
 
     def _next_counter(self, frame_id: int) -> int:
         c = self._tx_counter[frame_id]
-        self._tx_counter[frame_id] = (c + 1) & 0x0F
+        self._tx_counter[frame_id] = (c + 1) & COUNTER_MASK
         return c
 
     def _send_command(self, mode: int, u: float, source_counter: int) -> float | None:
@@ -450,7 +451,7 @@ class GatewayNode:
         self._stash = None
         # The command first; the bookkeeping after it is out.
         compute, tx_t = self._command_out(t0, self.kernel.frame())
-        c = data[1] & 0x0F
+        c = data[1] & COUNTER_MASK
         self.monitor.on_frame(fe, t_e, c)
         self.monitor.on_frame(fp, t_p, c)
         s.took(c, t_e)

@@ -21,6 +21,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from hydraulic_hil_dbc.e2e import COUNTER_MODULO
+
 from .config import TIMEOUT_CYCLES  # noqa: F401  (the node's, the replay's)
 
 
@@ -83,7 +85,7 @@ class FrameMonitor:
         tr = self.tracks[frame_id]
         verdict = FRAME_OK
         if tr.last_counter is not None:
-            delta = (counter - tr.last_counter) % 16
+            delta = (counter - tr.last_counter) % COUNTER_MODULO
             if delta == 0:
                 tr.repeats += 1
                 return FRAME_REPEAT

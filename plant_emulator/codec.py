@@ -26,6 +26,7 @@ from typing import Callable
 import cantools
 
 from hydraulic_hil_dbc import DBC_DIR, cycle_time_s, read_dbc
+from hydraulic_hil_dbc.e2e import COUNTER_MASK
 from hydraulic_hil_dbc import e2e
 from hydraulic_hil_dbc import j1939
 from hydraulic_hil_dbc.values import PARAMETER_NAMES, CommandMode, ValveState
@@ -273,7 +274,7 @@ class PlantCodec:
             bit = self._counter_bit.get(frame_id)
             if bit is None:
                 return bytes(data)
-            v = int.from_bytes(bytes(data), "little") & ~(0x0F << bit) | (counter & 0x0F) << bit
+            v = int.from_bytes(bytes(data), "little") & ~(COUNTER_MASK << bit) | (counter & COUNTER_MASK) << bit
             return v.to_bytes(len(data), "little")
         return self.e2e.protect(frame_id, bytearray(data), counter)
 
@@ -281,9 +282,9 @@ class PlantCodec:
         """The alive counter of a frame the emulator built (0..15): the E2E nibble of
         byte 1, or a J1939 frame's counter signal (0 for a frame without one)."""
         if not self.j1939:
-            return data[1] & 0x0F
+            return data[1] & COUNTER_MASK
         bit = self._counter_bit.get(frame_id)
-        return 0 if bit is None else (int.from_bytes(bytes(data), "little") >> bit) & 0x0F
+        return 0 if bit is None else (int.from_bytes(bytes(data), "little") >> bit) & COUNTER_MASK
 
     def _held(self, msg, values: dict[str, float]) -> dict[str, float]:
         """``values`` held to what their signals carry (a narrow signal of a user's DBC:
@@ -295,7 +296,7 @@ class PlantCodec:
 
     def _build(self, msg, counter: int, values: dict) -> bytes:
         values[e2e.crc_signal(msg.name)] = 0
-        values[e2e.counter_signal(msg.name)] = counter & 0x0F
+        values[e2e.counter_signal(msg.name)] = counter & COUNTER_MASK
         return self.protect(msg.frame_id, msg.encode(self._held(msg, values), scaling=True,
                                                      strict=False), counter)
 
@@ -358,7 +359,7 @@ class PlantCodec:
             "JointAngle": min(max(angle_rad, -a), a),
             "JointVelocity": 0.0 if velocity_rad_s is None else min(max(velocity_rad_s, -w), w),
             "JointVelocityValid": 0 if velocity_rad_s is None else 1,
-            "BoomAngle_Counter": counter & 0x0F})
+            "BoomAngle_Counter": counter & COUNTER_MASK})
 
     def encode_boom_pressures(self, counter: int, p1_pa: float, p2_pa: float,
                               ps_pa: float) -> bytes:
@@ -379,7 +380,7 @@ class PlantCodec:
 
         return self._j1939_build(self.pressures, {
             "CylinderPressureA": kpa(p1_pa), "CylinderPressureB": kpa(p2_pa),
-            "SupplyPressure": kpa(ps_pa), "BoomPressures_Counter": counter & 0x0F})
+            "SupplyPressure": kpa(ps_pa), "BoomPressures_Counter": counter & COUNTER_MASK})
 
     def encode_avef(self, spool_v: float, state: j1939.AuxValveState | None = None,
                     fail_safe: j1939.FailSafeMode = j1939.FailSafeMode.BLOCK) -> bytes:
@@ -604,12 +605,12 @@ class ProfileCodec:
         frame's SYNC's where the profile has one (what a source counter echoes), else
         its alive counter (0 for a frame without one)."""
         if self.sync is not None and frame_id in self._sample_ids:
-            return self._sync_number & 0x0F
+            return self._sync_number & COUNTER_MASK
         spec = self._counter_sig.get(frame_id)
         if spec is None:
             return 0
         msg = self.db.get_message_by_frame_id(frame_id)
-        return int(msg.decode(bytes(data), decode_choices=False, scaling=False)[spec[0]]) & 0x0F
+        return int(msg.decode(bytes(data), decode_choices=False, scaling=False)[spec[0]]) & COUNTER_MASK
 
     def _name(self, frame_id: int) -> str:
         return self.db.get_message_by_frame_id(frame_id).name
@@ -677,7 +678,7 @@ class ProfileCodec:
     def encode_truth(self, counter: int, index: int, value: float) -> bytes:
         values = {"TruthIndex": index, f"True_{PARAMETER_NAMES[index]}": float(value),
                   e2e.crc_signal(self.truth.name): 0,
-                  e2e.counter_signal(self.truth.name): counter & 0x0F}
+                  e2e.counter_signal(self.truth.name): counter & COUNTER_MASK}
         data = self.truth.encode(values, scaling=True, strict=False)
         return self.e2e.protect(self.truth.frame_id, bytearray(data), counter)
 
@@ -709,8 +710,8 @@ class ProfileCodec:
             values = self._mode.values  # (null, control, stop)
             raw = round(s[self._mode.signal])
             mode = CommandMode(values.index(raw)) if raw in values else CommandMode.STOP
-        counter = int(s[spec[0]]) & 0x0F if spec is not None else -1
-        source = int(s[self._source.signal]) & 0x0F if self._source is not None else -1
+        counter = int(s[spec[0]]) & COUNTER_MASK if spec is not None else -1
+        source = int(s[self._source.signal]) & COUNTER_MASK if self._source is not None else -1
         return ValveCommandFrame(counter, mode, u, source)
 
 

@@ -89,6 +89,7 @@ from typing import Any, Callable, Iterable
 import numpy as np
 
 from hydraulic_hil_dbc import toml_tables
+from hydraulic_hil_dbc.e2e import COUNTER_MASK
 
 from .params import ConfigError
 
@@ -532,7 +533,7 @@ class FaultInjector:
         return out
 
     def _counter(self, fid: int, data: bytes) -> int:
-        return data[1] & 0x0F if self.counter_of is None else self.counter_of(fid, data)
+        return data[1] & COUNTER_MASK if self.counter_of is None else self.counter_of(fid, data)
 
     def _counters(self, fid: int, name: str, data: bytes) -> bytes:
         data = self._recount(fid, name, data)
@@ -548,7 +549,7 @@ class FaultInjector:
                 self._counter_offset[fid] += 1
             elif a.fault.kind == "freeze_counter":
                 if fid not in self._frozen:
-                    self._frozen[fid] = (counter + self._counter_offset[fid]) & 0x0F
+                    self._frozen[fid] = (counter + self._counter_offset[fid]) & COUNTER_MASK
                 self.injected[f"freeze_counter:{name}"] += 1
         if fid in self._frozen:
             return self.protect(fid, data, self._frozen[fid])

@@ -48,6 +48,7 @@ import can
 import numpy as np
 
 from hydraulic_hil_dbc import j1939
+from hydraulic_hil_dbc.e2e import COUNTER_MASK
 from hydraulic_hil_dbc.realtime import lockstep_stall_s, wake_early_refusal
 from hydraulic_hil_dbc.values import PARAMETER_NAMES, CommandMode, ValveState
 
@@ -290,7 +291,7 @@ class Emulator:
             # sample: it answers the latest.
             if self.valve is not None and not self.valve.accept(cmd.mode):
                 return
-            cmd = replace(cmd, counter=0, source_counter=self._sent_counter & 0x0F)
+            cmd = replace(cmd, counter=0, source_counter=self._sent_counter & COUNTER_MASK)
         self.stats.commands += 1
         sc = cmd.source_counter
         if not self._answered[sc]:
@@ -409,7 +410,7 @@ class Emulator:
             wall = time.time()
             self.stats.fault_events.append({**asdict(ev), "wall_time": wall})
             log.warning("fault %s %s at sample %d (t = %.3f s, counter %d, wall %.6f)",
-                        ev.fault, ev.what, ev.sample, ev.t_s, ev.sample & 0x0F, wall)
+                        ev.fault, ev.what, ev.sample, ev.t_s, ev.sample & COUNTER_MASK, wall)
         ps = self.faults.supply_pressure_pa(self._ps_nominal)
         if ps != self.plant.plant.supply_pressure_pa:
             self.plant.plant.supply_pressure_pa = ps
@@ -436,7 +437,7 @@ class Emulator:
         if sync is not None:
             frames.insert(0, sync)
         r = self.plant.read()
-        k = self._k & 0x0F
+        k = self._k & COUNTER_MASK
         fault = self.faults.sensor
         vel = None if r.velocity_rad_s is None else fault("velocity", r.velocity_rad_s)
         frames.append((self.codec.encoder.frame_id, self.codec.encode_encoder(
@@ -461,7 +462,7 @@ class Emulator:
                     self.stats.unanswered += 1  # 16 samples ago: never answered
                 self._sent_t[c], self._answered[c] = self.stamp_clock(), False
             self._send(fid, data)
-        self._sent_counter = self.faults.counters.get(enc_id, self._k & 0x0F)
+        self._sent_counter = self.faults.counters.get(enc_id, self._k & COUNTER_MASK)
 
     def advance(self) -> None:
         """End period ``k``: book a missing command, integrate the plant over one period."""
