@@ -263,6 +263,18 @@ def test_once_replay_prints_a_snapshot_and_writes_json(tmp_path, capsys, suffix)
     assert {m["name"]: m["state"] for m in snap["messages"]}["Encoder"] == "ok"
 
 
+def test_once_replay_without_duration_snapshots_at_the_end_of_the_log(tmp_path, capsys):
+    """No --duration: the whole log (3 s of it at its pace), not the first 2 s."""
+    msgs = traffic(3.0)
+    log = write_log(tmp_path / "traffic.blf", msgs)
+    out = tmp_path / "snap.json"
+    assert gateway_main(["monitor", "--replay", str(log), "--once", "--json", str(out)]) == 0
+    assert "to its end" in capsys.readouterr().err
+    snap = json.loads(out.read_text())
+    assert snap["frames"] == len(msgs)
+    assert {m["name"]: m["state"] for m in snap["messages"]}["Encoder"] == "ok"
+
+
 def test_usage_errors_are_one_line(tmp_path, capsys):
     assert gateway_main(["monitor", "--replay", str(tmp_path / "none.blf"), "--once"]) == 2
     assert "no such log file" in capsys.readouterr().err
