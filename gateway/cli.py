@@ -20,6 +20,7 @@ import math
 import os
 import signal
 import sys
+import textwrap
 import threading
 import time
 from pathlib import Path
@@ -41,6 +42,9 @@ MAX_WAIT_S = 1e6
 #: The longest ``gateway check`` (and ``run --preflight``) may listen (s): every frame
 #: heard is kept in memory, some 3000 a second on the project's bus (an hour: 4 GB).
 MAX_LISTEN_S = 3600.0
+#: The width a command's description is wrapped to in its ``--help`` (its examples keep
+#: their lines).
+HELP_WIDTH = 88
 #: ``gateway monitor``'s CPU priority below the loop's, when both share a machine.
 MONITOR_NICE = 10
 #: ``gateway monitor``'s fastest screen refresh (Hz): a terminal shows no more, and each
@@ -236,7 +240,8 @@ def _tolerance_arguments(p: argparse.ArgumentParser, timeout: bool = True) -> No
 
 def _run_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--controller", default="diarc",
-                   help=f"{' or '.join(CONTROLLERS)} (default: diarc)")
+                   help=f"{', '.join(list(CONTROLLERS)[:-1])} or {list(CONTROLLERS)[-1]} "
+                        "(default: diarc)")
     p.add_argument("--duration", type=float, default=20.0,
                    help="seconds of sample time to run (default 20)")
     p.add_argument("--config", default="default",
@@ -544,7 +549,8 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     parser.add_argument("--debug", action="store_true", help="show tracebacks on errors")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name, command in COMMANDS.items():
-        p = sub.add_parser(name, help=command.summary, description=command.description,
+        p = sub.add_parser(name, help=command.summary,
+                           description=textwrap.fill(command.description, HELP_WIDTH),
                            epilog=command.epilog(),
                            formatter_class=argparse.RawDescriptionHelpFormatter)
         if only is None or only == name:
