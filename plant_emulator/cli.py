@@ -12,6 +12,7 @@ import math
 import os
 import signal
 import sys
+import textwrap
 import threading
 import time
 from pathlib import Path
@@ -340,18 +341,20 @@ def build_parser(only: str | None = None) -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     examples = argparse.RawDescriptionHelpFormatter
     p = sub.add_parser("open-loop", help="run the plant alone on a valve command file",
-                       description="Integrate the plant on a CSV of valve commands (t,u in "
-                                   "s,V; u held until the next row) and write the state at "
-                                   "every row's time.", formatter_class=examples,
+                       description=textwrap.fill(
+                           "Integrate the plant on a CSV of valve commands (t,u in s,V; u "
+                           "held until the next row) and write the state at every row's "
+                           "time.", 88), formatter_class=examples,
                        epilog="examples:\n  plant-emulator open-loop --input u.csv --output "
                               "x.csv\n  plant-emulator open-loop --input u.csv --output x.csv "
                               "--params realistic")
     p.set_defaults(func=_cmd_open_loop)
     r = sub.add_parser("run", help="impersonate the valve and cylinder on a CAN bus",
-                       description="Answer valve commands and send sensor frames at their "
-                                   "DBC cycle times until SIGINT/SIGTERM or --duration; "
-                                   "where no -i/-c is given, python-can takes the bus from "
-                                   "CAN_INTERFACE and CAN_CHANNEL or ~/.canrc.",
+                       description=textwrap.fill(
+                           "Answer valve commands and send sensor frames at their DBC cycle "
+                           "times until SIGINT/SIGTERM or --duration; where no -i/-c is "
+                           "given, python-can takes the bus from CAN_INTERFACE and "
+                           "CAN_CHANNEL or ~/.canrc.", 88),
                        formatter_class=examples,
                        epilog="examples:\n  plant-emulator run -i socketcan -c vcan0\n"
                               "  plant-emulator run -i socketcan -c vcan0 --mode lockstep "
