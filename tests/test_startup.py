@@ -173,3 +173,51 @@ def test_every_example_parses():
             assert argv[:2] == ["gateway", name], example
             args = build_parser(name).parse_args(argv[1:])
             assert args.handler == command.handler, example
+
+
+def test_the_deadline_probe_counts_cycles_started_a_period_late():
+    """probe_deadlines on an injected clock: every tenth sleep wakes 1.5 periods late (a
+    late cycle each; the next one, no longer a period behind, is on time), or 2.5 late
+    (then the next is a period behind too, as a loop's next deadline would be)."""
+    from hydraulic_hil_dbc.realtime import PROBE_LATE_SHARE, probe_deadlines
+
+    def probe(late_by_s):
+        now, sleeps, late = [0.0], [0], [0]
+
+        def clock():
+            now[0] += 1e-6  # each reading takes a microsecond
+            return now[0]
+
+        def sleep(s):
+            sleeps[0] += 1
+            now[0] += s
+            if late_by_s and sleeps[0] % 10 == 0:
+                now[0] += late_by_s
+                late[0] += 1
+
+        return probe_deadlines(1e-3, 1.0, 1e-4, clock=clock, sleep=sleep), late[0]
+
+    p, woke_late = probe(1.5e-3)
+    assert p.cycles == 1000 and woke_late > 80 and p.late == woke_late
+    assert p.latest_s == pytest.approx(1.5e-3, abs=2e-5) and not p.holds
+    p, woke_late = probe(2.5e-3)
+    assert woke_late > 80 and p.late == 2 * woke_late
+    quiet, _ = probe(0.0)
+    assert quiet.late == 0 and quiet.holds and PROBE_LATE_SHARE > 0
+
+
+def test_demo_auto_runs_lockstep_where_the_probe_finds_the_machine_busy(monkeypatch, capsys):
+    from argparse import Namespace
+
+    from gateway import commands
+    from hydraulic_hil_dbc.realtime import DeadlineProbe
+
+    codec = commands.codec_for(Namespace(profile=None, dbc=None))
+    monkeypatch.setattr(commands.realtime, "probe_deadlines",
+                        lambda *a, **k: DeadlineProbe(1000, 300, 0.012))
+    assert commands._demo_mode(Namespace(cpu=None), codec) == "lockstep"
+    assert "30 % of a 1 ms loop's cycles started late" in capsys.readouterr().out
+    monkeypatch.setattr(commands.realtime, "probe_deadlines",
+                        lambda *a, **k: DeadlineProbe(1000, 3, 0.002))
+    assert commands._demo_mode(Namespace(cpu=None), codec) == "realtime"
+    assert capsys.readouterr().out == ""

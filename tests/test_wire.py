@@ -230,7 +230,7 @@ def test_emulator_and_demo_with_a_bitrate(tmp_path):
                          capture_output=True, text=True, cwd=tmp_path)
     assert bad.returncode == 2 and "--bitrate must be 1000..1000000" in bad.stderr
     demo = subprocess.run([sys.executable, "-m", "gateway", "demo", "--duration", "1",
-                           "--wire-bitrate", "250000", "--channel", "no-such-can",
+                           "--mode", "realtime", "--wire-bitrate", "250000", "--channel", "no-such-can",
                            "--out", str(tmp_path / "demo")],
                           capture_output=True, text=True, cwd=tmp_path)
     assert "this loop does not fit the bus" in demo.stderr
