@@ -10,7 +10,7 @@
 2. Load: the project DBC's periodic messages at their cycle times, the worst case of
    each frame (135 bits for 8 bytes and an 11-bit ID) over the bitrate, against the
    same sum done by hand here from the DBC's table (3 x 1 kHz, 3 x 100 Hz, 1 x 10 Hz).
-3. A loop past 100 %: ``gateway demo --bitrate B`` with B chosen so the DBC's messages
+3. A loop past 100 %: ``gateway demo --wire-bitrate B`` with B chosen so the DBC's messages
    need 125 % of it (worst case), ``--demo-s`` seconds; the queued frames, the frames
    the full transmit queue refused, the wire's load and the gateway's deadline misses,
    from its ``report.json``. Then the same at 1 Mbit/s (45 %) for comparison.
@@ -88,7 +88,8 @@ def loads() -> list[dict]:
 def demo(bitrate: int, duration_s: float) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         run = subprocess.run([sys.executable, "-m", "gateway", "demo", "--duration",
-                              str(duration_s), "--bitrate", str(bitrate), "--channel",
+                              str(duration_s), "--mode", "realtime", "--wire-bitrate",
+                              str(bitrate), "--channel",
                               "no-such-can", "--out", tmp], capture_output=True, text=True)
         report = json.loads((Path(tmp) / "report.json").read_text())
     wire, loop = report["bus"]["wire"], report["loop"]
